@@ -1,0 +1,228 @@
+"""skyline-gimbal command line.
+
+    python -m firmware_app run --board sim --scenario demo --log runs/demo.mcap
+    python -m firmware_app evaluate runs/demo.mcap --json [--plot runs/demo.png]
+    python -m firmware_app replay runs/demo.mcap --log runs/replay.mcap
+    python -m firmware_app params --markdown
+
+Errors print one line and exit non-zero (2 for bad configuration or usage); --debug
+shows the traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+EXIT_CONFIG = 2
+
+
+class CliError(Exception):
+    def __init__(self, msg: str, code: int = 1) -> None:
+        super().__init__(msg)
+        self.code = code
+
+
+def _params(path: str | None):
+    from firmware_app.app import build_param_table
+
+    table = build_param_table()
+    if path:
+        table.load_toml(path)
+    return table
+
+
+def cmd_params(a: argparse.Namespace) -> int:
+    table = _params(a.params)
+    if a.markdown:
+        sys.stdout.write(table.to_markdown())
+    else:
+        for n in table.names():
+            print(f"{table.index(n):3d} {n:<16} = {table.get(n)}")
+    return 0
+
+
+def cmd_run(a: argparse.Namespace) -> int:
+    table = _params(a.params)
+    for p in (a.log, a.report, a.plot):
+        if p:
+            Path(p).parent.mkdir(parents=True, exist_ok=True)
+    if a.board == "hw":
+        from firmware_app.board import BoardConfig
+        from firmware_app.runner import run_hw
+
+        res = run_hw(table, BoardConfig(seed=a.seed or 0), a.log, a.duration)
+        print(json.dumps(res))
+        return 0
+    if a.board != "sim":
+        raise CliError(f"unknown board {a.board!r}", EXIT_CONFIG)
+    if not a.scenario:
+        raise CliError(
+            "--board sim needs --scenario FILE (or a name from sim/scenarios)", EXIT_CONFIG
+        )
+    from sim.hil import run_scenario
+    from sim.scenario import load_scenario
+
+    sc = load_scenario(a.scenario)
+    log = a.log or f"runs/{sc.name}.mcap"
+    Path(log).parent.mkdir(parents=True, exist_ok=True)
+    progress = None
+    if not a.quiet and sys.stderr.isatty():
+
+        def progress(i: int, n: int) -> None:
+            sys.stderr.write(f"\r{sc.name}: {100 * i / max(n, 1):5.1f} %")
+
+    summ = run_scenario(
+        sc,
+        table,
+        log,
+        seed=a.seed,
+        duration_s=a.duration,
+        camera=False if a.no_camera else None,
+        sim_bus=a.sim_bus,
+        imu_bus=a.imu_bus,
+        progress=progress,
+    )
+    if progress:
+        sys.stderr.write("\n")
+    print(
+        f"{summ.scenario}: {summ.sim_s:.1f} s simulated in {summ.wall_s:.1f} s "
+        f"({summ.realtime_factor:.2f}x real time), log {summ.log_path}",
+        file=sys.stderr,
+    )
+    if a.report or a.plot:
+        from firmware_app.evaluate import dumps, evaluate_log, plot_log
+
+        if a.report:
+            rep = evaluate_log(log)
+            rep["realtime_factor"] = round(summ.realtime_factor, 3)
+            Path(a.report).write_text(dumps(rep) + "\n")
+            print(f"report {a.report}", file=sys.stderr)
+        if a.plot:
+            plot_log(log, a.plot)
+            print(f"plot {a.plot}", file=sys.stderr)
+    return 0
+
+
+def cmd_evaluate(a: argparse.Namespace) -> int:
+    from firmware_app.evaluate import dumps, evaluate_log, plot_log
+
+    if not Path(a.log).exists():
+        raise CliError(f"no such log: {a.log}")
+    rep = evaluate_log(a.log)
+    if a.plot:
+        plot_log(a.log, a.plot)
+    if a.json or not a.plot:
+        print(dumps(rep) if a.json else _table(rep))
+    return 0
+
+
+def _table(rep: dict) -> str:
+    lines = [f"{rep['scenario']} ({rep['duration_s']:.1f} s)"]
+    for cue, v in rep["estimation"].items():
+        if v is None:
+            lines.append(f"  {cue:<8} (did not run)")
+        else:
+            lines.append(
+                f"  {cue:<8} roll {v['roll_rmse_rad']:.4f}  pitch {v['pitch_rmse_rad']:.4f} rad"
+                + ("  FAILED" if v["failed"] else "")
+            )
+    s = rep["stabilization"]
+    lines.append(
+        f"  stabilization roll {s['roll_rms_rad']:.4f}  pitch {s['pitch_rms_rad']:.4f} rad RMS"
+    )
+    return "\n".join(lines)
+
+
+def cmd_replay(a: argparse.Namespace) -> int:
+    from firmware_app.runner import run_replay
+
+    if not Path(a.log_in).exists():
+        raise CliError(f"no such log: {a.log_in}")
+    res = run_replay(_params(a.params), a.log_in, a.log)
+    print(json.dumps(res))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m firmware_app", description="skyline-gimbal firmware"
+    )
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    r = sub.add_parser("run", help="run the loop on a board (sim: a HIL scenario)")
+    r.add_argument("--board", choices=("sim", "hw"), default="sim")
+    r.add_argument("--scenario", help="scenario TOML path or name in sim/scenarios")
+    r.add_argument("--log", help="flight log (MCAP) to write")
+    r.add_argument("--seed", type=int, help="override the scenario seed")
+    r.add_argument("--params", help="parameter overrides (TOML)")
+    r.add_argument("--duration", type=float, help="override the duration (s)")
+    r.add_argument("--no-camera", action="store_true", help="do not render the camera")
+    r.add_argument(
+        "--sim-bus",
+        choices=("inproc", "pty"),
+        default="inproc",
+        help="Dynamixel transport in sim: in-process or a real pty",
+    )
+    r.add_argument("--imu-bus", choices=("i2c", "uart"), default="i2c")
+    r.add_argument("--report", help="write the evaluate JSON here")
+    r.add_argument("--plot", help="write the evaluate plot (PNG) here")
+    r.add_argument("--quiet", action="store_true")
+    r.set_defaults(func=cmd_run)
+
+    e = sub.add_parser("evaluate", help="score a sim log against truth")
+    e.add_argument("log")
+    e.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    e.add_argument("--plot", help="PNG of truth against estimates and servo commands")
+    e.set_defaults(func=cmd_evaluate)
+
+    rp = sub.add_parser("replay", help="re-run the estimators over a log")
+    rp.add_argument("log_in")
+    rp.add_argument("--log", required=True, help="output log")
+    rp.add_argument("--params", help="parameter overrides (TOML)")
+    rp.set_defaults(func=cmd_replay)
+
+    pa = sub.add_parser("params", help="list the parameters")
+    pa.add_argument("--markdown", action="store_true", help="print the parameter table")
+    pa.add_argument("--params", help="check and apply this TOML first")
+    pa.set_defaults(func=cmd_params)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from firmware_app.params import ConfigError, ParamError
+
+    parser = build_parser()
+    a = parser.parse_args(argv)
+    try:
+        return a.func(a)
+    except ConfigError as e:
+        if a.debug:
+            raise
+        for prob in e.problems:
+            print(f"error: {e.path}: {prob}", file=sys.stderr)
+        return EXIT_CONFIG
+    except CliError as e:
+        if a.debug:
+            raise
+        print(f"error: {e}", file=sys.stderr)
+        return e.code
+    except KeyboardInterrupt:
+        return 130
+    except Exception as e:  # one line, never a traceback, unless --debug
+        if a.debug:
+            raise
+        code = EXIT_CONFIG if _is_config_error(e) or isinstance(e, ParamError) else 1
+        print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
+        return code
+
+
+def _is_config_error(e: Exception) -> bool:
+    return type(e).__name__ in ("ScenarioError", "SchedulerError")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

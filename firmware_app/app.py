@@ -1,0 +1,341 @@
+"""GimbalApp: the only place that wires estimation, control and telemetry together.
+
+Each 200 Hz tick: apply pending parameter changes (tick boundary), then run the task table
+in its fixed order (imu, baro, camera, control, telemetry, log). Vision and MAVLink land in
+issues 4-6; until then the camera task captures and logs decimated frames only.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_app.board import Board
+from firmware_app.control.gimbal_controller import (
+    CTL_PARAMS,
+    MNT_PARAMS,
+    MODES,
+    ControllerParams,
+    GimbalController,
+)
+from firmware_app.estimation.madgwick import PARAMS as AHRS_PARAMS
+from firmware_app.estimation.madgwick import Madgwick, MadgwickParams
+from firmware_app.flightlog import FlightLogWriter
+from firmware_app.params import Param, ParamGroup, ParamTable
+from firmware_app.records import AttitudeEstimate, LoopRecord, ServoCommand, ServoState
+from firmware_app.scheduler import Scheduler, Task
+
+# Task table (STYLE rule 7): name, rate (Hz), budget (µs). Order within a tick is fixed.
+TASKS = (
+    Task("imu", 100, 600),
+    Task("baro", 25, 400),
+    Task("camera", 20, 1500),
+    Task("control", 200, 1200),
+    Task("telemetry", 20, 500),
+    Task("log", 200, 600),
+)
+
+HEALTH_IMU = 1 << 0
+HEALTH_BARO = 1 << 1
+HEALTH_CAMERA = 1 << 2
+HEALTH_SERVO = 1 << 3
+HEALTH_LOG = 1 << 4
+HEALTH_ESTIMATOR = 1 << 5
+
+SYS_PARAMS = ParamGroup(
+    "SYS_",
+    [
+        Param(
+            "IMU_TIMEOUT",
+            float,
+            0.1,
+            range=(0.02, 2.0),
+            units="s",
+            doc="IMU silent this long: estimator invalid, servos hold",
+        ),
+        Param(
+            "FRAME_LOG_N",
+            int,
+            20,
+            range=(0, 1000),
+            units="",
+            doc="log one camera frame in N (0: none)",
+        ),
+        Param("SYSID", int, 1, range=(1, 255), units="", doc="MAVLink system id (issue 6)"),
+    ],
+)
+SRV_PARAMS = ParamGroup(
+    "SRV_",
+    [
+        Param(
+            "ROLL_ID",
+            int,
+            1,
+            range=(0, 252),
+            units="",
+            doc="Dynamixel id of the roll servo",
+            reboot=True,
+        ),
+        Param(
+            "PIT_ID",
+            int,
+            2,
+            range=(0, 252),
+            units="",
+            doc="Dynamixel id of the pitch servo",
+            reboot=True,
+        ),
+        Param(
+            "ROLL_CTR",
+            int,
+            2048,
+            range=(0, 4095),
+            units="tick",
+            doc="roll servo tick at 0 rad",
+            reboot=True,
+        ),
+        Param(
+            "PIT_CTR",
+            int,
+            2048,
+            range=(0, 4095),
+            units="tick",
+            doc="pitch servo tick at 0 rad",
+            reboot=True,
+        ),
+        Param(
+            "ROLL_DIR", int, 1, range=(-1, 1), units="", doc="roll direction (+1/-1)", reboot=True
+        ),
+        Param(
+            "PIT_DIR", int, 1, range=(-1, 1), units="", doc="pitch direction (+1/-1)", reboot=True
+        ),
+        Param(
+            "PROF_VEL",
+            int,
+            0,
+            range=(0, 1023),
+            units="0.229rpm",
+            doc="Profile Velocity (0: unlimited)",
+            reboot=True,
+        ),
+    ],
+)
+
+
+def param_groups() -> list[ParamGroup]:
+    """Every declared parameter group, in the fixed order that gives MAVLink indices."""
+    return [SYS_PARAMS, AHRS_PARAMS, CTL_PARAMS, MNT_PARAMS, SRV_PARAMS]
+
+
+def build_param_table() -> ParamTable:
+    return ParamTable(param_groups())
+
+
+@dataclass
+class AppStatus:
+    mode: str = "stabilize"
+    health: int = 0
+    last_imu_ns: int | None = None
+    imu_estimate: AttitudeEstimate | None = None
+    servo: ServoState | None = None
+    command: ServoCommand | None = None
+    messages: list[str] | None = None
+
+
+class GimbalApp:
+    def __init__(
+        self,
+        board: Board,
+        params: ParamTable,
+        log: FlightLogWriter | None = None,
+        mode: str | None = None,
+        setpoint_rad: tuple[float, float] = (0.0, 0.0),
+        timer=None,
+    ) -> None:
+        self.board = board
+        self.params = params
+        self.log = log
+        self.scheduler = Scheduler(TASKS, timer=timer)
+        self.madgwick = Madgwick()
+        self.controller = GimbalController()
+        self._param_version = -1
+        self._refresh_params()
+        mode = mode if mode is not None else MODES[self.params.get("CTL_MODE")]
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}")
+        self.status = AppStatus(mode=mode, messages=[])
+        self.setpoint = setpoint_rad
+        self._last_imu_t: int | None = None
+        self._frames = 0
+        self._handlers = {
+            "imu": self._task_imu,
+            "baro": self._task_baro,
+            "camera": self._task_camera,
+            "control": self._task_control,
+            "telemetry": self._task_telemetry,
+            "log": self._task_log,
+        }
+        self._tick_t_ns = 0
+        self._tick = 0
+        self._record: LoopRecord | None = None
+
+    # ----- parameters -----------------------------------------------------------------------
+    def _refresh_params(self) -> None:
+        if self.params.version == self._param_version:
+            return
+        a = self.params.snapshot("AHRS_")
+        self.madgwick.params = MadgwickParams(beta=a.beta, acc_rej=a.acc_rej)
+        self.controller.set_params(
+            ControllerParams.from_snapshots(
+                self.params.snapshot("MNT_"), self.params.snapshot("CTL_")
+            )
+        )
+        self.sys = self.params.snapshot("SYS_")
+        self._param_version = self.params.version
+
+    def set_mode(self, mode: str) -> None:
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}")
+        if mode != self.status.mode:
+            self._message(f"mode {self.status.mode} -> {mode}")
+            self.status.mode = mode
+
+    def _message(self, text: str) -> None:
+        self.status.messages.append(text)
+        if self.log is not None:
+            self.log.write_json(
+                "/status/text",
+                "StatusText",
+                {"t_ns": self._tick_t_ns, "text": text},
+                self._tick_t_ns,
+            )
+
+    # ----- the tick -------------------------------------------------------------------------
+    def step(self, tick: int) -> LoopRecord:
+        t = self.board.clock.now_ns()
+        self._tick_t_ns, self._tick = t, tick
+        for ev in self.params.apply_pending(t):
+            if self.log is not None:
+                self.log.write_param_event(ev)
+        self._refresh_params()
+        ran = self.scheduler.run_tick(tick, self._handlers)
+        return self._record if self._record is not None else self._make_record(ran)
+
+    def _make_record(self, ran: tuple[str, ...]) -> LoopRecord:
+        st = self.status
+        return LoopRecord(
+            self._tick,
+            self._tick_t_ns,
+            ran,
+            st.imu_estimate,
+            st.command,
+            st.servo,
+            self.setpoint[0],
+            self.setpoint[1],
+            st.health,
+            st.mode,
+        )
+
+    def _task_imu(self) -> None:
+        imu = self.board.imu
+        s = imu.read() if imu is not None else None
+        if s is None:
+            return
+        dt = 0.01 if self._last_imu_t is None else (s.t_ns - self._last_imu_t) * 1e-9
+        self._last_imu_t = s.t_ns
+        if dt <= 0.0 or dt > 0.5:
+            dt = 0.01
+            self.madgwick.init_from_accel(np.asarray(s.accel_m_s2))
+        self.madgwick.update(np.asarray(s.gyro_rad_s), np.asarray(s.accel_m_s2), dt)
+        roll, pitch = self.madgwick.roll_pitch()
+        self.status.last_imu_ns = s.t_ns
+        self.status.imu_estimate = AttitudeEstimate(s.t_ns, "imu", roll, pitch)
+        self._last_gyro = s.gyro_rad_s
+        if self.log is not None:
+            self.log.write("/imu", s)
+            self.log.write("/estimate/imu", self.status.imu_estimate)
+
+    def _task_baro(self) -> None:
+        b = self.board.baro.read() if self.board.baro is not None else None
+        if b is not None and self.log is not None:
+            self.log.write("/baro", b)
+
+    def _task_camera(self) -> None:
+        cam = self.board.camera
+        if cam is None:
+            return
+        f = cam.poll() if hasattr(cam, "poll") and self.board.kind != "hw" else cam.latest()
+        if f is None:
+            return
+        self._frames += 1
+        n = self.sys.frame_log_n
+        if self.log is not None and n and self._frames % n == 1 % n:
+            self.log.write_frame("/camera/image", f)
+
+    def _imu_valid(self) -> bool:
+        last = self.status.last_imu_ns
+        return last is not None and (self._tick_t_ns - last) <= self.sys.imu_timeout * 1e9
+
+    def _task_control(self) -> None:
+        servos = self.board.servos
+        state = servos.read_state() if servos is not None else None
+        if state is not None:
+            state = ServoState(
+                self._tick_t_ns,
+                state.roll_rad,
+                state.pitch_rad,
+                state.roll_vel_rad_s,
+                state.pitch_vel_rad_s,
+                state.hw_error,
+                state.voltage_v,
+            )
+            self.status.servo = state
+        est = self.status.imu_estimate
+        valid = self._imu_valid() and est is not None
+        jr = self.status.servo.roll_rad if self.status.servo else math.nan
+        jp = self.status.servo.pitch_rad if self.status.servo else math.nan
+        gyro = getattr(self, "_last_gyro", (0.0, 0.0, 0.0))
+        cmd = self.controller.step(
+            self._tick_t_ns,
+            1.0 / self.scheduler.base_hz,
+            self.status.mode,
+            est.roll_rad if valid else math.nan,
+            est.pitch_rad if valid else math.nan,
+            gyro,
+            jr,
+            jp,
+            self.setpoint[0],
+            self.setpoint[1],
+        )
+        self.status.command = cmd
+        if servos is not None:
+            servos.write(cmd)
+
+    def _task_telemetry(self) -> None:
+        h = 0
+        b = self.board
+        if not self._imu_valid():
+            h |= HEALTH_IMU | HEALTH_ESTIMATOR
+        if b.baro is not None and not getattr(b.baro, "healthy", True):
+            h |= HEALTH_BARO
+        if b.servos is not None and not getattr(b.servos, "healthy", True):
+            h |= HEALTH_SERVO
+        if self.log is not None and not self.log.ok:
+            h |= HEALTH_LOG
+        if h != self.status.health:
+            self._message(f"health 0x{self.status.health:02X} -> 0x{h:02X}")
+            self.status.health = h
+
+    def _task_log(self) -> None:
+        rec = self._make_record(self.scheduler.due(self._tick))
+        self._record = rec
+        if self.log is not None:
+            self.log.write("/loop", rec)
+
+    def close(self) -> None:
+        if self.log is not None:
+            stats = self.scheduler.stats()
+            self.log.write("/loop/stats", stats, log_time_ns=self._tick_t_ns)
+            self.log.close()

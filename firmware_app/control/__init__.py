@@ -1,0 +1,1 @@
+"""Pure control algorithms: no drivers, no pymavlink, no mujoco (tested)."""

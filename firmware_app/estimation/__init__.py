@@ -1,0 +1,1 @@
+"""Pure estimation algorithms: no drivers, no pymavlink, no mujoco (tested)."""

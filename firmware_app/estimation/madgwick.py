@@ -1,0 +1,121 @@
+"""Madgwick 6-DoF attitude filter (gyro + accelerometer, no magnetometer).
+
+The thesis's IMU baseline (SEED_SUMMARY Ch. 3). Gradient-descent form of Madgwick (2010),
+"An efficient orientation filter for inertial and inertial/magnetic sensor arrays", eq. 25-33
+with the IMU-only objective f = R(q)ᵀ e_z − â. The quaternion is q_world_body (body → ENU
+world, w x y z); the accelerometer reads specific force, +g along body up when at rest.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from firmware_app.estimation.geometry import quat_to_euler_zyx, rotation_between, rotmat_to_quat
+from firmware_app.params import Param, ParamGroup
+
+PARAMS = ParamGroup(
+    "AHRS_",
+    [
+        Param(
+            "BETA",
+            float,
+            0.033,
+            range=(0.0, 2.0),
+            units="rad/s",
+            doc="Madgwick gain: gyro error magnitude the accelerometer corrects",
+        ),
+        Param(
+            "ACC_REJ",
+            float,
+            0.0,
+            range=(0.0, 20.0),
+            units="m/s/s",
+            doc="skip the accel correction when the accel norm is off g by more (0: never)",
+        ),
+    ],
+)
+
+GRAVITY_M_S2 = 9.80665
+
+
+@dataclass(frozen=True, slots=True)
+class MadgwickParams:
+    beta: float = 0.033
+    acc_rej: float = 0.0
+
+
+@dataclass(slots=True)
+class MadgwickState:
+    q: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
+    initialised: bool = False
+    updates: int = 0
+
+
+class Madgwick:
+    def __init__(self, params: MadgwickParams | None = None) -> None:
+        self.params = params or MadgwickParams()
+        self.state = MadgwickState()
+
+    def reset(self, q0: np.ndarray | None = None) -> None:
+        self.state = MadgwickState()
+        if q0 is not None:
+            self.state.q = np.asarray(q0, dtype=float) / np.linalg.norm(q0)
+            self.state.initialised = True
+
+    def init_from_accel(self, accel_m_s2: np.ndarray) -> None:
+        """Level the filter on the first sample (yaw 0), instead of converging from identity."""
+        a = np.asarray(accel_m_s2, dtype=float)
+        if np.linalg.norm(a) < 1e-6:
+            return
+        # q such that R(q)ᵀ e_z ∥ a, i.e. R(q) â = e_z.
+        self.state.q = rotmat_to_quat(rotation_between(a, np.array([0.0, 0.0, 1.0])))
+        self.state.initialised = True
+
+    def update(self, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray, dt_s: float) -> np.ndarray:
+        """One step; returns q_world_body (w, x, y, z). Non-finite inputs are skipped."""
+        gx, gy, gz = (float(v) for v in gyro_rad_s)
+        ax, ay, az = (float(v) for v in accel_m_s2)
+        if not all(math.isfinite(v) for v in (gx, gy, gz, ax, ay, az, dt_s)) or dt_s <= 0.0:
+            return self.state.q
+        if not self.state.initialised:
+            self.init_from_accel(np.array([ax, ay, az]))
+        q0, q1, q2, q3 = self.state.q
+        # Rate of change from the gyro: q̇ = ½ q ⊗ (0, ω)
+        qd0 = 0.5 * (-q1 * gx - q2 * gy - q3 * gz)
+        qd1 = 0.5 * (q0 * gx + q2 * gz - q3 * gy)
+        qd2 = 0.5 * (q0 * gy - q1 * gz + q3 * gx)
+        qd3 = 0.5 * (q0 * gz + q1 * gy - q2 * gx)
+        norm_a = math.sqrt(ax * ax + ay * ay + az * az)
+        rej = self.params.acc_rej
+        if norm_a > 1e-9 and (rej <= 0.0 or abs(norm_a - GRAVITY_M_S2) <= rej):
+            ax, ay, az = ax / norm_a, ay / norm_a, az / norm_a
+            # Objective f and Jacobian J (Madgwick eqs. 25-26); step = Jᵀ f.
+            f0 = 2.0 * (q1 * q3 - q0 * q2) - ax
+            f1 = 2.0 * (q0 * q1 + q2 * q3) - ay
+            f2 = 2.0 * (0.5 - q1 * q1 - q2 * q2) - az
+            s0 = -2.0 * q2 * f0 + 2.0 * q1 * f1
+            s1 = 2.0 * q3 * f0 + 2.0 * q0 * f1 - 4.0 * q1 * f2
+            s2 = -2.0 * q0 * f0 + 2.0 * q3 * f1 - 4.0 * q2 * f2
+            s3 = 2.0 * q1 * f0 + 2.0 * q2 * f1
+            ns = math.sqrt(s0 * s0 + s1 * s1 + s2 * s2 + s3 * s3)
+            if ns > 1e-12:
+                b = self.params.beta / ns
+                qd0 -= b * s0
+                qd1 -= b * s1
+                qd2 -= b * s2
+                qd3 -= b * s3
+        q0 += qd0 * dt_s
+        q1 += qd1 * dt_s
+        q2 += qd2 * dt_s
+        q3 += qd3 * dt_s
+        n = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+        self.state.q = np.array([q0 / n, q1 / n, q2 / n, q3 / n])
+        self.state.updates += 1
+        return self.state.q
+
+    def roll_pitch(self) -> tuple[float, float]:
+        _, pitch, roll = quat_to_euler_zyx(self.state.q)
+        return roll, pitch

@@ -1,0 +1,291 @@
+"""MCAP flight log: JSON-encoded records, parameter events and decimated camera frames.
+
+Channels are Foxglove-compatible (JSON message encoding, JSON Schema per record type, frames
+as ``foxglove.CompressedImage``). The writer closes a chunk and flushes it to the OS every
+`flush_interval_ns` of *log* time (default 0.1 s), so a SIGKILL loses at most that much plus
+the chunk in progress, and the bytes depend only on the logged data (determinism).
+The reader recovers from a truncated or corrupt tail and says how much it dropped.
+"""
+
+from __future__ import annotations
+
+import base64
+import dataclasses
+import io
+import json
+import struct
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import numpy as np
+from mcap.exceptions import EndOfFile
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from firmware_app.records import Frame, ParamEvent, to_dict
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+_OP_HEADER, _OP_FOOTER, _OP_CHUNK, _OP_DATA_END = 0x01, 0x02, 0x06, 0x0F
+PROFILE = ""  # Foxglove treats a custom-JSON log as the empty profile
+LIBRARY = "skyline-gimbal flightlog 1"
+
+_COMPRESSED_IMAGE_SCHEMA = {
+    "title": "foxglove.CompressedImage",
+    "type": "object",
+    "properties": {
+        "timestamp": {
+            "type": "object",
+            "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+        },
+        "frame_id": {"type": "string"},
+        "data": {"type": "string", "contentEncoding": "base64"},
+        "format": {"type": "string"},
+    },
+}
+
+
+class FlightLogError(RuntimeError):
+    pass
+
+
+def _json_type(annotation: str) -> dict[str, Any]:
+    a = str(annotation)
+    if a.startswith(("tuple", "list")):
+        return {"type": "array"}
+    for key, js in (
+        ("bool", "boolean"),
+        ("int", "integer"),
+        ("float", "number"),
+        ("str", "string"),
+    ):
+        if a.split(" ")[0].startswith(key):
+            return {"type": [js, "null"]} if "None" in a else {"type": js}
+    return {}
+
+
+def record_schema(cls: type) -> dict[str, Any]:
+    """JSON Schema of a record dataclass (for Foxglove's message browser)."""
+    props = {f.name: _json_type(f.type) for f in dataclasses.fields(cls) if f.name != "image"}
+    return {"title": cls.__name__, "type": "object", "properties": props}
+
+
+class FlightLogWriter:
+    """Append-only MCAP writer. Not thread-safe: call it from the loop thread only."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        flush_interval_ns: int = 100_000_000,
+        metadata: dict[str, str] | None = None,
+        compression: str = "zstd",
+    ) -> None:
+        self.path = Path(path)
+        self.flush_interval_ns = int(flush_interval_ns)
+        self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115 (closed in close())
+        comp = {
+            "zstd": CompressionType.ZSTD,
+            "lz4": CompressionType.LZ4,
+            "none": CompressionType.NONE,
+        }
+        self._w = Writer(self._file, chunk_size=64 * 1024 * 1024, compression=comp[compression])
+        self._w.start(profile=PROFILE, library=LIBRARY)
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._last_flush_ns: int | None = None
+        self.messages = 0
+        self.error: str | None = None  # set when the disk fails; logging then stops
+        self._closed = False
+        if metadata:
+            self._w.add_metadata("run", {k: str(v) for k, v in metadata.items()})
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None and not self._closed
+
+    def _channel(self, topic: str, schema_name: str, schema: Any) -> int:
+        ch = self._channels.get(topic)
+        if ch is None:
+            sid = self._schemas.get(schema_name)
+            if sid is None:
+                body = schema() if callable(schema) else schema
+                sid = self._w.register_schema(
+                    name=schema_name, encoding="jsonschema", data=json.dumps(body).encode()
+                )
+                self._schemas[schema_name] = sid
+            ch = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            self._channels[topic] = ch
+        return ch
+
+    def _add(self, ch: int, log_time_ns: int, payload: dict[str, Any]) -> None:
+        if not self.ok:
+            return
+        data = json.dumps(payload, separators=(",", ":"), allow_nan=True).encode()
+        try:
+            self._w.add_message(ch, log_time=log_time_ns, data=data, publish_time=log_time_ns)
+            self.messages += 1
+            if self._last_flush_ns is None:
+                self._last_flush_ns = log_time_ns
+            elif log_time_ns - self._last_flush_ns >= self.flush_interval_ns:
+                self._w.flush()
+                self._last_flush_ns = log_time_ns
+        except OSError as e:  # disk full, I/O error: degrade to no logging, never crash
+            self.error = f"flight log write failed: {e.strerror or e}"
+
+    def write(self, topic: str, record: Any, log_time_ns: int | None = None) -> None:
+        """Log a record dataclass as JSON on `topic` (log time defaults to record.t_ns)."""
+        cls = type(record)
+        ch = self._channels.get(topic)
+        if ch is None:
+            ch = self._channel(topic, cls.__name__, lambda: record_schema(cls))
+        t = int(record.t_ns if log_time_ns is None else log_time_ns)
+        self._add(ch, t, to_dict(record))
+
+    def write_json(self, topic: str, schema_name: str, payload: dict[str, Any], t_ns: int) -> None:
+        ch = self._channel(topic, schema_name, {"title": schema_name, "type": "object"})
+        self._add(ch, int(t_ns), payload)
+
+    def write_param_event(self, ev: ParamEvent) -> None:
+        self.write("/params/events", ev)
+
+    def write_frame(self, topic: str, frame: Frame, jpeg_quality: int = 80) -> None:
+        """A camera frame as foxglove.CompressedImage (JPEG, base64 in JSON)."""
+        import cv2
+
+        img = np.ascontiguousarray(frame.image[..., ::-1])  # RGB → BGR for OpenCV
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+        if not ok:
+            return
+        ch = self._channel(topic, "foxglove.CompressedImage", _COMPRESSED_IMAGE_SCHEMA)
+        payload = {
+            "timestamp": {"sec": frame.t_ns // 1_000_000_000, "nsec": frame.t_ns % 1_000_000_000},
+            "frame_id": "camera",
+            "data": base64.b64encode(buf.tobytes()).decode("ascii"),
+            "format": "jpeg",
+        }
+        self._add(ch, frame.t_ns, payload)
+
+    def flush(self) -> None:
+        if self.ok:
+            try:
+                self._w.flush()
+            except OSError as e:
+                self.error = f"flight log write failed: {e.strerror or e}"
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        try:
+            if self.error is None:
+                self._w.finish()
+        except OSError as e:
+            self.error = f"flight log finish failed: {e.strerror or e}"
+        finally:
+            self._closed = True
+            try:
+                self._file.close()
+            except OSError:
+                pass
+
+    def __enter__(self) -> FlightLogWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@dataclass(frozen=True, slots=True)
+class LogMessage:
+    topic: str
+    schema: str
+    log_time_ns: int
+    data: dict[str, Any]
+
+
+@dataclass
+class LogReadResult:
+    messages: list[LogMessage] = field(default_factory=list)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    total_bytes: int = 0
+    read_bytes: int = 0  # bytes up to the end of the last complete record
+    complete: bool = False  # footer and closing magic present
+    problem: str | None = None
+
+    @property
+    def dropped_bytes(self) -> int:
+        return self.total_bytes - self.read_bytes
+
+    def topic(self, name: str) -> list[LogMessage]:
+        return [m for m in self.messages if m.topic == name]
+
+    def summary(self) -> str:
+        if self.complete:
+            return f"{len(self.messages)} messages, complete"
+        return (
+            f"{len(self.messages)} messages recovered; dropped {self.dropped_bytes} of "
+            f"{self.total_bytes} bytes at the tail ({self.problem or 'truncated'})"
+        )
+
+
+def _complete_prefix(buf: bytes) -> tuple[int, bool, str | None]:
+    """Length of the longest prefix made of whole records; whether the file is complete."""
+    if not buf.startswith(MCAP_MAGIC):
+        raise FlightLogError("not an MCAP file (bad magic)")
+    off = len(MCAP_MAGIC)
+    n = len(buf)
+    while off + 9 <= n:
+        op = buf[off]
+        (length,) = struct.unpack_from("<Q", buf, off + 1)
+        end = off + 9 + length
+        if end > n:
+            return off, False, f"record at byte {off} cut after {n - off} of {9 + length} bytes"
+        off = end
+        if op == _OP_FOOTER:
+            return off, buf[off : off + 8] == MCAP_MAGIC, None
+    return off, False, "file ends between records" if off < n else "no footer"
+
+
+def read_log(path: str | Path) -> LogReadResult:
+    """Read every complete record; a damaged tail is dropped and reported, not raised."""
+    buf = Path(path).read_bytes()
+    res = LogReadResult(total_bytes=len(buf))
+    good, complete, problem = _complete_prefix(buf)
+    res.complete, res.problem = complete, problem
+    # Feed the complete records only; then the stream reader cannot hit a torn chunk.
+    stream = io.BytesIO(buf[:good])
+    channels: dict[int, tuple[str, str]] = {}
+    schemas: dict[int, str] = {}
+    consumed = len(MCAP_MAGIC)
+    try:
+        for rec in StreamReader(stream, validate_crcs=True).records:
+            name = type(rec).__name__
+            if name == "Schema":
+                schemas[rec.id] = rec.name
+            elif name == "Channel":
+                channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ""))
+            elif name == "Message":
+                topic, schema = channels.get(rec.channel_id, ("?", "?"))
+                res.messages.append(
+                    LogMessage(topic, schema, rec.log_time, json.loads(rec.data.decode()))
+                )
+            elif name == "Metadata":
+                res.metadata[rec.name] = dict(rec.metadata)
+            elif name == "Footer":
+                break
+            consumed = stream.tell()
+    except EndOfFile:  # no footer: the prefix ended cleanly between records
+        pass
+    except Exception as e:  # corrupt chunk (CRC), bad JSON: keep what came before it
+        res.problem = f"{type(e).__name__}: {e}"
+        res.complete = False
+        res.read_bytes = consumed
+        return res
+    res.read_bytes = len(buf) if complete else good
+    return res
+
+
+def iter_records(result: LogReadResult, topic: str) -> Iterator[dict[str, Any]]:
+    for m in result.messages:
+        if m.topic == topic:
+            yield m.data

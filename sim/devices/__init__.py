@@ -1,0 +1,1 @@
+"""Register- and packet-level device emulators fed by the physics."""

@@ -1,0 +1,222 @@
+"""BNO055 emulator: page-0 register map, modes and switch delays, units, reset, noise.
+
+Noise and errors follow the datasheet (BST-BNO055-DS000 table 0-1/0-2):
+- gyro noise density 0.014 °/s/√Hz, zero-rate offset within ±1 °/s, plus a bias random
+  walk (0.0005 °/s/√s, a typical MEMS figure; the datasheet gives none), range ±2000 °/s;
+- accelerometer noise density 150 µg/√Hz, zero-g offset ±80 mg (drawn within ±30 mg,
+  after factory trim), range ±4 g in fusion modes (clipped);
+- 100 Hz output data rate in fusion modes, 16-bit registers (quantised to 1/100 m/s²,
+  1/16 °/s, 1/16 °, 2⁻¹⁴).
+The fused quaternion and Euler outputs are truth plus a small error; the firmware does
+not use them (the thesis's baseline is our own Madgwick on raw gyro + accel).
+Also UART framing (datasheet 4.7) for `Bno055Uart`, as an in-process pyserial-like port.
+"""
+
+from __future__ import annotations
+
+import errno
+import math
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_app.drivers import bno055_registers as R
+from firmware_app.estimation.geometry import quat_to_euler_zyx
+
+_DEG = math.pi / 180.0
+G = 9.80665
+
+
+@dataclass(frozen=True)
+class Bno055Noise:
+    gyro_nd_dps_rthz: float = 0.014
+    gyro_offset_max_dps: float = 1.0
+    gyro_bias_rw_dps_rts: float = 0.0005
+    accel_nd_ug_rthz: float = 150.0
+    accel_offset_max_mg: float = 5.0
+    accel_range_g: float = 4.0
+    gyro_range_dps: float = 2000.0
+    vibration_m_s2: float = 0.0  # broadband airframe vibration RMS, added to the accel
+    quat_err_deg: float = 0.3
+    scale: float = 1.0  # multiplies every noise term (scenario [sensors] bno_noise_scale)
+
+
+class Bno055Emulator:
+    ODR_HZ = 100
+
+    def __init__(self, rng: np.random.Generator, noise: Bno055Noise | None = None) -> None:
+        self.rng = rng
+        self.noise = noise or Bno055Noise()
+        n = self.noise
+        self.gyro_offset = rng.uniform(-1, 1, 3) * n.gyro_offset_max_dps * _DEG * n.scale
+        self.accel_offset = rng.uniform(-1, 1, 3) * n.accel_offset_max_mg * 1e-3 * G * n.scale
+        self.gyro_bias_rw = np.zeros(3)
+        self.regs = bytearray(0x80)
+        self.t_ns = 0
+        self._power_on(0)
+        # fault state (issue 7 fills in kinds)
+        self.silent = False
+        self.stuck = False
+        self.garbage = False
+        self.gyro_bias_step = np.zeros(3)
+
+    def _power_on(self, t_ns: int) -> None:
+        r = self.regs
+        r[:] = bytes(0x80)
+        r[R.CHIP_ID], r[R.ACC_ID], r[R.MAG_ID], r[R.GYR_ID] = 0xA0, 0xFB, 0x32, 0x0F
+        r[R.SW_REV_ID_LSB], r[R.SW_REV_ID_MSB], r[R.BL_REV_ID] = 0x11, 0x03, 0x15
+        r[R.OPR_MODE] = R.MODE_CONFIG
+        r[R.ST_RESULT] = 0x0F
+        r[R.AXIS_MAP_CONFIG], r[R.AXIS_MAP_SIGN] = 0x24, 0x00
+        self.mode = R.MODE_CONFIG
+        self.mode_valid_at_ns = t_ns
+        self.reset_until_ns = t_ns  # not answering before this
+        self.calib = 0
+
+    # ----- bus side -------------------------------------------------------------------------
+    def _check_alive(self) -> None:
+        if self.silent or self.t_ns < self.reset_until_ns:
+            raise OSError(errno.EREMOTEIO, "Remote I/O error (BNO055 not answering)")
+
+    def read_regs(self, reg: int, n: int) -> bytes:
+        self._check_alive()
+        if reg + n > len(self.regs):
+            raise OSError(errno.EIO, "read past the register map")
+        if self.garbage:
+            return bytes(self.rng.integers(0, 256, n, dtype=np.uint8))
+        return bytes(self.regs[reg : reg + n])
+
+    def write_reg(self, reg: int, value: int) -> None:
+        self._check_alive()
+        if reg == R.OPR_MODE:
+            new = value & 0x0F
+            delay = R.SWITCH_TO_CONFIG_NS if new == R.MODE_CONFIG else R.SWITCH_FROM_CONFIG_NS
+            self.mode = new
+            self.mode_valid_at_ns = self.t_ns + delay
+            self.regs[R.OPR_MODE] = new
+        elif reg == R.SYS_TRIGGER:
+            if value & R.TRIGGER_RST_SYS:
+                self.reset(self.t_ns)
+        elif reg == R.PAGE_ID:
+            self.regs[R.PAGE_ID] = value & 1
+        elif self.mode == R.MODE_CONFIG or reg in (R.PWR_MODE,):
+            # Most configuration registers are writable only in CONFIG mode (section 3.3).
+            self.regs[reg] = value
+        # Writes to read-only or locked registers are ignored, as the chip does.
+
+    def reset(self, t_ns: int) -> None:
+        """Chip reset (SYS_TRIGGER RST_SYS or a brown-out): 650 ms without answers."""
+        self._power_on(t_ns)
+        self.reset_until_ns = t_ns + R.POR_NS
+
+    # ----- physics side ---------------------------------------------------------------------
+    def update(
+        self, t_ns: int, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray, quat: np.ndarray
+    ) -> None:
+        """Called at 100 Hz with the truth at the IMU site; refreshes the data registers."""
+        dt = 1.0 / self.ODR_HZ
+        self.t_ns = t_ns
+        n = self.noise
+        s = n.scale
+        self.gyro_bias_rw += self.rng.normal(
+            0, n.gyro_bias_rw_dps_rts * _DEG * math.sqrt(dt) * s, 3
+        )
+        if self.t_ns < self.reset_until_ns or self.mode == R.MODE_CONFIG:
+            return
+        if t_ns < self.mode_valid_at_ns or self.stuck:
+            return
+        bw = self.ODR_HZ / 2.0  # noise bandwidth of the sampled output
+        gyro = (
+            np.asarray(gyro_rad_s)
+            + self.gyro_offset
+            + self.gyro_bias_rw
+            + self.gyro_bias_step
+            + self.rng.normal(0, n.gyro_nd_dps_rthz * _DEG * math.sqrt(bw) * s, 3)
+        )
+        accel = (
+            np.asarray(accel_m_s2)
+            + self.accel_offset
+            + self.rng.normal(0, n.accel_nd_ug_rthz * 1e-6 * G * math.sqrt(bw) * s, 3)
+        )
+        if n.vibration_m_s2 > 0:
+            accel = accel + self.rng.normal(0, n.vibration_m_s2 / math.sqrt(3), 3)
+        gmax = n.gyro_range_dps * _DEG
+        amax = n.accel_range_g * G
+        gyro = np.clip(gyro, -gmax, gmax)
+        accel = np.clip(accel, -amax, amax)
+        unit = self.regs[R.UNIT_SEL]
+        acc_lsb = R.ACC_LSB_PER_MG / (1e-3 * G) if unit & R.UNIT_ACC_MG else R.ACC_LSB_PER_M_S2
+        gyr_lsb = R.GYR_LSB_PER_RPS if unit & R.UNIT_GYR_RPS else R.GYR_LSB_PER_DPS / _DEG
+        eul_lsb = R.EUL_LSB_PER_RAD if unit & R.UNIT_EUL_RAD else R.EUL_LSB_PER_DEG / _DEG
+        q = np.asarray(quat, dtype=float)
+        if n.quat_err_deg > 0:
+            e = self.rng.normal(0, n.quat_err_deg * _DEG / 2, 3) * s
+            q = q + 0.5 * np.array([-q[1:] @ e, *(q[0] * e + np.cross(q[1:], e))])
+            q /= np.linalg.norm(q)
+        yaw, pitch, roll = quat_to_euler_zyx(q)
+        self._put(R.ACC_DATA_X_LSB, accel * acc_lsb)
+        self._put(R.GYR_DATA_X_LSB, gyro * gyr_lsb)
+        self._put(R.EUL_HEADING_LSB, np.array([yaw % (2 * math.pi), roll, pitch]) * eul_lsb)
+        self._put(R.QUA_DATA_W_LSB, q * R.QUA_LSB)
+        self.regs[R.TEMP] = 30
+        self.calib = 0xFF if t_ns > 2_000_000_000 else 0x3C
+        self.regs[R.CALIB_STAT] = self.calib
+
+    def _put(self, reg: int, values: np.ndarray) -> None:
+        ints = np.clip(np.round(values), -32768, 32767).astype(int)
+        self.regs[reg : reg + 2 * len(ints)] = struct.pack(f"<{len(ints)}h", *ints)
+
+
+class Bno055UartPort:
+    """pyserial-like port speaking the BNO055 UART protocol to an emulator (in-process)."""
+
+    def __init__(self, chip: Bno055Emulator) -> None:
+        self.chip = chip
+        self._rx = bytearray()
+        self.timeout = 0.05
+        self.is_open = True
+
+    def reset_input_buffer(self) -> None:
+        self._rx.clear()
+
+    @property
+    def in_waiting(self) -> int:
+        return len(self._rx)
+
+    def write(self, data: bytes) -> int:
+        self._rx += handle_uart_command(self.chip, bytes(data))
+        return len(data)
+
+    def read(self, n: int = 1) -> bytes:
+        out = bytes(self._rx[:n])
+        del self._rx[:n]
+        return out
+
+    def close(self) -> None:
+        self.is_open = False
+
+
+def handle_uart_command(chip: Bno055Emulator, cmd: bytes) -> bytes:
+    """One UART command frame → the chip's response bytes (datasheet 4.7)."""
+    if len(cmd) < 4:
+        return bytes([R.UART_STATUS, R.UART_MIN_LENGTH_ERROR])
+    if cmd[0] != R.UART_START:
+        return bytes([R.UART_STATUS, R.UART_WRONG_START_BYTE])
+    op, reg, n = cmd[1], cmd[2], cmd[3]
+    try:
+        if op == R.UART_READ:
+            if n == 0 or n > R.UART_MAX_LEN:
+                return bytes([R.UART_STATUS, R.UART_MAX_LENGTH_ERROR])
+            data = chip.read_regs(reg, n)
+            return bytes([R.UART_READ_OK, n]) + data
+        if op == R.UART_WRITE:
+            payload = cmd[4 : 4 + n]
+            if len(payload) != n:
+                return bytes([R.UART_STATUS, R.UART_RECEIVE_CHARACTER_TIMEOUT])
+            for i, b in enumerate(payload):
+                chip.write_reg(reg + i, b)
+            return bytes([R.UART_STATUS, R.UART_WRITE_SUCCESS])
+    except OSError:
+        return b""  # a chip in reset does not answer at all
+    return bytes([R.UART_STATUS, R.UART_WRONG_START_BYTE])

@@ -1,0 +1,296 @@
+"""Seeded procedural world: heightfield terrain, distant ground plane, sky with clouds,
+haze and sun, optional lake. Writes its textures and a scene MJCF that includes the robot.
+
+Everything is a pure function of `WorldConfig` (the seed included), so scenes are
+reproducible. The cube-map face layout and orientation were measured on MuJoCo's skybox
+renderer (side faces: texture row 0 at the top, columns running right-to-left seen from
+inside); `_face_dirs` encodes that.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROBOT_XML = Path(__file__).with_name("mujoco_gimbal.xml")
+TERRAINS = ("mountains", "hills", "flat")
+HFIELD_HALF_M = 12_000.0  # heightfield covers ±12 km
+HFIELD_N = 129
+GROUND_PLANE_HALF_M = 150_000.0  # the flat ground that reaches the horizon beyond
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    terrain: str = "mountains"
+    terrain_seed: int = 0
+    clouds: float = 0.35  # cloud cover 0..1
+    haze: float = 0.3  # 0..1
+    sun_elevation_deg: float = 35.0
+    sun_azimuth_deg: float = 135.0  # from +x (east) towards +y (north)
+    water: bool = False
+    ground: str = "grass"  # grass | desert | snow
+    sky_size: int = 256  # cube face texels
+
+    def __post_init__(self) -> None:
+        if self.terrain not in TERRAINS:
+            raise ValueError(f"terrain must be one of {TERRAINS}, not {self.terrain!r}")
+        if not (0.0 <= self.clouds <= 1.0 and 0.0 <= self.haze <= 1.0):
+            raise ValueError("clouds and haze must be within [0, 1]")
+        if not (-10.0 <= self.sun_elevation_deg <= 90.0):
+            raise ValueError("sun_elevation_deg must be within [-10, 90]")
+        if self.ground not in ("grass", "desert", "snow"):
+            raise ValueError(f"unknown ground {self.ground!r}")
+
+    def key(self) -> str:
+        return hashlib.sha1(repr(sorted(asdict(self).items())).encode()).hexdigest()[:12]
+
+
+# ----- noise -------------------------------------------------------------------------------
+def _value_noise_2d(rng: np.random.Generator, n: int, octaves: int, base_cells: int) -> np.ndarray:
+    """Fractal value noise on an n×n grid in [0, 1] (bilinear lattice, smoothstep)."""
+    out = np.zeros((n, n))
+    amp, total = 1.0, 0.0
+    cells = base_cells
+    x = np.linspace(0.0, 1.0, n)
+    for _ in range(octaves):
+        lat = rng.random((cells + 2, cells + 2))
+        gx = x * cells
+        i0 = np.floor(gx).astype(int)
+        t = gx - i0
+        t = t * t * (3 - 2 * t)
+        a = lat[np.ix_(i0, i0)]
+        b = lat[np.ix_(i0, i0 + 1)]
+        c = lat[np.ix_(i0 + 1, i0)]
+        d = lat[np.ix_(i0 + 1, i0 + 1)]
+        ty, tx = t[:, None], t[None, :]
+        out += amp * ((a * (1 - tx) + b * tx) * (1 - ty) + (c * (1 - tx) + d * tx) * ty)
+        total += amp
+        amp *= 0.5
+        cells *= 2
+    return out / total
+
+
+def _value_noise_3d(
+    rng: np.random.Generator, p: np.ndarray, octaves: int, scale: float
+) -> np.ndarray:
+    """Fractal value noise at points p (..., 3) in [0, 1]; lattice 64³ wraps."""
+    lat = rng.random((64, 64, 64))
+    out = np.zeros(p.shape[:-1])
+    amp, total = 1.0, 0.0
+    for o in range(octaves):
+        g = p * scale * (2**o) + 17.0 * o
+        i0 = np.floor(g).astype(int)
+        t = g - i0
+        t = t * t * (3 - 2 * t)
+        acc = 0.0
+        for dx in (0, 1):
+            for dy in (0, 1):
+                for dz in (0, 1):
+                    w = (
+                        (t[..., 0] if dx else 1 - t[..., 0])
+                        * (t[..., 1] if dy else 1 - t[..., 1])
+                        * (t[..., 2] if dz else 1 - t[..., 2])
+                    )
+                    acc = (
+                        acc
+                        + w
+                        * lat[
+                            (i0[..., 0] + dx) % 64, (i0[..., 1] + dy) % 64, (i0[..., 2] + dz) % 64
+                        ]
+                    )
+        out += amp * acc
+        total += amp
+        amp *= 0.5
+    return out / total
+
+
+# ----- terrain -----------------------------------------------------------------------------
+def heightfield(cfg: WorldConfig) -> tuple[np.ndarray, float]:
+    """(heights normalised to [0, 1] of shape N×N, elevation range in m)."""
+    rng = np.random.default_rng([cfg.terrain_seed, 1])
+    n = HFIELD_N
+    if cfg.terrain == "flat":
+        return np.zeros((n, n)), 1.0
+    noise = _value_noise_2d(rng, n, octaves=6, base_cells=6)
+    ridges = 1.0 - np.abs(2.0 * _value_noise_2d(rng, n, octaves=5, base_cells=4) - 1.0)
+    x = np.linspace(-HFIELD_HALF_M, HFIELD_HALF_M, n)
+    r = np.hypot(x[None, :], x[:, None])
+    if cfg.terrain == "mountains":
+        # A valley of ~2.5 km radius, mountain ranges from 3 to 11 km, ridged peaks.
+        envelope = np.clip((r - 2500.0) / 3500.0, 0.0, 1.0) ** 1.5
+        envelope *= np.clip((HFIELD_HALF_M - r) / 1500.0, 0.0, 1.0)
+        h = envelope * (0.55 * ridges**2 + 0.45 * noise) + 0.03 * noise
+        elev = 1400.0
+    else:  # hills
+        envelope = 0.3 + 0.7 * np.clip((r - 1500.0) / 4000.0, 0.0, 1.0)
+        envelope *= np.clip((HFIELD_HALF_M - r) / 1500.0, 0.0, 1.0)
+        h = envelope * noise**1.5
+        elev = 250.0
+    h = h - h.min()
+    return h / max(h.max(), 1e-9), elev
+
+
+def ground_texture(cfg: WorldConfig, size: int = 512) -> np.ndarray:
+    rng = np.random.default_rng([cfg.terrain_seed, 2])
+    base = {
+        "grass": ((0.30, 0.42, 0.20), (0.45, 0.40, 0.28)),
+        "desert": ((0.72, 0.60, 0.42), (0.60, 0.47, 0.33)),
+        "snow": ((0.90, 0.92, 0.95), (0.60, 0.62, 0.66)),
+    }[cfg.ground]
+    n = _value_noise_2d(rng, size, octaves=6, base_cells=8)[..., None]
+    fine = rng.random((size, size, 1)) * 0.08
+    rgb = np.array(base[0]) * (1 - n) + np.array(base[1]) * n + fine - 0.04
+    return (np.clip(rgb, 0, 1) * 255).astype(np.uint8)
+
+
+# ----- sky ---------------------------------------------------------------------------------
+def _face_dirs(face: str, s: int) -> np.ndarray:
+    """World (ENU) direction of each texel of a skybox face, shape (s, s, 3)."""
+    u = (np.arange(s) + 0.5) / s * 2.0 - 1.0
+    uc, vr = np.meshgrid(u, u)  # column, row
+    z = np.array([0.0, 0.0, 1.0])
+    x, y = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+    side = {"R": x, "L": -x, "B": y, "F": -y}
+    if face in side:
+        a = side[face]
+        d = a + uc[..., None] * np.cross(z, a) + vr[..., None] * (-z)
+    elif face == "U":
+        d = z + uc[..., None] * x + vr[..., None] * (-y)
+    else:  # "D"
+        d = -z + uc[..., None] * x + vr[..., None] * y
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+SKY_LAYOUT = ".U..LFRB.D.."
+
+
+def sun_direction(cfg: WorldConfig) -> np.ndarray:
+    el, az = math.radians(cfg.sun_elevation_deg), math.radians(cfg.sun_azimuth_deg)
+    return np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+
+
+def sky_texture(cfg: WorldConfig) -> np.ndarray:
+    """3×4 cube-map grid (RGB uint8): gradient, haze at the horizon, clouds, sun disk."""
+    s = cfg.sky_size
+    rng_seed = [cfg.terrain_seed, 3]
+    grid = np.zeros((4 * s, 3 * s, 3), np.uint8)
+    sun = sun_direction(cfg)
+    dusk = max(0.0, 1.0 - cfg.sun_elevation_deg / 15.0)
+    zenith = np.array([0.22, 0.42, 0.78]) * (1 - 0.5 * dusk)
+    horizon = np.array([0.78, 0.85, 0.92]) * (1 - dusk) + np.array([0.95, 0.62, 0.40]) * dusk
+    haze_rgb = np.array([0.80, 0.82, 0.85])
+    for idx, face in enumerate(SKY_LAYOUT):
+        if face == ".":
+            continue
+        r, c = divmod(idx, 3)
+        d = _face_dirs(face, s)
+        el = np.arcsin(np.clip(d[..., 2], -1, 1))
+        t = np.clip(el / (math.pi / 2), 0.0, 1.0) ** 0.5
+        rgb = horizon * (1 - t[..., None]) + zenith * t[..., None]
+        haze_w = cfg.haze * np.exp(-np.clip(el, 0, None) / 0.12)
+        rgb = rgb * (1 - haze_w[..., None]) + haze_rgb * haze_w[..., None]
+        if cfg.clouds > 0:
+            # Clouds on a virtual layer: project the direction onto a plane above.
+            rng = np.random.default_rng(rng_seed)  # same lattice for every face: seamless
+            up = np.clip(d[..., 2], 0.02, None)
+            p = np.stack([d[..., 0] / up, d[..., 1] / up, np.zeros_like(up)], axis=-1) * 0.35
+            n = _value_noise_3d(rng, p + 5.0, octaves=5, scale=2.0)
+            thr = 1.0 - cfg.clouds
+            dens = np.clip((n - thr * 0.75 - 0.2) / 0.25, 0.0, 1.0)
+            dens *= np.clip(el / 0.05, 0.0, 1.0)  # clouds fade into the horizon haze
+            shade = 0.75 + 0.25 * np.clip(n * 1.5 - 0.2, 0, 1)
+            cloud_rgb = np.stack([shade, shade, shade * 1.02], axis=-1)
+            rgb = rgb * (1 - dens[..., None]) + np.clip(cloud_rgb, 0, 1) * dens[..., None]
+        below = el < 0
+        rgb[below] = haze_rgb * 0.9  # never seen through terrain; keep it neutral
+        cosang = np.clip(d @ sun, -1, 1)
+        ang = np.arccos(cosang)
+        glow = np.exp(-ang / 0.08) * 0.6 + (ang < 0.012) * 2.0  # sun disk ~0.7° + glow
+        rgb = rgb + glow[..., None] * np.array([1.0, 0.95, 0.85])
+        grid[r * s : (r + 1) * s, c * s : (c + 1) * s] = (np.clip(rgb, 0, 1) * 255).astype(np.uint8)
+    return grid
+
+
+# ----- scene -------------------------------------------------------------------------------
+def _write_png(path: Path, rgb: np.ndarray) -> None:
+    import cv2
+
+    if not cv2.imwrite(str(path), np.ascontiguousarray(rgb[..., ::-1])):
+        raise OSError(f"cannot write {path}")
+
+
+def build_scene(cfg: WorldConfig, cache_dir: Path) -> tuple[Path, np.ndarray, float]:
+    """Write textures and scene XML under cache_dir; returns (scene path, heights, elev_m)."""
+    d = Path(cache_dir) / f"world_{cfg.key()}"
+    d.mkdir(parents=True, exist_ok=True)
+    heights, elev = heightfield(cfg)
+    sky_png, ground_png = d / "sky.png", d / "ground.png"
+    if not sky_png.exists():
+        _write_png(sky_png, sky_texture(cfg))
+    if not ground_png.exists():
+        _write_png(ground_png, ground_texture(cfg))
+    sun = sun_direction(cfg)
+    sun_dir = -sun if sun[2] > 0.05 else np.array([-sun[0], -sun[1], -0.05])
+    diffuse = 0.8 if cfg.sun_elevation_deg > 10 else 0.4
+    water = ""
+    if cfg.water:
+        water = (
+            '<geom name="lake" type="box" size="1500 1500 0.1" pos="0 2500 0.5" '
+            'material="water" contype="0" conaffinity="0"/>'
+        )
+    fog_rgb = "0.8 0.82 0.85 1"
+    xml = f"""<mujoco model="skyline_gimbal_world">
+  <include file="{ROBOT_XML.resolve()}"/>
+  <statistic extent="100" center="0 0 0"/>
+  <visual>
+    <map znear="0.01" zfar="3000"
+         fogstart="{60 - 50 * cfg.haze:.3f}" fogend="{600 - 450 * cfg.haze:.3f}"/>
+    <rgba fog="{fog_rgb}" haze="0.8 0.82 0.85 1"/>
+    <headlight ambient="0.25 0.25 0.25" diffuse="0.2 0.2 0.2" specular="0 0 0"/>
+    <quality shadowsize="0" offsamples="0"/>
+  </visual>
+  <asset>
+    <texture name="sky" type="skybox" file="{sky_png}"
+             gridsize="4 3" gridlayout="{SKY_LAYOUT}"/>
+    <texture name="ground" type="2d" file="{ground_png}"/>
+    <material name="ground" texture="ground" texrepeat="400 400" specular="0" shininess="0"/>
+    <material name="far_ground" texture="ground" texrepeat="3000 3000" specular="0" shininess="0"/>
+    <material name="water" rgba="0.25 0.35 0.45 1" reflectance="0.6" specular="0.8"/>
+    <hfield name="terrain" nrow="{HFIELD_N}" ncol="{HFIELD_N}"
+            size="{HFIELD_HALF_M} {HFIELD_HALF_M} {elev} 10"/>
+  </asset>
+  <worldbody>
+    <light name="sun" directional="true" castshadow="false" pos="0 0 1000"
+           dir="{sun_dir[0]:.4f} {sun_dir[1]:.4f} {sun_dir[2]:.4f}"
+           diffuse="{diffuse} {diffuse} {diffuse}"/>
+    <geom name="terrain" type="hfield" hfield="terrain" material="ground"
+          contype="0" conaffinity="0"/>
+    <geom name="far_ground" type="plane" size="{GROUND_PLANE_HALF_M} {GROUND_PLANE_HALF_M} 1"
+          pos="0 0 -1" material="far_ground" contype="0" conaffinity="0"/>
+    {water}
+  </worldbody>
+</mujoco>
+"""
+    scene = d / "scene.xml"
+    scene.write_text(xml)
+    return scene, heights, elev
+
+
+def terrain_height(heights: np.ndarray, elev_m: float, x_m: float, y_m: float) -> float:
+    """Bilinear terrain height (m) at world (x, y); 0 outside the heightfield."""
+    n = heights.shape[0]
+    fx = (x_m + HFIELD_HALF_M) / (2 * HFIELD_HALF_M) * (n - 1)
+    fy = (y_m + HFIELD_HALF_M) / (2 * HFIELD_HALF_M) * (n - 1)
+    if not (0 <= fx < n - 1 and 0 <= fy < n - 1):
+        return 0.0
+    i, j = int(fy), int(fx)
+    ty, tx = fy - i, fx - j
+    h = heights
+    v = (h[i, j] * (1 - tx) + h[i, j + 1] * tx) * (1 - ty) + (
+        h[i + 1, j] * (1 - tx) + h[i + 1, j + 1] * tx
+    ) * ty
+    return float(v * elev_m)

@@ -1,0 +1,157 @@
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+
+from firmware_app.evaluate import evaluate_log
+from firmware_app.flightlog import read_log
+from sim.hil import run_scenario
+from sim.scenario import ScenarioError, load_scenario, parse_scenario
+
+
+def _records(path):
+    """Every logged message except the wall-clock timing channel, as comparable tuples."""
+    res = read_log(path)
+    assert res.complete
+    return [
+        (m.topic, m.log_time_ns, json.dumps(m.data, sort_keys=True))
+        for m in res.messages
+        if m.topic != "/loop/stats"
+    ]
+
+
+def test_same_seed_same_log_records_other_seed_other_noise(tmp_path):
+    sc = load_scenario("demo")
+    a, b, c = tmp_path / "a.mcap", tmp_path / "b.mcap", tmp_path / "c.mcap"
+    run_scenario(sc, log_path=a, duration_s=1.5)
+    run_scenario(sc, log_path=b, duration_s=1.5)
+    run_scenario(sc, log_path=c, duration_s=1.5, seed=sc.seed + 1)
+    ra, rb, rc = _records(a), _records(b), _records(c)
+    assert ra == rb
+    imu = lambda r: [x for x in r if x[0] == "/imu"]  # noqa: E731
+    assert len(imu(ra)) > 100 and imu(ra) != imu(rc)
+    frames = [x for x in ra if x[0] == "/camera/image"]
+    assert frames, "camera frames are logged"
+
+
+def test_gentle_stabilize_keeps_the_camera_level(tmp_path):
+    sc = load_scenario("gentle")
+    log = tmp_path / "g.mcap"
+    summ = run_scenario(sc, log_path=log, duration_s=15.0)
+    rep = evaluate_log(log)
+    s = rep["stabilization"]
+    assert math.degrees(s["roll_rms_rad"]) <= 0.5 and math.degrees(s["pitch_rms_rad"]) <= 0.5, s
+    assert rep["estimation"]["imu"]["failed"] is False
+    assert summ.ticks == rep["loop"]["ticks"]
+
+
+def test_hold_mode_moves_the_camera_with_the_base(tmp_path):
+    sc = load_scenario("roll_test01_hold")
+    log = tmp_path / "r.mcap"
+    run_scenario(sc, log_path=log, duration_s=8.0, camera=False)
+    rep = evaluate_log(log)
+    imu = rep["estimation"]["imu"]
+    assert imu["roll_rmse_rad"] < 0.05 and not imu["failed"]
+    # In hold the servos stay at neutral, so the camera follows the base (3 °/s ramp).
+    truth = read_log(log).topic("/sim/truth")
+    assert abs(truth[-1].data["cam_roll_rad"]) > math.radians(15)
+    assert abs(truth[-1].data["joint_roll_rad"]) < math.radians(0.5)
+
+
+def test_cli_run_and_evaluate_json(tmp_path):
+    log, rep, png = tmp_path / "d.mcap", tmp_path / "d.json", tmp_path / "d.png"
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "firmware_app",
+            "run",
+            "--board",
+            "sim",
+            "--scenario",
+            "demo",
+            "--duration",
+            "1.0",
+            "--log",
+            str(log),
+            "--report",
+            str(rep),
+            "--plot",
+            str(png),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 0, r.stderr
+    assert png.stat().st_size > 10_000
+    r = subprocess.run(
+        [sys.executable, "-m", "firmware_app", "evaluate", str(log), "--json"],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert set(out) >= {"scenario", "duration_s", "estimation", "stabilization", "loop"}
+    assert set(out["estimation"]["imu"]) >= {"roll_rmse_rad", "pitch_rmse_rad", "failed"}
+    assert set(out["stabilization"]) == {"roll_rms_rad", "pitch_rms_rad"}
+    assert out["loop"]["ticks"] > 0 and "overruns" in out["loop"]
+    assert out["estimation"]["skyline"] is None  # not implemented until issue 5
+
+
+def test_cli_errors_are_one_line(tmp_path):
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "firmware_app",
+            "run",
+            "--board",
+            "sim",
+            "--scenario",
+            str(tmp_path / "missing.toml"),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode != 0 and "Traceback" not in r.stderr and r.stderr.count("\n") == 1
+    r = subprocess.run(
+        [sys.executable, "-m", "firmware_app", "evaluate", str(tmp_path / "x.mcap")],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 1 and r.stderr.startswith("error:")
+
+
+def test_scenario_validation():
+    with pytest.raises(ScenarioError, match="unknown section"):
+        parse_scenario({"bogus": {}})
+    with pytest.raises(ScenarioError, match="unknown key 'speed'"):
+        parse_scenario({"vehicle": {"speed": 3}})
+    with pytest.raises(ScenarioError, match="keyframe times must increase"):
+        parse_scenario({"motion": {"keyframes": [[1, 0, 0, 0], [0, 0, 0, 0]]}})
+    with pytest.raises(ScenarioError, match="rate_hz must divide 200"):
+        parse_scenario({"camera": {"rate_hz": 30}})
+    sc = parse_scenario(
+        {
+            "motion": {"keyframes": [[0, 0, 0, 0], [2, 10, -5, 0]]},
+            "faults": [{"t_s": 1.0, "kind": "imu_silent", "duration_s": 0.5}],
+        }
+    )
+    assert sc.faults[0].kind == "imu_silent" and sc.motion.keyframes[1] == (2.0, 10.0, -5.0, 0.0)
+
+
+def test_pty_dynamixel_transport_in_hil(tmp_path):
+    sc = load_scenario("gentle")
+    log = tmp_path / "p.mcap"
+    run_scenario(sc, log_path=log, duration_s=1.0, sim_bus="pty")
+    loops = read_log(log).topic("/loop")
+    assert sum(1 for m in loops if m.data["servo"]) > 0.9 * len(loops)
+
+
+def test_uart_imu_in_hil(tmp_path):
+    sc = load_scenario("gentle")
+    log = tmp_path / "u.mcap"
+    run_scenario(sc, log_path=log, duration_s=1.0, imu_bus="uart")
+    assert len(read_log(log).topic("/imu")) >= 95

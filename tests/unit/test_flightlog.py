@@ -1,0 +1,148 @@
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from firmware_app.flightlog import FlightLogWriter, read_log
+from firmware_app.records import (
+    AttitudeEstimate,
+    Frame,
+    ImuSample,
+    LoopRecord,
+    ParamEvent,
+    ServoCommand,
+    from_dict,
+)
+
+
+def _write(path, n=2000):
+    recs = []
+    with FlightLogWriter(path, metadata={"seed": 3}) as w:
+        for i in range(n):
+            t = i * 5_000_000
+            imu = ImuSample(t, (0.01 * i, -0.5, 1e-3), (0.0, 0.1, 9.81), (1.0, 0.0, 0.0, 0.0), 255)
+            lr = LoopRecord(
+                i,
+                t,
+                ("imu", "control"),
+                AttitudeEstimate(t, "imu", 0.1, -0.2),
+                ServoCommand(t, 0.01, -0.02),
+                None,
+                0.0,
+                0.0,
+                0,
+                "stabilize",
+            )
+            w.write("/imu", imu)
+            w.write("/loop", lr)
+            recs.append((imu, lr))
+        w.write_param_event(ParamEvent(7, "CTL_SLEW", 4.0, 2.0, "test"))
+    return recs
+
+
+def test_records_round_trip_equal(tmp_path):
+    p = tmp_path / "a.mcap"
+    recs = _write(p, 500)
+    res = read_log(p)
+    assert res.complete and res.dropped_bytes == 0
+    imus = [from_dict("ImuSample", m.data) for m in res.topic("/imu")]
+    loops = [from_dict("LoopRecord", m.data) for m in res.topic("/loop")]
+    assert imus == [r[0] for r in recs]
+    assert loops == [r[1] for r in recs]
+    ev = from_dict("ParamEvent", res.topic("/params/events")[0].data)
+    assert ev == ParamEvent(7, "CTL_SLEW", 4.0, 2.0, "test")
+    assert res.metadata["run"]["seed"] == "3"
+    schemas = {m.schema for m in res.messages}
+    assert {"ImuSample", "LoopRecord", "ParamEvent"} <= schemas
+
+
+def test_frames_are_foxglove_compressed_images(tmp_path):
+    p = tmp_path / "f.mcap"
+    img = np.zeros((24, 32, 3), np.uint8)
+    img[:, :16] = (255, 0, 0)
+    with FlightLogWriter(p) as w:
+        w.write_frame("/camera/image", Frame(1_500_000_000, img, 1))
+    m = read_log(p).topic("/camera/image")[0]
+    assert m.schema == "foxglove.CompressedImage"
+    assert m.data["format"] == "jpeg" and m.data["timestamp"] == {"sec": 1, "nsec": 500_000_000}
+    import base64
+
+    import cv2
+
+    dec = cv2.imdecode(np.frombuffer(base64.b64decode(m.data["data"]), np.uint8), cv2.IMREAD_COLOR)
+    assert dec.shape == (24, 32, 3) and dec[5, 5, 2] > 200  # red survived (BGR)
+
+
+def test_cut_at_random_bytes_reads_every_complete_chunk(tmp_path):
+    p = tmp_path / "full.mcap"
+    _write(p, 2000)  # 10 s of log time: ~100 chunks of 0.1 s
+    full = p.read_bytes()
+    times_full = [m.log_time_ns for m in read_log(p).topic("/imu")]
+    rng = np.random.default_rng(0)
+    for cut in rng.integers(200, len(full) - 100, 25):
+        q = tmp_path / "cut.mcap"
+        q.write_bytes(full[:cut])
+        res = read_log(q)
+        assert not res.complete and res.dropped_bytes > 0 and res.problem
+        got = [m.log_time_ns for m in res.topic("/imu")]
+        assert got == times_full[: len(got)]  # a prefix, in order, nothing invented
+        # Whatever precedes the cut by more than one flush interval (+1 chunk) is kept.
+        kept_to = got[-1] if got else -1
+        frac = cut / len(full)
+        assert kept_to >= times_full[-1] * frac - 0.25e9 or frac < 0.05
+        assert "dropped" in res.summary()
+
+
+def test_sigkill_loses_at_most_the_last_chunk(tmp_path):
+    p = tmp_path / "killed.mcap"
+    code = textwrap.dedent(f"""
+        import sys, time
+        from firmware_app.flightlog import FlightLogWriter
+        from firmware_app.records import ImuSample
+        w = FlightLogWriter({str(p)!r})
+        t0 = time.monotonic()
+        i = 0
+        while True:
+            w.write("/imu", ImuSample(i * 5_000_000, (0.0, 0.0, 0.0), (0.0, 0.0, 9.81)))
+            print(i, flush=True)
+            i += 1
+            while time.monotonic() - t0 < i * 0.005:
+                pass
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    last = -1
+    for line in proc.stdout:
+        last = int(line)
+        if last >= 300:  # 1.5 s of log
+            break
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    res = read_log(p)
+    got = res.topic("/imu")
+    assert got, res.summary()
+    lost_s = (last * 5_000_000 - got[-1].log_time_ns) * 1e-9
+    assert 0 <= lost_s <= 0.2, f"lost {lost_s:.3f} s of log"
+    assert [m.log_time_ns for m in got] == [i * 5_000_000 for i in range(len(got))]
+
+
+def test_disk_full_degrades_without_crashing(tmp_path):
+    if not os.path.exists("/dev/full"):
+        pytest.skip("/dev/full is not available on this system")
+    w = FlightLogWriter("/dev/full")
+    for i in range(5000):
+        w.write("/imu", ImuSample(i * 5_000_000, (0.0, 0.0, 0.0), (0.0, 0.0, 9.81)))
+    assert not w.ok and "No space left" in (w.error or "")
+    w.close()
+
+
+def test_not_an_mcap_file(tmp_path):
+    p = tmp_path / "x.mcap"
+    p.write_bytes(b"hello world")
+    from firmware_app.flightlog import FlightLogError
+
+    with pytest.raises(FlightLogError, match="not an MCAP file"):
+        read_log(p)

@@ -1,0 +1,79 @@
+import pytest
+
+from firmware_app.clock import SimClock
+from firmware_app.scheduler import Scheduler, SchedulerError, Task
+
+TABLE = [
+    Task("imu", 100, 500),
+    Task("baro", 25, 300),
+    Task("camera", 20, 1000),
+    Task("control", 200, 800),
+    Task("telemetry", 50, 300),
+]
+
+
+def test_ten_thousand_ticks_exact_order_and_counts():
+    clock = SimClock()
+    calls: list[tuple[int, str]] = []
+    sched = Scheduler(TABLE, timer=clock.now_ns)
+    tick = {"n": 0}
+    handlers = {t.name: (lambda name=t.name: calls.append((tick["n"], name))) for t in TABLE}
+    for k in range(10_000):
+        tick["n"] = k
+        clock.set_ns(k * 5_000_000)
+        ran = sched.run_tick(k, handlers)
+        expected = [t.name for t in TABLE if k % (200 // t.rate_hz) == 0]
+        assert list(ran) == expected
+    counts = sched.calls()
+    assert counts == {
+        "imu": 5000,
+        "baro": 1250,
+        "camera": 1000,
+        "control": 10000,
+        "telemetry": 2500,
+    }
+    # Order within every tick is the table order.
+    order = {t.name: i for i, t in enumerate(TABLE)}
+    by_tick: dict[int, list[str]] = {}
+    for k, name in calls:
+        by_tick.setdefault(k, []).append(name)
+    assert all(
+        [order[n] for n in names] == sorted(order[n] for n in names) for names in by_tick.values()
+    )
+    assert by_tick[0] == ["imu", "baro", "camera", "control", "telemetry"]
+    assert by_tick[1] == ["control"]
+    stats = sched.stats()
+    assert stats.ticks == 10_000 and stats.overruns == 0
+
+
+def test_bad_rate_table_refused_with_clear_message():
+    with pytest.raises(SchedulerError, match=r"rate 30 Hz does not divide the base rate 200 Hz"):
+        Scheduler([Task("vision", 30, 1000)])
+    with pytest.raises(SchedulerError, match="appears twice"):
+        Scheduler([Task("a", 100, 1), Task("a", 50, 1)])
+    with pytest.raises(SchedulerError, match="positive"):
+        Scheduler([Task("a", 0, 1)])
+
+
+def test_overruns_and_run_time_are_measured():
+    clock = SimClock()
+
+    def slow():
+        clock.set_ns(clock.now_ns() + 2_000_000)  # 2 ms "work" in a 500 µs budget
+
+    sched = Scheduler([Task("slow", 200, 500), Task("fast", 200, 500)], timer=clock.now_ns)
+    for k in range(10):
+        sched.run_tick(k, {"slow": slow, "fast": lambda: None})
+    st = {t.name: t for t in sched.stats().tasks}
+    assert st["slow"].overruns == 10 and st["slow"].run_us_median == pytest.approx(2000.0)
+    assert st["fast"].overruns == 0
+    sched.record_jitter(150_000)
+    assert sched.stats().tasks[0].jitter_us_max == pytest.approx(150.0)
+
+
+def test_sim_clock_is_monotonic_and_sleep_jumps():
+    c = SimClock(10)
+    c.sleep_until_ns(50)
+    assert c.now_ns() == 50
+    with pytest.raises(ValueError):
+        c.set_ns(40)
