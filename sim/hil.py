@@ -242,8 +242,12 @@ def run_scenario(
         servo_direction=(srv.roll_dir, srv.pit_dir),
         servo_profile_velocity=srv.prof_vel,
     )
+    from sim.faults import FaultInjector, validate_faults
+
+    validate_faults(scenario.faults, scenario.source or scenario.name)
     board = make_board("sim", cfg)
     world: SimWorld = board.sim
+    faults = FaultInjector(world, scenario.faults)
     log = None
     if log_path is not None:
         meta = {
@@ -266,6 +270,12 @@ def run_scenario(
     t0 = perf_ns()
     try:
         for tick in range(first_tick, total):
+            n_events = len(faults.log)
+            faults.update(world.t_ns)
+            if log is not None:
+                for t_ns, kind, what in faults.log[n_events:]:
+                    ev = {"t_ns": t_ns, "kind": kind, "event": what}
+                    log.write_json("/sim/faults", "FaultEvent", ev, t_ns)
             world.sample_devices()
             board.clock.set_ns(world.t_ns)
             app.step(tick)

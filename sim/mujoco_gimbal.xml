@@ -77,10 +77,16 @@
 
   <sensor>
     <gyro name="imu_gyro" site="imu"/>
+    <!-- MuJoCo's accelerometer (and framelinacc) come from cacc; on this slide + hinge
+         chain they disagree with the differentiated site trajectory by an ω×v term
+         (1.6 m/s² at 25 m/s and 8 °/s, measured). sim/physics.py therefore takes the
+         specific force from the finite difference of imu_vel; imu_accel is kept for
+         comparison and static checks. -->
     <accelerometer name="imu_accel" site="imu"/>
     <framequat name="imu_quat" objtype="site" objname="imu"/>
     <framequat name="vehicle_quat" objtype="site" objname="vehicle"/>
     <framepos name="imu_pos" objtype="site" objname="imu"/>
+    <framelinvel name="imu_vel" objtype="site" objname="imu"/>
     <jointpos name="roll_pos" joint="roll"/>
     <jointpos name="pitch_pos" joint="pitch"/>
     <jointvel name="roll_vel" joint="roll"/>

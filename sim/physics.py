@@ -52,8 +52,10 @@ class MotionProfile:
             psi, psi_d = w0 * t, np.full_like(t, w0)
         v = vehicle.speed_m_s
         if vehicle.coordinated and v > 0:
-            bank = np.arctan(v * psi_d / G)  # coordinated turn: lift tilts by atan(v ω / g)
-            roll = roll + bank
+            # Coordinated turn: the lift tilts into the turn by atan(v ω / g). A left turn
+            # (ω > 0 about ENU up) lowers the left side, which is a negative FLU roll.
+            bank = np.arctan(v * psi_d / G)
+            roll = roll - bank
         yaw = yaw + psi
         # Position: integrate the velocity v (cos ψ, sin ψ) (trapezoid, deterministic).
         vx, vy = v * np.cos(psi), v * np.sin(psi)
@@ -185,7 +187,7 @@ class GimbalSim:
         self._veh_m = np.array([total_mass] * 3 + [inertia] * 3)
         self._sens = {
             n: (m.sensor_adr[m.sensor(n).id], m.sensor_dim[m.sensor(n).id])
-            for n in ("imu_gyro", "imu_accel", "imu_quat", "vehicle_quat", "imu_pos")
+            for n in ("imu_gyro", "imu_accel", "imu_quat", "vehicle_quat", "imu_pos", "imu_vel")
         }
         self.profile = MotionProfile(
             scenario.motion, scenario.vehicle, scenario.duration_s, scenario.seed
@@ -204,6 +206,7 @@ class GimbalSim:
         self.steps = 0
         self._apply_vehicle_ctrl()
         mj.mj_forward(self.model, self.data)
+        self._acc_world = np.asarray(self.profile.at(0)[2][:3], dtype=float).copy()
 
     @property
     def t_ns(self) -> int:
@@ -224,10 +227,24 @@ class GimbalSim:
         self.model.actuator_biasprm[a, :3] = self._servo_bias[axis] if on else 0.0
 
     def step(self, n: int = 1) -> None:
-        for _ in range(n):
+        v_before = None
+        for i in range(n):
+            if i == n - 1:
+                v_before = self.sensor("imu_vel")
             self._apply_vehicle_ctrl()
             self.mj.mj_step(self.model, self.data)
             self.steps += 1
+        # Site acceleration from the change of its (exact) velocity over the last step.
+        if v_before is not None:
+            v = self.sensor("imu_vel")
+            self._acc_world = (v - v_before) * PHYSICS_HZ
+
+    def specific_force(self) -> np.ndarray:
+        """What an ideal accelerometer at the IMU site reads, in the site (FLU) frame."""
+        from firmware_app.estimation.geometry import quat_to_rotmat
+
+        R = quat_to_rotmat(self.sensor("imu_quat"))
+        return R.T @ (self._acc_world + np.array([0.0, 0.0, G]))
 
     def sensor(self, name: str) -> np.ndarray:
         adr, dim = self._sens[name]
@@ -247,7 +264,7 @@ class GimbalSim:
             joint_pos=pos,
             joint_vel=vel,
             gyro_rad_s=self.sensor("imu_gyro"),
-            accel_m_s2=self.sensor("imu_accel"),
+            accel_m_s2=self.specific_force(),
             pos_m=p,
             alt_m=float(p[2]),
             agl_m=float(p[2] - ground),

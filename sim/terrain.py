@@ -33,13 +33,18 @@ class WorldConfig:
     sun_azimuth_deg: float = 135.0  # from +x (east) towards +y (north)
     water: bool = False
     ground: str = "grass"  # grass | desert | snow
+    overcast: float = 0.0  # 0 blue sky .. 1 uniform grey-white overcast
+    ground_tint: tuple[float, float, float] = (1.0, 1.0, 1.0)  # multiplies the ground colour
     sky_size: int = 256  # cube face texels
 
     def __post_init__(self) -> None:
         if self.terrain not in TERRAINS:
             raise ValueError(f"terrain must be one of {TERRAINS}, not {self.terrain!r}")
-        if not (0.0 <= self.clouds <= 1.0 and 0.0 <= self.haze <= 1.0):
-            raise ValueError("clouds and haze must be within [0, 1]")
+        if not all(0.0 <= v <= 1.0 for v in (self.clouds, self.haze, self.overcast)):
+            raise ValueError("clouds, haze and overcast must be within [0, 1]")
+        object.__setattr__(self, "ground_tint", tuple(float(v) for v in self.ground_tint))
+        if len(self.ground_tint) != 3 or not all(0.2 <= v <= 2.0 for v in self.ground_tint):
+            raise ValueError("ground_tint must be three factors within [0.2, 2]")
         if not (-10.0 <= self.sun_elevation_deg <= 90.0):
             raise ValueError("sun_elevation_deg must be within [-10, 90]")
         if self.ground not in ("grass", "desert", "snow"):
@@ -135,15 +140,36 @@ def heightfield(cfg: WorldConfig) -> tuple[np.ndarray, float]:
 
 
 def ground_texture(cfg: WorldConfig, size: int = 512) -> np.ndarray:
+    """Ground colour: patchwork of fields (random rectangles), forest noise, a few roads."""
     rng = np.random.default_rng([cfg.terrain_seed, 2])
-    base = {
-        "grass": ((0.30, 0.42, 0.20), (0.45, 0.40, 0.28)),
-        "desert": ((0.72, 0.60, 0.42), (0.60, 0.47, 0.33)),
-        "snow": ((0.90, 0.92, 0.95), (0.60, 0.62, 0.66)),
+    palettes = {
+        "grass": [(0.30, 0.42, 0.20), (0.45, 0.40, 0.28), (0.22, 0.32, 0.15), (0.50, 0.52, 0.30)],
+        "desert": [(0.72, 0.60, 0.42), (0.60, 0.47, 0.33), (0.80, 0.70, 0.52)],
+        "snow": [(0.90, 0.92, 0.95), (0.60, 0.62, 0.66), (0.80, 0.83, 0.88)],
     }[cfg.ground]
-    n = _value_noise_2d(rng, size, octaves=6, base_cells=8)[..., None]
-    fine = rng.random((size, size, 1)) * 0.08
-    rgb = np.array(base[0]) * (1 - n) + np.array(base[1]) * n + fine - 0.04
+    pal = np.array(palettes)
+    rgb = np.zeros((size, size, 3))
+    # Fields: a jittered grid of rectangles, each a palette colour with some variation.
+    cells = int(rng.integers(6, 14))
+    edges = np.sort(np.concatenate([[0, size], rng.integers(1, size - 1, cells - 1)]))
+    edges_y = np.sort(np.concatenate([[0, size], rng.integers(1, size - 1, cells - 1)]))
+    for y0, y1 in zip(edges_y[:-1], edges_y[1:]):
+        for x0, x1 in zip(edges[:-1], edges[1:]):
+            c = pal[rng.integers(len(pal))] * rng.uniform(0.85, 1.15, 3)
+            rgb[y0:y1, x0:x1] = c
+    n = _value_noise_2d(rng, size, octaves=6, base_cells=16)[..., None]
+    rgb = rgb * (0.75 + 0.5 * n)
+    forest = _value_noise_2d(rng, size, octaves=5, base_cells=6) > 0.62
+    rgb[forest] = rgb[forest] * 0.55
+    for _ in range(int(rng.integers(0, 4))):  # roads
+        if rng.random() < 0.5:
+            y = int(rng.integers(0, size - 3))
+            rgb[y : y + 2] = (0.35, 0.34, 0.33)
+        else:
+            x = int(rng.integers(0, size - 3))
+            rgb[:, x : x + 2] = (0.35, 0.34, 0.33)
+    rgb = rgb + rng.random((size, size, 1)) * 0.06 - 0.03
+    rgb = rgb * np.array(cfg.ground_tint)
     return (np.clip(rgb, 0, 1) * 255).astype(np.uint8)
 
 
@@ -205,6 +231,16 @@ def sky_texture(cfg: WorldConfig) -> np.ndarray:
             shade = 0.75 + 0.25 * np.clip(n * 1.5 - 0.2, 0, 1)
             cloud_rgb = np.stack([shade, shade, shade * 1.02], axis=-1)
             rgb = rgb * (1 - dens[..., None]) + np.clip(cloud_rgb, 0, 1) * dens[..., None]
+        if cfg.overcast > 0:
+            grey = (
+                0.72
+                + 0.18 * t[..., None]
+                + 0.05
+                * _value_noise_3d(
+                    np.random.default_rng(rng_seed), d * 3.0 + 9.0, octaves=3, scale=1.5
+                )[..., None]
+            )
+            rgb = rgb * (1 - cfg.overcast) + grey * cfg.overcast
         below = el < 0
         rgb[below] = haze_rgb * 0.9  # never seen through terrain; keep it neutral
         cosang = np.clip(d @ sun, -1, 1)
@@ -225,7 +261,7 @@ def _write_png(path: Path, rgb: np.ndarray) -> None:
 
 def build_scene(cfg: WorldConfig, cache_dir: Path) -> tuple[Path, np.ndarray, float]:
     """Write textures and scene XML under cache_dir; returns (scene path, heights, elev_m)."""
-    d = Path(cache_dir) / f"world_{cfg.key()}"
+    d = (Path(cache_dir) / f"world_{cfg.key()}").resolve()
     d.mkdir(parents=True, exist_ok=True)
     heights, elev = heightfield(cfg)
     sky_png, ground_png = d / "sky.png", d / "ground.png"
@@ -257,8 +293,8 @@ def build_scene(cfg: WorldConfig, cache_dir: Path) -> tuple[Path, np.ndarray, fl
     <texture name="sky" type="skybox" file="{sky_png}"
              gridsize="4 3" gridlayout="{SKY_LAYOUT}"/>
     <texture name="ground" type="2d" file="{ground_png}"/>
-    <material name="ground" texture="ground" texrepeat="400 400" specular="0" shininess="0"/>
-    <material name="far_ground" texture="ground" texrepeat="3000 3000" specular="0" shininess="0"/>
+    <material name="ground" texture="ground" texrepeat="60 60" specular="0" shininess="0"/>
+    <material name="far_ground" texture="ground" texrepeat="300 300" specular="0" shininess="0"/>
     <material name="water" rgba="0.25 0.35 0.45 1" reflectance="0.6" specular="0.8"/>
     <hfield name="terrain" nrow="{HFIELD_N}" ncol="{HFIELD_N}"
             size="{HFIELD_HALF_M} {HFIELD_HALF_M} {elev} 10"/>

@@ -155,3 +155,62 @@ def test_uart_imu_in_hil(tmp_path):
     log = tmp_path / "u.mcap"
     run_scenario(sc, log_path=log, duration_s=1.0, imu_bus="uart")
     assert len(read_log(log).topic("/imu")) >= 95
+
+
+def test_unknown_fault_kind_is_refused():
+    sc = parse_scenario({"faults": [{"t_s": 1.0, "kind": "gremlins"}]})
+    with pytest.raises(ScenarioError, match="unknown fault kind 'gremlins'"):
+        run_scenario(sc, duration_s=0.1, camera=False)
+
+
+def test_imu_silent_fault_holds_the_servos_and_recovers(tmp_path):
+    sc = parse_scenario(
+        {
+            "scenario": {"name": "f", "duration_s": 3.0, "seed": 1},
+            "motion": {"profile": "sine", "axis": "roll", "rate_deg_s": 9.0, "amplitude_deg": 20.0},
+            "camera": {"enabled": False},
+            "faults": [{"t_s": 1.0, "kind": "imu_silent", "duration_s": 0.5}],
+        }
+    )
+    log = tmp_path / "f.mcap"
+    run_scenario(sc, log_path=log)
+    res = read_log(log)
+    ev = [m.data["event"] for m in res.topic("/sim/faults")]
+    assert ev == ["start", "end"]
+    loops = [m.data for m in res.topic("/loop")]
+    during = [lr for lr in loops if 1.2e9 <= lr["t_ns"] <= 1.45e9]
+    assert during and all(lr["health"] & 1 for lr in during)  # IMU flagged
+    held = {round(lr["command"]["roll_rad"], 9) for lr in during}
+    assert len(held) == 1  # estimator invalid → the servos hold their last position
+    assert loops[-1]["health"] == 0  # recovered
+    imu = [m for m in res.topic("/imu") if 1.0e9 < m.log_time_ns < 1.5e9]
+    assert not imu
+
+
+def test_coordinated_turn_puts_apparent_gravity_on_the_body_axis(sim_cache):
+    """In a coordinated turn the accelerometer reads (almost) no lateral force: that is why
+    an IMU-only level follows the bank (and why vision helps)."""
+    import numpy as np
+
+    from sim.physics import GimbalSim
+
+    sc = parse_scenario(
+        {
+            "scenario": {"duration_s": 6.0},
+            "vehicle": {"speed_m_s": 25.0, "turn_rate_deg_s": 8.0},
+            "control": {"mode": "hold"},
+            "camera": {"enabled": False},
+        }
+    )
+    g = GimbalSim(sc, sim_cache)
+    g.set_servo_targets(0.0, 0.0)
+    g.step(5000)
+    tr = g.truth()
+    acc = tr.accel_m_s2
+    assert abs(acc[1]) < 0.1 * np.linalg.norm(acc)  # no side force at the (held) camera
+    bank = math.atan(25.0 * math.radians(8.0) / 9.80665)
+    from firmware_app.estimation.geometry import quat_to_euler_zyx
+
+    _, _, roll = quat_to_euler_zyx(tr.base_quat)
+    assert roll == pytest.approx(-bank, abs=0.02)  # left turn: left side down (FLU roll < 0)
+    assert np.linalg.norm(acc) == pytest.approx(9.80665 / math.cos(bank), rel=0.02)

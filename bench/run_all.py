@@ -1,0 +1,15 @@
+"""`make bench`: every benchmark, each printing its numbers and its ratio to its peer."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).parent
+BENCHES = ["hil_realtime.py"]
+
+if __name__ == "__main__":
+    rc = 0
+    for b in BENCHES:
+        print(f"== {b}", flush=True)
+        rc |= subprocess.call([sys.executable, str(HERE / b), *sys.argv[1:]])
+    sys.exit(rc)

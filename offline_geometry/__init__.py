@@ -1,0 +1,1 @@
+"""Offline 3D geometry (issues 8-10): registration, focal-stack depth, SDF reconstruction."""

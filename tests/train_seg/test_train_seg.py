@@ -1,0 +1,166 @@
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from firmware_app.estimation.segmenter import (
+    DEFAULT_MODEL,
+    Segmenter,
+    SegmenterError,
+    choose_providers,
+    load_manifest,
+)
+from tools.train_seg.config import TrainConfig
+from tools.train_seg.data import SynthSpec, list_pairs, render_synthetic
+from tools.train_seg.evaluate import boundary_points, fit_line, hesse
+from tools.train_seg.export_onnx import (
+    export_fp16,
+    fp16_initializer_fraction,
+    parity,
+    write_manifest,
+)
+from tools.train_seg.model import SkySegNet, count_params
+from tools.train_seg.train import train
+
+SHARED = Path(__file__).resolve().parents[3] / "shared" / "data" / "horizon_uav"
+
+
+@pytest.fixture(scope="module")
+def tiny_synth(tmp_path_factory):
+    d = tmp_path_factory.mktemp("synth")
+    render_synthetic(
+        d, SynthSpec(n_images=24, views_per_world=12, seed=1, render_hw=(96, 128)), progress=False
+    )
+    return d
+
+
+def test_model_is_a_resnet18_with_one_logit(tiny_synth):
+    m = SkySegNet().eval()
+    n_enc = count_params(m.encoder)
+    assert 11.0e6 < n_enc < 11.3e6  # ResNet-18's conv trunk (no fc): 11.18 M
+    with torch.no_grad():
+        y = m(torch.zeros(2, 3, 64, 96))
+    assert y.shape == (2, 1, 64, 96)
+
+
+def test_rendered_pairs_have_sky_on_top(tiny_synth):
+    pairs = list_pairs(tiny_synth)
+    assert len(pairs) == 24
+    import cv2
+
+    fracs = [(cv2.imread(str(m), cv2.IMREAD_GRAYSCALE) > 127).mean() for _, m in pairs]
+    assert 0.1 < np.mean(fracs) < 0.9
+
+
+def test_a_tiny_training_run_lowers_the_loss(tiny_synth, tmp_path):
+    cfg = TrainConfig(
+        out_dir=str(tmp_path / "run"),
+        input_hw=(64, 96),
+        synth_dir=str(tiny_synth),
+        synth_images=24,
+        synth_seed=1,
+        epochs_synth=6,
+        epochs_finetune=0,
+        batch_size=8,
+        lr=3e-3,
+        synth_val_frac=0.25,
+    )
+    # The fixture's spec differs from the config's default render size: reuse it as is.
+    (Path(tiny_synth) / "spec.json").write_text(
+        json.dumps({**SynthSpec(n_images=24, seed=1).__dict__, "render_hw": [240, 320]})
+    )
+    summ = train(cfg, progress=False)
+    losses = [h["loss"] for h in summ["history"]]
+    assert losses[-1] < 0.8 * losses[0], losses
+    assert (tmp_path / "run" / "config.json").exists() and (
+        tmp_path / "run" / "ckpt_last.pt"
+    ).exists()
+    # Resuming a finished run trains nothing more and keeps the history.
+    summ2 = train(cfg, progress=False)
+    assert len(summ2["history"]) == len(summ["history"])
+
+
+def test_export_parity_manifest_round_trip_and_sha_check(tmp_path, tiny_synth):
+    torch.manual_seed(0)
+    model = SkySegNet().eval()
+    cfg = TrainConfig(input_hw=(64, 96))
+    onnx_path = tmp_path / "m.onnx"
+    export_fp16(model, cfg.input_hw, onnx_path)
+    assert fp16_initializer_fraction(onnx_path) > 0.99
+    from tools.train_seg.data import load_pair
+
+    x = np.stack([load_pair(i, m, cfg.input_hw)[0] for i, m in list_pairs(tiny_synth)[:8]])
+    par = parity(model, onnx_path, x, cfg)
+    assert par["iou_mean"] >= 0.99
+    write_manifest(onnx_path, cfg, {"note": "test"})
+    man = load_manifest(onnx_path)
+    assert man["input_size"] == [64, 96] and man["note"] == "test"
+    seg = Segmenter(onnx_path)
+    img = (np.random.default_rng(0).random((120, 160, 3)) * 255).astype(np.uint8)
+    out = seg(img)
+    assert out.valid and out.prob.shape == (64, 96)
+    # A model whose bytes do not match its manifest is refused, with a clear error.
+    bad = tmp_path / "bad.onnx"
+    shutil.copy(onnx_path, bad)
+    shutil.copy(onnx_path.with_suffix(".json"), bad.with_suffix(".json"))
+    with open(bad, "ab") as f:
+        f.write(b"\0")
+    with pytest.raises(SegmenterError, match="does not match its manifest"):
+        Segmenter(bad)
+
+
+def test_invalid_frames_are_flagged_not_guessed(tmp_path):
+    torch.manual_seed(0)
+    onnx_path = tmp_path / "m.onnx"
+    cfg = TrainConfig(input_hw=(64, 64))
+    export_fp16(SkySegNet().eval(), cfg.input_hw, onnx_path)
+    write_manifest(onnx_path, cfg, {})
+    seg = Segmenter(onnx_path)
+    assert seg(np.zeros((48, 64, 3), np.uint8)).reason == "too dark"
+    assert seg(np.full((48, 64, 3), 255, np.uint8)).reason == "saturated"
+    assert seg(np.full((48, 64, 3), 120, np.uint8)).reason == "uniform"
+
+
+def test_provider_choice_and_fallback():
+    assert choose_providers(["CPUExecutionProvider"]) == ["CPUExecutionProvider"]
+    allp = ["TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"]
+    assert choose_providers(allp) == allp
+    assert choose_providers(allp, force=2) == ["CUDAExecutionProvider", "CPUExecutionProvider"]
+    with pytest.raises(SegmenterError, match="not available"):
+        choose_providers(["CPUExecutionProvider"], force=1)
+
+
+def test_line_metrics_hand_values():
+    sky = np.zeros((100, 200), bool)
+    yy, xx = np.mgrid[0:100, 0:200]
+    sky[yy < 0.5 * xx + 10] = True  # line y = 0.5 x + 10
+    a, b = fit_line(boundary_points(sky))
+    assert a == pytest.approx(0.5, abs=0.02) and b == pytest.approx(10, abs=1.5)
+    th, rho = hesse(0.0, 50.0, 200, 100)
+    assert th == 0.0 and rho == pytest.approx(0.0)
+
+
+def test_config_refuses_the_test_split():
+    with pytest.raises(ValueError, match="measurement only"):
+        TrainConfig(real_split="test")
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="no shipped model yet")
+def test_shipped_model_on_held_out_synthetic_images(tmp_path):
+    """≥ 300 rendered images from a seed never used for training: IoU ≥ 0.98."""
+    d = tmp_path / "held_out"
+    render_synthetic(d, SynthSpec(n_images=300, views_per_world=50, seed=999_001), progress=False)
+    from tools.train_seg.evaluate import evaluate
+
+    res = evaluate(str(DEFAULT_MODEL), str(d), split=None, latency_runs=5)
+    assert res["n"] == 300 and res["iou_mean"] >= 0.98, res["iou_mean"]
+    man = load_manifest(DEFAULT_MODEL)
+    assert fp16_initializer_fraction(DEFAULT_MODEL) > 0.99
+    assert DEFAULT_MODEL.stat().st_size <= 25 * 1024 * 1024
+    assert man["real_images_used_for_training"]
+    if SHARED.exists():
+        test_names = set(json.loads((SHARED / "split.json").read_text())["test"])
+        assert not test_names & set(man["real_images_used_for_training"])

@@ -1,0 +1,78 @@
+"""python -m tools.train_seg {render,train,export,evaluate} ..."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m tools.train_seg")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("render", help="render a synthetic dataset")
+    r.add_argument("--out", required=True)
+    r.add_argument("--n", type=int, default=3000)
+    r.add_argument("--seed", type=int, default=0)
+    t = sub.add_parser("train", help="train (resumes from the run's checkpoint)")
+    t.add_argument("--config", help="TOML config")
+    t.add_argument("--out", help="override out_dir")
+    t.add_argument("--no-resume", action="store_true")
+    e = sub.add_parser("export", help="export a run to FP16 ONNX + manifest")
+    e.add_argument("--run", required=True)
+    e.add_argument("--weights", default="final.pt")
+    e.add_argument("--out", help="ONNX path (default firmware_app/models/skyseg_fp16.onnx)")
+    v = sub.add_parser("evaluate", help="score a model on a Horizon-UAV-style folder")
+    v.add_argument("--model", required=True)
+    v.add_argument("--data", required=True)
+    v.add_argument("--split", default="test")
+    v.add_argument("--limit", type=int)
+    v.add_argument("--json", action="store_true")
+    v.add_argument("--per-image", action="store_true", help="include per-image rows")
+    a = p.parse_args(argv)
+    try:
+        if a.cmd == "render":
+            from tools.train_seg.data import SynthSpec, render_synthetic
+
+            render_synthetic(a.out, SynthSpec(n_images=a.n, seed=a.seed))
+        elif a.cmd == "train":
+            from tools.train_seg.config import TrainConfig
+            from tools.train_seg.train import train
+
+            cfg = TrainConfig.from_toml(a.config) if a.config else TrainConfig()
+            if a.out:
+                cfg.out_dir = a.out
+            print(json.dumps(train(cfg, resume=not a.no_resume)["history"][-1]))
+        elif a.cmd == "export":
+            from pathlib import Path
+
+            from tools.train_seg.export_onnx import export_run
+
+            info = export_run(a.run, Path(a.out) if a.out else None, a.weights)
+            print(
+                json.dumps(
+                    {
+                        k: info[k]
+                        for k in (
+                            "parity_fp16_vs_torch_fp32",
+                            "file_bytes",
+                            "fp16_initializer_fraction",
+                        )
+                    }
+                )
+            )
+        elif a.cmd == "evaluate":
+            from tools.train_seg.evaluate import evaluate
+
+            res = evaluate(a.model, a.data, a.split or None, a.limit)
+            if not a.per_image:
+                res.pop("per_image")
+            print(json.dumps(res, indent=None if a.json else 2))
+    except (OSError, ValueError, RuntimeError) as e:
+        print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
+        return 2 if isinstance(e, ValueError) else 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,68 @@
+"""Training configuration: a dataclass, loadable from TOML, saved resolved beside each run
+(as timm saves args.yaml)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import tomllib
+
+DEFAULT_REAL_ROOT = "../shared/data/horizon_uav"
+
+
+@dataclass
+class TrainConfig:
+    out_dir: str = "runs/train_seg"
+    input_hw: tuple[int, int] = (128, 128)
+    mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
+    std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+    seed: int = 0
+    # synthetic data (rendered by sim/)
+    synth_dir: str = "runs/synth"
+    synth_images: int = 3000
+    synth_seed: int = 0
+    synth_val_frac: float = 0.1
+    # real fine-tuning data: Horizon-UAV layout, restricted to one split list
+    real_root: str = DEFAULT_REAL_ROOT
+    real_split: str = "finetune"  # never "test"
+    # optimisation
+    epochs_synth: int = 6
+    epochs_finetune: int = 25
+    batch_size: int = 16
+    lr: float = 2e-3
+    lr_finetune: float = 5e-4
+    weight_decay: float = 1e-4
+    dice_weight: float = 0.0  # the thesis uses BCE only
+    finetune_synth_ratio: float = 1.0  # synthetic images per real image in fine-tuning
+    device: str = "auto"  # auto | cpu | cuda
+    num_threads: int = 0  # 0: torch default
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.input_hw = tuple(int(v) for v in self.input_hw)
+        self.mean = tuple(float(v) for v in self.mean)
+        self.std = tuple(float(v) for v in self.std)
+        if self.real_split == "test":
+            raise ValueError(
+                "the Horizon-UAV test split is for measurement only: never train on it"
+            )
+        if any(v % 32 for v in self.input_hw):
+            raise ValueError("input_hw must be multiples of 32 (ResNet-18 stride)")
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> TrainConfig:
+        data = tomllib.loads(Path(path).read_text())
+        names = {f.name for f in fields(cls)}
+        unknown = set(data) - names
+        if unknown:
+            raise ValueError(f"{path}: unknown keys {sorted(unknown)}")
+        return cls(**data)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(asdict(self), indent=2) + "\n")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)

@@ -1,0 +1,191 @@
+"""Train the sky segmenter: BCE (thesis Ch. 3), seeded, tqdm, resumable checkpoints.
+
+Phase 1 trains from scratch on rendered synthetic images; phase 2 fine-tunes on the
+allowed real images (Horizon-UAV `finetune` split) mixed with synthetic ones. The resolved
+config is saved beside the run; the checkpoint keeps the optimiser and RNG states, so an
+interrupted run resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from tools.train_seg.config import TrainConfig
+from tools.train_seg.data import SynthSpec, augment, list_pairs, load_pair, render_synthetic
+from tools.train_seg.model import SkySegNet
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def load_arrays(pairs, hw) -> tuple[np.ndarray, np.ndarray]:
+    imgs, masks = [], []
+    for img, m in pairs:
+        a, b = load_pair(img, m, hw)
+        imgs.append(a)
+        masks.append(b)
+    return np.stack(imgs), np.stack(masks)
+
+
+def real_finetune_names(cfg: TrainConfig) -> list[str]:
+    split = json.loads((Path(cfg.real_root) / "split.json").read_text())
+    return list(split[cfg.real_split])
+
+
+def synth_arrays(cfg: TrainConfig):
+    d = Path(cfg.synth_dir)
+    spec = SynthSpec(n_images=cfg.synth_images, seed=cfg.synth_seed)
+    if not (d / "spec.json").exists() or json.loads((d / "spec.json").read_text()) != json.loads(
+        json.dumps(spec.__dict__)
+    ):
+        render_synthetic(d, spec)
+    x, y = load_arrays(list_pairs(d), cfg.input_hw)
+    n_val = max(1, int(len(x) * cfg.synth_val_frac))
+    return (x[:-n_val], y[:-n_val]), (x[-n_val:], y[-n_val:])
+
+
+def to_tensor(x: np.ndarray, cfg: TrainConfig) -> torch.Tensor:
+    t = torch.from_numpy(x).float().div_(255.0).permute(0, 3, 1, 2)
+    mean = torch.tensor(cfg.mean).view(1, 3, 1, 1)
+    std = torch.tensor(cfg.std).view(1, 3, 1, 1)
+    return (t - mean) / std
+
+
+def loss_fn(logits: torch.Tensor, target: torch.Tensor, dice_weight: float) -> torch.Tensor:
+    loss = F.binary_cross_entropy_with_logits(logits, target)
+    if dice_weight > 0:
+        p = torch.sigmoid(logits)
+        inter = (p * target).sum((1, 2, 3))
+        dice = 1 - (2 * inter + 1) / (p.sum((1, 2, 3)) + target.sum((1, 2, 3)) + 1)
+        loss = loss + dice_weight * dice.mean()
+    return loss
+
+
+@torch.no_grad()
+def iou_of(model, x: np.ndarray, y: np.ndarray, cfg: TrainConfig, device) -> float:
+    model.eval()
+    ious = []
+    for i in range(0, len(x), 32):
+        logits = model(to_tensor(x[i : i + 32], cfg).to(device)).cpu().numpy()[:, 0]
+        pred = logits > 0
+        gt = y[i : i + 32]
+        inter = (pred & gt).sum((1, 2))
+        union = (pred | gt).sum((1, 2))
+        ious.extend(np.where(union > 0, inter / np.maximum(union, 1), 1.0))
+    return float(np.mean(ious))
+
+
+def _batches(rng, n, bs):
+    idx = rng.permutation(n)
+    return [idx[i : i + bs] for i in range(0, n - bs + 1, bs)]
+
+
+def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
+    from tqdm import tqdm
+
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg.save(out / "config.json")
+    if cfg.num_threads:
+        torch.set_num_threads(cfg.num_threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    device = pick_device(cfg.device)
+    (sx, sy), (vx, vy) = synth_arrays(cfg)
+    real_names = real_finetune_names(cfg) if cfg.epochs_finetune > 0 else []
+    rx = ry = None
+    if real_names:
+        rx, ry = load_arrays(list_pairs(cfg.real_root, real_names), cfg.input_hw)
+    model = SkySegNet().to(device)
+    state = {"phase": "synth", "epoch": 0, "history": [], "train_s": 0.0}
+    ckpt = out / "ckpt_last.pt"
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    if resume and ckpt.exists():
+        ck = torch.load(ckpt, map_location=device, weights_only=False)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["opt"])
+        state = ck["state"]
+        rng.bit_generator.state = ck["rng"]
+        torch.set_rng_state(ck["torch_rng"])
+    phases = [
+        ("synth", cfg.epochs_synth, cfg.lr),
+        ("finetune", cfg.epochs_finetune, cfg.lr_finetune),
+    ]
+    for phase, epochs, lr in phases:
+        if phase == "finetune" and rx is None:
+            continue
+        if state["phase"] == "finetune" and phase == "synth":
+            continue
+        if state["phase"] != phase:
+            state.update(phase=phase, epoch=0)
+        while state["epoch"] < epochs:
+            t0 = time.perf_counter()
+            model.train()
+            if phase == "synth":
+                X, Y = sx, sy
+            else:  # real images plus a fresh synthetic sample each epoch
+                k = int(len(rx) * cfg.finetune_synth_ratio)
+                pick = rng.choice(len(sx), k, replace=False)
+                X, Y = np.concatenate([rx, sx[pick]]), np.concatenate([ry, sy[pick]])
+            batches = _batches(rng, len(X), cfg.batch_size)
+            total_steps = epochs * len(batches)
+            losses = []
+            bar = tqdm(batches, desc=f"{phase} {state['epoch'] + 1}/{epochs}", disable=not progress)
+            for b, idx in enumerate(bar):
+                step = state["epoch"] * len(batches) + b
+                for g in opt.param_groups:  # cosine schedule per phase
+                    g["lr"] = lr * 0.5 * (1 + math.cos(math.pi * step / max(total_steps, 1)))
+                xb, yb = zip(*(augment(X[i], Y[i], rng) for i in idx))
+                xt = to_tensor(np.stack(xb), cfg).to(device)
+                yt = torch.from_numpy(np.stack(yb)[:, None].astype(np.float32)).to(device)
+                loss = loss_fn(model(xt), yt, cfg.dice_weight)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                losses.append(float(loss))
+                bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}")
+            state["epoch"] += 1
+            state["train_s"] += time.perf_counter() - t0
+            val = iou_of(model, vx, vy, cfg, device)
+            state["history"].append(
+                {
+                    "phase": phase,
+                    "epoch": state["epoch"],
+                    "loss": float(np.mean(losses)),
+                    "synth_val_iou": val,
+                }
+            )
+            torch.save(
+                {
+                    "model": model.state_dict(),
+                    "opt": opt.state_dict(),
+                    "state": state,
+                    "rng": rng.bit_generator.state,
+                    "torch_rng": torch.get_rng_state(),
+                    "config": cfg.to_dict(),
+                },
+                ckpt,
+            )
+            if phase == "synth":
+                torch.save(model.state_dict(), out / "synth_only.pt")
+    torch.save(model.state_dict(), out / "final.pt")
+    summary = {
+        "history": state["history"],
+        "train_s": state["train_s"],
+        "synth_train_images": int(len(sx)),
+        "synth_val_images": int(len(vx)),
+        "real_images": real_names,
+        "device": str(device),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
