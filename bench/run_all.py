@@ -5,11 +5,11 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).parent
-BENCHES = ["hil_realtime.py"]
+BENCHES = ["hil_realtime.py", "segmenter_latency.py", "vision_speed.py"]
 
 if __name__ == "__main__":
     rc = 0
     for b in BENCHES:
         print(f"== {b}", flush=True)
-        rc |= subprocess.call([sys.executable, str(HERE / b), *sys.argv[1:]])
+        rc |= subprocess.call([sys.executable, str(HERE / b)])
     sys.exit(rc)

@@ -20,8 +20,13 @@ from firmware_app.control.gimbal_controller import (
     ControllerParams,
     GimbalController,
 )
+from firmware_app.estimation import fusion as fusion_mod
+from firmware_app.estimation import particle_filter as pf_mod
+from firmware_app.estimation import segmenter as seg_mod
+from firmware_app.estimation import skyline as sky_mod
+from firmware_app.estimation.geometry import quat_to_euler_zyx
 from firmware_app.estimation.madgwick import PARAMS as AHRS_PARAMS
-from firmware_app.estimation.madgwick import Madgwick, MadgwickParams
+from firmware_app.estimation.madgwick import Madgwick
 from firmware_app.flightlog import FlightLogWriter
 from firmware_app.params import Param, ParamGroup, ParamTable
 from firmware_app.records import AttitudeEstimate, LoopRecord, ServoCommand, ServoState
@@ -43,6 +48,7 @@ HEALTH_CAMERA = 1 << 2
 HEALTH_SERVO = 1 << 3
 HEALTH_LOG = 1 << 4
 HEALTH_ESTIMATOR = 1 << 5
+HEALTH_VISION = 1 << 6  # vision unavailable or stale: control on the IMU estimate
 
 SYS_PARAMS = ParamGroup(
     "SYS_",
@@ -126,7 +132,20 @@ SRV_PARAMS = ParamGroup(
 
 def param_groups() -> list[ParamGroup]:
     """Every declared parameter group, in the fixed order that gives MAVLink indices."""
-    return [SYS_PARAMS, AHRS_PARAMS, CTL_PARAMS, MNT_PARAMS, SRV_PARAMS]
+    from firmware_app.vision import CAM_PARAMS
+
+    return [
+        SYS_PARAMS,
+        AHRS_PARAMS,
+        CTL_PARAMS,
+        MNT_PARAMS,
+        SRV_PARAMS,
+        CAM_PARAMS,
+        seg_mod.PARAMS,
+        sky_mod.PARAMS,
+        pf_mod.PARAMS,
+        fusion_mod.PARAMS,
+    ]
 
 
 def build_param_table() -> ParamTable:
@@ -142,6 +161,9 @@ class AppStatus:
     servo: ServoState | None = None
     command: ServoCommand | None = None
     messages: list[str] | None = None
+    fused: AttitudeEstimate | None = None
+    control_source: str = "imu"
+    baro_alt_m: float | None = None
 
 
 class GimbalApp:
@@ -180,13 +202,41 @@ class GimbalApp:
         self._tick_t_ns = 0
         self._tick = 0
         self._record: LoopRecord | None = None
+        self._start_ns: int | None = None
+        self.rng = board.rng
+        self.vision = None
+        self.fusion = fusion_mod.Fusion(
+            self.params.snapshot("PF_"),
+            self.params.snapshot("FUS_"),
+        )
+        if board.camera is not None and self.params.get("FUS_VISION"):
+            self._start_vision()
+
+    def _start_vision(self) -> None:
+        """Load the segmenter; if that fails the gimbal runs IMU-only and says why."""
+        from firmware_app.vision import VisionPipeline, VisionScheduler
+
+        try:
+            seg = seg_mod.Segmenter(params=self.params.snapshot("SEG_"))
+        except Exception as e:
+            self._message(f"vision disabled: {e}")
+            return
+        pipe = VisionPipeline(
+            seg,
+            self.params.snapshot("SKY_"),
+            self.params.get("CAM_FOVY"),
+        )
+        self.vision = VisionScheduler(
+            pipe, threaded=self.board.kind == "hw", latency_ticks=self.params.get("FUS_LAT_TICKS")
+        )
+        self._vision_rng = self.rng.spawn(1)[0]  # the worker never shares the loop's generator
 
     # ----- parameters -----------------------------------------------------------------------
     def _refresh_params(self) -> None:
         if self.params.version == self._param_version:
             return
         a = self.params.snapshot("AHRS_")
-        self.madgwick.params = MadgwickParams(beta=a.beta, acc_rej=a.acc_rej)
+        self.madgwick.params = a
         self.controller.set_params(
             ControllerParams.from_snapshots(
                 self.params.snapshot("MNT_"), self.params.snapshot("CTL_")
@@ -215,6 +265,8 @@ class GimbalApp:
     # ----- the tick -------------------------------------------------------------------------
     def step(self, tick: int) -> LoopRecord:
         t = self.board.clock.now_ns()
+        if self._start_ns is None:
+            self._start_ns = t
         self._tick_t_ns, self._tick = t, tick
         for ev in self.params.apply_pending(t):
             if self.log is not None:
@@ -250,17 +302,39 @@ class GimbalApp:
             self.madgwick.init_from_accel(np.asarray(s.accel_m_s2))
         self.madgwick.update(np.asarray(s.gyro_rad_s), np.asarray(s.accel_m_s2), dt)
         roll, pitch = self.madgwick.roll_pitch()
+        yaw = quat_to_euler_zyx(self.madgwick.state.q)[0]
         self.status.last_imu_ns = s.t_ns
-        self.status.imu_estimate = AttitudeEstimate(s.t_ns, "imu", roll, pitch)
+        self.status.imu_estimate = AttitudeEstimate(s.t_ns, "imu", roll, pitch, yaw)
         self._last_gyro = s.gyro_rad_s
         if self.log is not None:
             self.log.write("/imu", s)
             self.log.write("/estimate/imu", self.status.imu_estimate)
+        if self.vision is None:
+            return
+        self.fusion.on_imu(s.t_ns, s.gyro_rad_s, dt, roll, pitch, yaw, self.rng)
+        if self.vision.errors != getattr(self, "_vision_errors_seen", 0):
+            self._vision_errors_seen = self.vision.errors
+            if self.vision.errors in (1, 10, 100) or self.vision.errors % 1000 == 0:
+                self._message(f"vision error #{self.vision.errors}: {self.vision.last_error}")
+        for res in self.vision.released(self._tick):
+            self.fusion.on_cues([res.skyline], self.rng)
+            sk = res.skyline
+            if self.log is not None and sk.valid:
+                est = AttitudeEstimate(
+                    sk.t_ns, "skyline", sk.roll_rad, sk.pitch_rad, 0.0, sk.var_rad2
+                )
+                self.log.write("/estimate/skyline", est, log_time_ns=self._tick_t_ns)
+        fused = self.fusion.estimate()
+        self.status.fused = fused
+        if self.log is not None and fused.valid:
+            self.log.write("/estimate/fusion", fused)
 
     def _task_baro(self) -> None:
         b = self.board.baro.read() if self.board.baro is not None else None
-        if b is not None and self.log is not None:
-            self.log.write("/baro", b)
+        if b is not None:
+            self.status.baro_alt_m = b.alt_m
+            if self.log is not None:
+                self.log.write("/baro", b)
 
     def _task_camera(self) -> None:
         cam = self.board.camera
@@ -273,6 +347,30 @@ class GimbalApp:
         n = self.sys.frame_log_n
         if self.log is not None and n and self._frames % n == 1 % n:
             self.log.write_frame("/camera/image", f)
+        if self.vision is not None:
+            self._vision_frame(f)
+
+    def _vision_frame(self, f) -> None:
+        pipe = self.vision.pipeline
+        trk = pipe.tracker
+        if trk is not None and trk.state.ref is None:
+            self._maybe_reference(trk)
+        yaw = self.status.imu_estimate.yaw_rad if self.status.imu_estimate else None
+        self.vision.submit(self._tick, f, self._vision_rng, self.status.baro_alt_m, yaw)
+
+    def _maybe_reference(self, trk) -> None:
+        """Skyline reference: the last good fit, taken while the IMU says static and level."""
+        est = self.status.imu_estimate
+        fit = trk.state.last_fit
+        lim = self.params.get("CAM_REF_LEVEL")
+        if est is None or fit is None or self._start_ns is None:
+            return
+        if self._tick_t_ns - self._start_ns < self.params.get("CAM_REF_AFTER_S") * 1e9:
+            return
+        if abs(est.roll_rad) < lim and abs(est.pitch_rad) < lim:
+            r, p = (est.roll_rad, est.pitch_rad) if self.params.get("CAM_REF_IMU") else (0.0, 0.0)
+            trk.set_reference(fit, r, p, self.status.baro_alt_m, est.yaw_rad)
+            self._message("skyline reference captured")
 
     def _imu_valid(self) -> bool:
         last = self.status.last_imu_ns
@@ -293,6 +391,13 @@ class GimbalApp:
             )
             self.status.servo = state
         est = self.status.imu_estimate
+        fused = self.status.fused
+        source = "fusion" if fused is not None and fused.valid else "imu"
+        if source != self.status.control_source:
+            self._message(f"control estimate: {source}")
+            self.status.control_source = source
+        if source == "fusion":
+            est = fused
         valid = self._imu_valid() and est is not None
         jr = self.status.servo.roll_rad if self.status.servo else math.nan
         jp = self.status.servo.pitch_rad if self.status.servo else math.nan
@@ -324,6 +429,8 @@ class GimbalApp:
             h |= HEALTH_SERVO
         if self.log is not None and not self.log.ok:
             h |= HEALTH_LOG
+        if b.camera is not None and self.status.control_source != "fusion":
+            h |= HEALTH_VISION
         if h != self.status.health:
             self._message(f"health 0x{self.status.health:02X} -> 0x{h:02X}")
             self.status.health = h
@@ -335,6 +442,8 @@ class GimbalApp:
             self.log.write("/loop", rec)
 
     def close(self) -> None:
+        if self.vision is not None:
+            self.vision.close()
         if self.log is not None:
             stats = self.scheduler.stats()
             self.log.write("/loop/stats", stats, log_time_ns=self._tick_t_ns)

@@ -62,9 +62,29 @@ class Param:
 class ParamGroup:
     prefix: str  # e.g. "PF_"
     params: list[Param] = field(default_factory=list)
+    name: str = ""  # name of the typed snapshot class, e.g. "PfParams"
 
     def full_names(self) -> list[str]:
         return [self.prefix + p.name for p in self.params]
+
+    @property
+    def snapshot_class(self) -> type:
+        """The group's frozen, typed snapshot: one field per param (lower-case name), the
+        declared defaults as defaults. Components take it as their Params dataclass, so a
+        tunable is declared once (STYLE rule 6)."""
+        cls = _SNAPSHOT_CLASSES.get(id(self))
+        if cls is None:
+            cls = make_dataclass(
+                self.name or f"{self.prefix.rstrip('_').title()}Params",
+                [(p.name.lower(), p.type, field(default=p.default)) for p in self.params],
+                frozen=True,
+                slots=True,
+            )
+            _SNAPSHOT_CLASSES[id(self)] = cls
+        return cls
+
+
+_SNAPSHOT_CLASSES: dict[int, type] = {}
 
 
 class ParamTable:
@@ -178,12 +198,7 @@ class ParamTable:
             group = next((g for g in self._groups if g.prefix == prefix), None)
             if group is None:
                 raise KeyError(f"no parameter group {prefix!r}")
-            cls = make_dataclass(
-                f"{prefix.rstrip('_').title()}Params",
-                [(p.name.lower(), p.type) for p in group.params],
-                frozen=True,
-                slots=True,
-            )
+            cls = group.snapshot_class
             snap = cls(**{p.name.lower(): self._values[prefix + p.name] for p in group.params})
             self._snapshots[prefix] = snap
         return snap

@@ -91,6 +91,7 @@ class MotionProfile:
         if m.profile == "none":
             return roll, pitch, yaw
         rate, amp = m.rate_deg_s * _DEG, m.amplitude_deg * _DEG
+        t = np.maximum(t - m.start_static_s, 0.0)
         if m.profile == "ramp":
             a = _smooth_triangle(t, rate, amp)
             b = _smooth_triangle(t + 0.37 * amp / max(rate, 1e-9), rate * 0.8, amp * 0.8)

@@ -3,7 +3,7 @@
     [scenario] name, duration_s, seed
     [motion]   keyframes = [[t_s, roll_deg, pitch_deg, yaw_deg], ...]   (linear)
                profile = "sine" | "ramp" | "random", axis = "roll" | "pitch" | "mixed",
-               rate_deg_s, amplitude_deg
+               rate_deg_s, amplitude_deg, start_static_s
     [vehicle]  altitude_m, speed_m_s, turn_rate_deg_s, turn_period_s, climb_rate_m_s,
                vibration_m_s2, gust_m_s2, coordinated
     [world]    terrain, terrain_seed, clouds, haze, sun_elevation_deg, sun_azimuth_deg, water
@@ -38,6 +38,7 @@ class MotionConfig:
     axis: str = "roll"  # roll | pitch | mixed
     rate_deg_s: float = 0.0
     amplitude_deg: float = 0.0
+    start_static_s: float = 0.0  # the profile starts after this long at rest (thesis protocol)
 
 
 @dataclass(frozen=True)

@@ -112,7 +112,10 @@ class DynamixelBus:
         if hasattr(self.port, "setBaudRate") and not self.port.setBaudRate(self.baudrate):
             raise DynamixelError(f"cannot set baud rate {self.baudrate}")
         for i in self.ids:
-            model, res, err = self.ph.ping(self.port, i)
+            for _attempt in range(3):  # a servo may miss one ping while it boots
+                model, res, err = self.ph.ping(self.port, i)
+                if res == sdk.COMM_SUCCESS:
+                    break
             if res != sdk.COMM_SUCCESS:
                 raise DynamixelError(f"servo id {i} does not answer: {self.ph.getTxRxResult(res)}")
         for i in self.ids:
@@ -122,12 +125,18 @@ class DynamixelBus:
         self.set_torque(True)
 
     def _write1(self, dxl_id: int, addr: int, value: int) -> None:
-        res, err = self.ph.write1ByteTxRx(self.port, dxl_id, addr, value)
+        for _attempt in range(3):  # init only: retry a lost status packet
+            res, err = self.ph.write1ByteTxRx(self.port, dxl_id, addr, value)
+            if res == self._sdk.COMM_SUCCESS:
+                break
         if res != self._sdk.COMM_SUCCESS or err:
             raise DynamixelError(f"servo {dxl_id} write @{addr} failed: {self._why(res, err)}")
 
     def _write4(self, dxl_id: int, addr: int, value: int) -> None:
-        res, err = self.ph.write4ByteTxRx(self.port, dxl_id, addr, value)
+        for _attempt in range(3):
+            res, err = self.ph.write4ByteTxRx(self.port, dxl_id, addr, value)
+            if res == self._sdk.COMM_SUCCESS:
+                break
         if res != self._sdk.COMM_SUCCESS or err:
             raise DynamixelError(f"servo {dxl_id} write @{addr} failed: {self._why(res, err)}")
 

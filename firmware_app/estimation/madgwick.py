@@ -41,10 +41,7 @@ PARAMS = ParamGroup(
 GRAVITY_M_S2 = 9.80665
 
 
-@dataclass(frozen=True, slots=True)
-class MadgwickParams:
-    beta: float = 0.033
-    acc_rej: float = 0.0
+MadgwickParams = PARAMS.snapshot_class
 
 
 @dataclass(slots=True)

@@ -64,6 +64,7 @@ PARAMS = ParamGroup(
             doc="brightness std below this: frame invalid (uniform, e.g. lens covered)",
         ),
     ],
+    name="SegmenterParams",
 )
 
 
@@ -71,13 +72,7 @@ class SegmenterError(RuntimeError):
     pass
 
 
-@dataclass(frozen=True, slots=True)
-class SegmenterParams:
-    provider: int = 0
-    threads: int = 2
-    dark: float = 12.0
-    sat_frac: float = 0.7
-    min_std: float = 2.0
+SegmenterParams = PARAMS.snapshot_class
 
 
 @dataclass(frozen=True, slots=True)
@@ -124,14 +119,14 @@ def choose_providers(available: list[str], force: int = 0) -> list[str]:
 class Segmenter:
     def __init__(
         self,
-        model_path: str | Path = DEFAULT_MODEL,
+        model_path: str | Path | None = None,
         params: SegmenterParams | None = None,
         available_providers: list[str] | None = None,
     ) -> None:
         import onnxruntime as ort
 
         self.params = params or SegmenterParams()
-        self.model_path = Path(model_path)
+        self.model_path = Path(model_path if model_path is not None else DEFAULT_MODEL)
         self.manifest = load_manifest(self.model_path)
         avail = (
             available_providers

@@ -77,7 +77,10 @@ def test_sync_write_and_read_round_trip_over_a_real_pty():
             time.sleep(0.005)
         with bridge.locked():
             _follow(servos)
-        st = drv.read_state()
+        for _ in range(20):  # the SDK's wall-clock timeouts can expire on a loaded machine
+            st = drv.read_state()
+            if st is not None:
+                break
         assert st is not None
         assert st.roll_rad == pytest.approx(math.radians(5.0), abs=2 * math.pi / 4096)
         assert st.pitch_rad == pytest.approx(math.radians(7.5), abs=2 * math.pi / 4096)

@@ -50,7 +50,7 @@ def test_gentle_stabilize_keeps_the_camera_level(tmp_path):
 def test_hold_mode_moves_the_camera_with_the_base(tmp_path):
     sc = load_scenario("roll_test01_hold")
     log = tmp_path / "r.mcap"
-    run_scenario(sc, log_path=log, duration_s=8.0, camera=False)
+    run_scenario(sc, log_path=log, duration_s=10.0, camera=False)
     rep = evaluate_log(log)
     imu = rep["estimation"]["imu"]
     assert imu["roll_rmse_rad"] < 0.05 and not imu["failed"]
@@ -214,3 +214,21 @@ def test_coordinated_turn_puts_apparent_gravity_on_the_body_axis(sim_cache):
     _, _, roll = quat_to_euler_zyx(tr.base_quat)
     assert roll == pytest.approx(-bank, abs=0.02)  # left turn: left side down (FLU roll < 0)
     assert np.linalg.norm(acc) == pytest.approx(9.80665 / math.cos(bank), rel=0.02)
+
+
+def test_vision_runs_in_the_loop_and_a_missing_model_degrades_to_imu(tmp_path, monkeypatch):
+    from firmware_app.estimation import segmenter
+
+    if not segmenter.DEFAULT_MODEL.exists():
+        pytest.skip("no shipped segmenter model")
+    sc = load_scenario("roll_test01_hold")
+    log = tmp_path / "v.mcap"
+    summ = run_scenario(sc, log_path=log, duration_s=3.0)
+    res = read_log(log)
+    assert res.topic("/estimate/skyline") and res.topic("/estimate/fusion")
+    assert "skyline reference captured" in summ.notes
+    monkeypatch.setattr(segmenter, "DEFAULT_MODEL", tmp_path / "missing.onnx")
+    log2 = tmp_path / "m.mcap"
+    summ = run_scenario(sc, log_path=log2, duration_s=1.0)
+    assert any(n.startswith("vision disabled: segmenter model not found") for n in summ.notes)
+    assert not read_log(log2).topic("/estimate/fusion") and read_log(log2).topic("/estimate/imu")

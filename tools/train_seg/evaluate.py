@@ -16,13 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_app.estimation.skyline import clean_mask
 from tools.train_seg.data import list_pairs
 
 
 def boundary_points(sky: np.ndarray) -> np.ndarray:
-    """(x, y) of the sky/ground boundary: per column, the lowest sky pixel of the sky
-    region connected to the top edge, where ground lies below it (sub-pixel by the mask's
-    crossing)."""
+    """(x, y) of the sky/ground boundary of a (cleaned) mask: per column, the first ground
+    pixel below the sky that touches the top edge."""
     h, w = sky.shape
     pts = []
     for x in range(w):
@@ -79,6 +79,7 @@ def evaluate(
     labels = read_labels(root) if (root / "label.csv").exists() else {}
     seg = Segmenter(model_path)
     ious, dtheta, drho, passes = [], [], [], []
+    inter_sum = union_sum = 0
     per = []
     for img_p, mask_p in pairs:
         bgr = cv2.imread(str(img_p))
@@ -88,14 +89,17 @@ def evaluate(
         z = seg.logits(np.ascontiguousarray(rgb))
         zf = cv2.resize(z.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
         pred = zf > 0
-        u = (pred | gt).sum()
-        iou = 1.0 if u == 0 else float((pred & gt).sum() / u)
+        u = int((pred | gt).sum())
+        inter = int((pred & gt).sum())
+        inter_sum += inter
+        union_sum += u
+        iou = 1.0 if u == 0 else inter / u
         ious.append(iou)
-        rec = {"file": img_p.name, "iou": iou}
+        rec = {"file": img_p.name, "iou": iou, "inter": inter, "union": u}
         if img_p.name in labels:
             s_gt, off = labels[img_p.name]
             th_gt, rho_gt = hesse(s_gt, off * h, w, h)
-            fit = fit_line(boundary_points(pred))
+            fit = fit_line(boundary_points(clean_mask(pred)))
             if fit is None:
                 dt, dr = 90.0, 1.0
             else:
@@ -121,6 +125,7 @@ def evaluate(
     return {
         "n": len(pairs),
         "iou_mean": float(np.mean(ious)),
+        "iou_dataset": inter_sum / max(union_sum, 1),  # Σ∩ / Σ∪ over the set (PASCAL VOC style)
         "pass_rate": float(np.mean(passes)) if passes else float("nan"),
         "angle_err_deg_mean": float(np.mean(dth)),
         "angle_err_deg_median": float(np.median(dth)),

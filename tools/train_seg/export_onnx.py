@@ -149,3 +149,15 @@ def export_run(
     }
     write_manifest(out_path, cfg, info)
     return info
+
+
+def add_metrics(onnx_path: str | Path, metrics: dict[str, Any]) -> Path:
+    """Merge measured metrics into the manifest (the model bytes, and so the sha256, stay)."""
+    p = Path(onnx_path)
+    mp = p.with_suffix(".json")
+    man = json.loads(mp.read_text())
+    if man["sha256"] != sha256_of(p):
+        raise ExportError(f"{p} does not match its manifest; re-export it")
+    man.setdefault("metrics", {}).update(metrics)
+    mp.write_text(json.dumps(man, indent=2) + "\n")
+    return mp

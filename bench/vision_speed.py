@@ -1,0 +1,108 @@
+"""Per-frame vision cost at 640×480 capture (segmenter incl. resize, skyline cue), and the
+particle-filter update at the default N, medians over repeated runs. Peers: the frame
+budget (50 ms at 20 Hz; the issue's target is 25 ms for the whole vision step) and the
+1 ms PF target."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import statistics
+import time
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def frames(n: int = 20) -> list[np.ndarray]:
+    import mujoco
+
+    from sim.devices.camera import CameraEmulator
+    from sim.hil import DEFAULT_CACHE
+    from sim.terrain import WorldConfig, build_scene
+
+    scene, h, _ = build_scene(WorldConfig(), DEFAULT_CACHE)
+    m = mujoco.MjModel.from_xml_path(str(scene))
+    m.hfield_data[:] = h.ravel().astype(np.float32)
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    cam = CameraEmulator(m, d, 640, 480, np.random.default_rng(0))
+    out = []
+    for k in range(n):
+        d.qpos[:6] = [
+            0,
+            0,
+            400,
+            0.3 * k,
+            math.radians(5 * math.sin(k)),
+            math.radians(10 * math.cos(k)),
+        ]
+        mujoco.mj_forward(m, d)
+        cam.capture(0, d.sensor("imu_quat").data.copy(), np.zeros(3))
+        ok, bgr = cam.read()
+        out.append(np.ascontiguousarray(bgr[..., ::-1]))
+    cam.release()
+    return out
+
+
+def main() -> None:
+    import cv2
+
+    from firmware_app.estimation.geometry import PinholeCamera
+    from firmware_app.estimation.particle_filter import ParticleFilter, PfParams
+    from firmware_app.estimation.segmenter import Segmenter
+    from firmware_app.estimation.skyline import SkylineTracker
+
+    imgs = frames()
+    seg = Segmenter()
+    trk = SkylineTracker(PinholeCamera.from_fovy(math.radians(48.8), 640, 480))
+    rng = np.random.default_rng(0)
+    t_seg, t_sky = [], []
+    for k in range(200):
+        img = imgs[k % len(imgs)]
+        t0 = time.perf_counter()
+        mask = seg(img)
+        t1 = time.perf_counter()
+        gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+        trk.state.history.clear()
+        trk.fit(0, mask.prob, gray, rng)
+        t2 = time.perf_counter()
+        t_seg.append(t1 - t0)
+        t_sky.append(t2 - t1)
+    pf = ParticleFilter(PfParams())
+    pf.reset(0.0, 0.0, rng)
+    t_pf = []
+    for _ in range(500):
+        t0 = time.perf_counter()
+        pf.predict(1e-4, -1e-4, 0.01, rng)
+        pf.update([(0.01, -0.01, 1e-5)], rng)
+        pf.estimate()
+        t_pf.append(time.perf_counter() - t0)
+    ms = lambda v: statistics.median(v) * 1000  # noqa: E731
+    total = ms(t_seg) + ms(t_sky)
+    print(
+        f"vision @640x480: segmenter {ms(t_seg):.2f} ms + skyline {ms(t_sky):.2f} ms = "
+        f"{total:.2f} ms per frame (median of 200); ratio to the 25 ms target {total / 25:.2f}"
+    )
+    print(
+        f"particle filter N={pf.params.n}: predict+update+estimate {ms(t_pf):.3f} ms "
+        f"(median of 500); ratio to the 1 ms target {ms(t_pf):.2f}"
+    )
+    print(
+        json.dumps(
+            {
+                "vision_speed": {
+                    "segmenter_ms": round(ms(t_seg), 3),
+                    "skyline_ms": round(ms(t_sky), 3),
+                    "pf_ms": round(ms(t_pf), 4),
+                    "ground_plane_ms": None,
+                }
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()

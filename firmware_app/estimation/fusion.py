@@ -1,0 +1,158 @@
+"""Per-tick orchestration of the attitude estimate: the Madgwick IMU estimate, the vision
+cues and the particle filter, with the late-measurement correction.
+
+Vision results arrive after their frame's capture time t_f (segmentation takes several
+ticks). Each cue is carried from t_f to now by the gyro-integrated body rotation since t_f,
+R(now) = R(t_f) · ΔR(t_f → now), before it weights the particles. The IMU-only, per-cue and
+fused estimates are all kept so the log can compare them, as the thesis's tables do.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+from firmware_app.estimation.geometry import (
+    euler_zyx_to_rotmat,
+    quat_mul,
+    quat_to_rotmat,
+    rotmat_to_euler_zyx,
+)
+from firmware_app.estimation.particle_filter import ParticleFilter, PfParams
+from firmware_app.params import Param, ParamGroup
+from firmware_app.records import AttitudeEstimate, SkyObservation
+
+PARAMS = ParamGroup(
+    "FUS_",
+    [
+        Param("VISION", int, 1, range=(0, 1), units="", doc="use the vision cues (0: IMU only)"),
+        Param(
+            "LAT_TICKS",
+            int,
+            12,
+            range=(0, 200),
+            units="tick",
+            doc="declared vision latency in sim/replay (results released this many ticks late)",
+        ),
+        Param(
+            "STALE_S",
+            float,
+            1.0,
+            range=(0.05, 30.0),
+            units="s",
+            doc="no cue for this long: fused estimate invalid, control falls back to IMU",
+        ),
+        Param("HIST_S", float, 2.0, range=(0.1, 10.0), units="s", doc="gyro history kept"),
+    ],
+    name="FusionParams",
+)
+
+
+FusionParams = PARAMS.snapshot_class
+
+
+class GyroHistory:
+    """Pure gyro integration q(t) (body frame), to rotate late measurements to now."""
+
+    def __init__(self, keep_s: float = 2.0) -> None:
+        self.keep_ns = int(keep_s * 1e9)
+        self.buf: deque[tuple[int, np.ndarray]] = deque()
+        self.q = np.array([1.0, 0.0, 0.0, 0.0])
+
+    def add(self, t_ns: int, gyro_rad_s, dt_s: float) -> None:
+        w = np.asarray(gyro_rad_s, float)
+        ang = float(np.linalg.norm(w)) * dt_s
+        if ang > 0 and math.isfinite(ang):
+            axis = w / np.linalg.norm(w)
+            dq = np.concatenate([[math.cos(ang / 2)], math.sin(ang / 2) * axis])
+            self.q = quat_mul(self.q, dq)
+            self.q /= np.linalg.norm(self.q)
+        self.buf.append((t_ns, self.q.copy()))
+        while self.buf and self.buf[0][0] < t_ns - self.keep_ns:
+            self.buf.popleft()
+
+    def _at(self, t_ns: int) -> np.ndarray | None:
+        if not self.buf or t_ns < self.buf[0][0] - 20_000_000:
+            return None
+        best = min(self.buf, key=lambda e: abs(e[0] - t_ns))
+        return best[1]
+
+    def delta(self, t_from: int, t_to: int) -> np.ndarray | None:
+        """ΔR (3×3) with R(t_to) = R(t_from) · ΔR, or None if t_from is too old."""
+        a, b = self._at(t_from), self._at(t_to)
+        if a is None or b is None:
+            return None
+        return quat_to_rotmat(a).T @ quat_to_rotmat(b)
+
+
+def carry_to_now(roll: float, pitch: float, yaw: float, dR: np.ndarray) -> tuple[float, float]:
+    R = euler_zyx_to_rotmat(yaw, pitch, roll) @ dR
+    _, p, r = rotmat_to_euler_zyx(R)
+    return r, p
+
+
+class Fusion:
+    def __init__(
+        self, pf_params: PfParams | None = None, params: FusionParams | None = None
+    ) -> None:
+        self.params = params or FusionParams()
+        self.pf = ParticleFilter(pf_params)
+        self.hist = GyroHistory(self.params.hist_s)
+        self._last_imu: tuple[float, float] | None = None
+        self.last_cue_ns: int | None = None
+        self.t_ns = 0
+        self.yaw = 0.0
+
+    def reset(self) -> None:
+        self.__init__(self.pf.params, self.params)
+
+    def on_imu(
+        self,
+        t_ns: int,
+        gyro_rad_s,
+        dt_s: float,
+        imu_roll: float,
+        imu_pitch: float,
+        imu_yaw: float,
+        rng: np.random.Generator,
+    ) -> None:
+        self.t_ns = t_ns
+        self.yaw = imu_yaw
+        self.hist.add(t_ns, gyro_rad_s, dt_s)
+        if not self.pf.initialised:
+            self.pf.reset(imu_roll, imu_pitch, rng)
+        elif self._last_imu is not None:
+            d_r = (imu_roll - self._last_imu[0] + math.pi) % (2 * math.pi) - math.pi
+            self.pf.predict(d_r, imu_pitch - self._last_imu[1], dt_s, rng)
+        self._last_imu = (imu_roll, imu_pitch)
+
+    def on_cues(
+        self, obs: list[SkyObservation], rng: np.random.Generator
+    ) -> list[tuple[float, float, float]]:
+        """Weight the particles by the valid cues, each carried from its frame time to now."""
+        cues = []
+        for o in obs:
+            if not o.valid or not math.isfinite(o.var_rad2):
+                continue
+            dR = self.hist.delta(o.t_ns, self.t_ns)
+            if dR is None:
+                continue  # older than the history: drop rather than apply it wrongly
+            r, p = carry_to_now(o.roll_rad, o.pitch_rad, self.yaw, dR)
+            cues.append((r, p, o.var_rad2))
+        if cues:
+            self.pf.update(cues, rng)
+            self.last_cue_ns = self.t_ns
+        return cues
+
+    def estimate(self) -> AttitudeEstimate:
+        roll, pitch, cov = self.pf.estimate()
+        fresh = (
+            self.last_cue_ns is not None
+            and (self.t_ns - self.last_cue_ns) <= self.params.stale_s * 1e9
+        )
+        valid = fresh and math.isfinite(roll) and math.isfinite(pitch)
+        return AttitudeEstimate(
+            self.t_ns, "fusion", roll, pitch, 0.0, float(np.trace(cov) / 2), valid
+        )

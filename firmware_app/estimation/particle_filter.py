@@ -1,0 +1,249 @@
+"""Adaptive multi-resolution particle filter on the roll/pitch manifold (thesis Algorithm 1,
+seed line 835, and eq. 21, line 873), in the sound form ARCHITECTURE.md describes.
+
+- A particle is the centre of a cell at one of three resolutions Ω1 > Ω2 > Ω3 and carries a
+  birth time. Its (roll, pitch) stays on its cell grid after every move.
+- The distance between two particles, or a particle and a measurement, is the angle between
+  the gravity directions the two (roll, pitch) pairs imply.
+- Prediction adds the IMU attitude increment, the gyro-bias offset b·dt and process noise
+  scaled to the cell size.
+- Weights use a Gaussian likelihood of that distance, exp(−d²/2σ²). (The printed
+  `exp(s − S)` is a typo: it does not decay with distance.)
+- One cue spawns children on Ω2 around it; two cues spawn children on Ω3 around the
+  inverse-variance fused mean μ_f = δ_f (μ1/δ1 + μ2/δ2), δ_f = (1/δ1 + 1/δ2)⁻¹. (The
+  printed eq. 21 drops the δ_f factor, which makes μ_f scale with 1/δ.)
+- Particles older than PF_LIFE_S are demoted to the next coarser cells; coarse ones that old
+  are culled (then refilled by resampling).
+- Systematic resampling from the injected generator when ESS < PF_ESS·N.
+- Output: the weighted manifold mean (mean gravity direction) and its 2×2 covariance.
+- Roll and pitch are bounded by the mechanical limits (parameters).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from firmware_app.params import Param, ParamGroup
+
+PARAMS = ParamGroup(
+    "PF_",
+    [
+        Param("N", int, 400, range=(50, 5000), units="", doc="number of particles"),
+        Param(
+            "OMEGA1",
+            float,
+            math.radians(1.0),
+            range=(1e-4, 0.2),
+            units="rad",
+            doc="coarse cell size",
+        ),
+        Param(
+            "OMEGA2",
+            float,
+            math.radians(0.25),
+            range=(1e-4, 0.1),
+            units="rad",
+            doc="medium cell size (children of one cue)",
+        ),
+        Param(
+            "OMEGA3",
+            float,
+            math.radians(0.05),
+            range=(1e-5, 0.05),
+            units="rad",
+            doc="fine cell size (children of two cues)",
+        ),
+        Param(
+            "Q",
+            float,
+            0.01,
+            range=(0.0, 1.0),
+            units="rad/sqrt(s)",
+            doc="process noise of the attitude random walk",
+        ),
+        Param(
+            "SPAWN", float, 0.2, range=(0.0, 0.9), units="", doc="fraction respawned per cue update"
+        ),
+        Param("LIFE_S", float, 1.0, range=(0.05, 60.0), units="s", doc="age before demotion"),
+        Param("ESS", float, 0.5, range=(0.0, 1.0), units="", doc="resample below ESS/N"),
+        Param(
+            "LIM",
+            float,
+            math.radians(60.0),
+            range=(0.1, 1.5),
+            units="rad",
+            doc="|roll|, |pitch| bound of the camera attitude",
+        ),
+        Param(
+            "BIAS_R", float, 0.0, range=(-0.2, 0.2), units="rad/s", doc="roll-rate bias offset b"
+        ),
+        Param(
+            "BIAS_P", float, 0.0, range=(-0.2, 0.2), units="rad/s", doc="pitch-rate bias offset b"
+        ),
+    ],
+)
+
+
+PfParams = PARAMS.snapshot_class  # the typed Params: one declaration (PARAMS above)
+
+
+def omegas(p) -> np.ndarray:
+    """Cell size per level index (0 unused, then Ω1, Ω2, Ω3)."""
+    return np.array([0.0, p.omega1, p.omega2, p.omega3])
+
+
+@dataclass
+class PfState:
+    x: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (roll, pitch) rad
+    level: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # 1, 2, 3
+    born_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    w: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    t_s: float = 0.0
+    resamples: int = 0
+
+
+def up_vectors(x: np.ndarray) -> np.ndarray:
+    """Gravity (world up) in the camera body for each (roll, pitch) row, shape (n, 3)."""
+    r, p = x[:, 0], x[:, 1]
+    cp = np.cos(p)
+    return np.stack([-np.sin(p), cp * np.sin(r), cp * np.cos(r)], axis=1)
+
+
+def gravity_distance(x: np.ndarray, z: tuple[float, float]) -> np.ndarray:
+    u = up_vectors(x)
+    v = up_vectors(np.array([z], float))[0]
+    return np.arccos(np.clip(u @ v, -1.0, 1.0))
+
+
+def fuse_gaussians(mu1, var1, mu2, var2) -> tuple[np.ndarray, float]:
+    """Inverse-variance fusion, thesis eq. 21 with its δ_f factor restored."""
+    var_f = 1.0 / (1.0 / var1 + 1.0 / var2)
+    mu_f = var_f * (np.asarray(mu1) / var1 + np.asarray(mu2) / var2)
+    return mu_f, var_f
+
+
+class ParticleFilter:
+    def __init__(self, params: PfParams | None = None) -> None:
+        self.params = params or PfParams()
+        self.state = PfState()
+
+    def reset(
+        self, roll: float, pitch: float, rng: np.random.Generator, spread: float = 0.05
+    ) -> None:
+        p = self.params
+        x = np.array([roll, pitch]) + rng.normal(0.0, spread, (p.n, 2))
+        self.state = PfState(
+            x=self._snap(x, np.ones(p.n, int)),
+            level=np.ones(p.n, int),
+            born_s=np.zeros(p.n),
+            w=np.full(p.n, 1.0 / p.n),
+        )
+
+    def _snap(self, x: np.ndarray, level: np.ndarray) -> np.ndarray:
+        om = omegas(self.params)[level][:, None]
+        lim = self.params.lim
+        q = np.round(np.clip(x, -lim, lim) / om)
+        q = np.where(np.abs(q * om) > lim, q - np.sign(q), q)  # the nearest cell inside
+        return q * om
+
+    @property
+    def initialised(self) -> bool:
+        return len(self.state.w) > 0
+
+    def predict(self, d_roll: float, d_pitch: float, dt_s: float, rng: np.random.Generator) -> None:
+        """Move every particle by the IMU increment plus bias offset and noise."""
+        st, p = self.state, self.params
+        if (
+            not self.initialised
+            or not (math.isfinite(d_roll) and math.isfinite(d_pitch))
+            or dt_s <= 0
+        ):
+            return
+        st.t_s += dt_s
+        drift = np.array([d_roll + p.bias_r * dt_s, d_pitch + p.bias_p * dt_s])
+        sigma = p.q * math.sqrt(dt_s)
+        om = omegas(p)[st.level][:, None]
+        # Noise at least half a cell, so a particle can leave its cell.
+        noise = rng.normal(0.0, 1.0, st.x.shape) * np.maximum(sigma, 0.5 * om)
+        st.x = self._snap(st.x + drift + noise, st.level)
+        self._age()
+
+    def _age(self) -> None:
+        st, p = self.state, self.params
+        old = (st.t_s - st.born_s) > p.life_s
+        demote = old & (st.level > 1)
+        st.level[demote] -= 1
+        st.born_s[demote] = st.t_s
+        st.x[demote] = self._snap(st.x[demote], st.level[demote])
+        cull = old & (st.level == 1) & (st.w < 0.5 / len(st.w))
+        if cull.any() and not cull.all():
+            st.w[cull] = 0.0
+            st.w /= st.w.sum()
+
+    def update(self, cues: list[tuple[float, float, float]], rng: np.random.Generator) -> None:
+        """Weight by each cue (roll, pitch, variance rad²) and spawn children (Ω2 or Ω3)."""
+        st, p = self.state, self.params
+        cues = [c for c in cues if all(math.isfinite(v) for v in c) and c[2] > 0]
+        if not self.initialised or not cues:
+            return
+        om = omegas(p)[st.level]
+        logw = np.log(np.maximum(st.w, 1e-300))
+        for r, pi, var in cues:
+            d = gravity_distance(st.x, (r, pi))
+            logw += -0.5 * d**2 / (var + om**2 / 12.0)
+        logw -= logw.max()
+        w = np.exp(logw)
+        st.w = w / w.sum()
+        if len(cues) >= 2:
+            mu, var = fuse_gaussians(cues[0][:2], cues[0][2], cues[1][:2], cues[1][2])
+            self._spawn(mu, var, 3, rng)
+        else:
+            self._spawn(np.array(cues[0][:2]), cues[0][2], 2, rng)
+        ess = 1.0 / np.sum(st.w**2)
+        if ess < p.ess * len(st.w):
+            self._resample(rng)
+
+    def _spawn(self, mu: np.ndarray, var: float, level: int, rng: np.random.Generator) -> None:
+        st, p = self.state, self.params
+        k = int(p.spawn * len(st.w))
+        if k <= 0:
+            return
+        worst = np.argsort(st.w)[:k]  # replace the least likely particles
+        x = mu + rng.normal(0.0, math.sqrt(var), (k, 2))
+        lv = np.full(k, level)
+        st.x[worst] = self._snap(x, lv)
+        st.level[worst] = lv
+        st.born_s[worst] = st.t_s
+        # Children share the cue's likelihood: give them the mean weight.
+        st.w[worst] = 1.0 / len(st.w)
+        st.w /= st.w.sum()
+
+    def _resample(self, rng: np.random.Generator) -> None:
+        """Systematic resampling (Kitagawa 1996) with one uniform draw from `rng`."""
+        st = self.state
+        n = len(st.w)
+        positions = (rng.random() + np.arange(n)) / n
+        cum = np.cumsum(st.w)
+        cum[-1] = 1.0
+        idx = np.searchsorted(cum, positions)
+        st.x, st.level, st.born_s = st.x[idx].copy(), st.level[idx].copy(), st.born_s[idx].copy()
+        st.w = np.full(n, 1.0 / n)
+        st.resamples += 1
+
+    def estimate(self) -> tuple[float, float, np.ndarray]:
+        """Weighted manifold mean (roll, pitch) and the 2×2 covariance (rad²)."""
+        st = self.state
+        if not self.initialised:
+            return math.nan, math.nan, np.full((2, 2), math.nan)
+        u = (up_vectors(st.x) * st.w[:, None]).sum(axis=0)
+        u /= np.linalg.norm(u)
+        pitch = math.asin(float(np.clip(-u[0], -1, 1)))
+        roll = math.atan2(u[1], u[2])
+        dx = st.x - np.array([roll, pitch])
+        dx[:, 0] = (dx[:, 0] + math.pi) % (2 * math.pi) - math.pi
+        cov = (dx * st.w[:, None]).T @ dx
+        cov = 0.5 * (cov + cov.T) + np.eye(2) * 1e-12
+        return roll, pitch, cov

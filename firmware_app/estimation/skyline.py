@@ -1,0 +1,321 @@
+"""Skyline cue: relative roll and pitch from the sky/ground boundary (thesis eqs. 1-4).
+
+The sound version ARCHITECTURE.md asks for:
+- the mask is cleaned first: the largest sky region touching the top edge and the largest
+  ground region, each with its holes filled, so clouds, aircraft and dark corners do not
+  break the boundary (`clean_mask`);
+- boundary points along sampled columns, sub-pixel on the probability crossing, then
+  refined on the full-resolution image gradient;
+- a constant-angular-velocity prediction of the line from the last two frames bounds the
+  search (tolerance band);
+- a robust line fit v = m·u + b (RANSAC, then Huber IRLS);
+- roll from the slope, pitch from the line's distance to the principal point, both relative
+  to a reference captured at start (static, level) and re-referencable;
+- a barometer height change Δh lowers a skyline at distance D by atan(Δh/D): compensated;
+- the variance comes from the fit residuals, and gates (enough points, fit RMS, band)
+  decide validity.
+
+Pinhole geometry (OpenCV camera, FLU body, see geometry.py): a horizontal direction at
+elevation ε projects onto the line (v − c_y) = −tan φ (u − c_x) − f tan(θ + ε)/cos φ for a
+camera at roll φ and pitch θ. Hence φ = −atan m and θ + ε = −atan(d/f), with d the signed
+distance of the principal point to the line. The thesis treats the skyline as straight;
+mountain skylines are not, and `bench/skyline_bias.py` measures the bias that causes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from firmware_app.estimation.geometry import PinholeCamera
+from firmware_app.params import Param, ParamGroup
+from firmware_app.records import SkyObservation
+
+PARAMS = ParamGroup(
+    "SKY_",
+    [
+        Param("COLS", int, 64, range=(8, 640), units="", doc="columns sampled across the mask"),
+        Param(
+            "REFINE_PX",
+            int,
+            3,
+            range=(0, 32),
+            units="px",
+            doc="half-window of the full-resolution gradient refinement",
+        ),
+        Param(
+            "BAND_PX",
+            float,
+            40.0,
+            range=(2.0, 1000.0),
+            units="px",
+            doc="tolerance band around the predicted line",
+        ),
+        Param("MIN_PTS", int, 12, range=(3, 640), units="", doc="fewest inliers for a valid fit"),
+        Param(
+            "MAX_RMS_PX",
+            float,
+            8.0,
+            range=(0.1, 100.0),
+            units="px",
+            doc="fit residual RMS above this: invalid",
+        ),
+        Param("HUBER_PX", float, 2.0, range=(0.1, 50.0), units="px", doc="Huber threshold"),
+        Param(
+            "DIST_M",
+            float,
+            5000.0,
+            range=(100.0, 1e6),
+            units="m",
+            doc="assumed skyline distance for the barometer height compensation",
+        ),
+        Param(
+            "VAR_FLOOR",
+            float,
+            1e-5,
+            range=(0.0, 1.0),
+            units="rad2",
+            doc="variance floor (model error of a straight-line skyline)",
+        ),
+        Param(
+            "MAX_YAW",
+            float,
+            math.radians(5.0),
+            range=(0.0, 3.2),
+            units="rad",
+            doc="heading change since the reference beyond which it is another skyline",
+        ),
+    ],
+    name="SkylineParams",
+)
+
+
+SkylineParams = PARAMS.snapshot_class
+
+
+@dataclass(frozen=True, slots=True)
+class LineFit:
+    m: float  # v = m·u + b in full-resolution pixels
+    b: float
+    rms_px: float
+    n: int
+    points: np.ndarray  # (n, 2) inlier (u, v)
+
+    def angles(self, cam: PinholeCamera) -> tuple[float, float]:
+        """(φ, θ+ε): roll and apparent pitch of the line (rad)."""
+        d = (self.m * cam.cx + self.b - cam.cy) / math.sqrt(1.0 + self.m * self.m)
+        return -math.atan(self.m), -math.atan2(d, cam.fy)
+
+
+@dataclass(slots=True)
+class SkylineState:
+    ref: tuple[float, float] | None = None  # (φ_meas, θ_meas) at the reference frame
+    ref_att: tuple[float, float] = (0.0, 0.0)  # true (roll, pitch) at the reference
+    ref_alt_m: float | None = None
+    ref_yaw: float | None = None
+    history: list[tuple[int, float, float]] = field(default_factory=list)  # (t_ns, m, b)
+    last_fit: LineFit | None = None
+
+
+def clean_mask(sky: np.ndarray) -> np.ndarray:
+    """Largest sky region touching the top edge, largest ground region, holes filled."""
+    import cv2
+
+    sky = np.asarray(sky, bool)
+    h, w = sky.shape
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(sky.astype(np.uint8), connectivity=4)
+    top = set(np.unique(lab[0][sky[0]]))
+    if not top:
+        return np.zeros_like(sky)
+    keep = max(top, key=lambda i: stats[i, cv2.CC_STAT_AREA])
+    s = lab == keep
+    g = ~s
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(g.astype(np.uint8), connectivity=4)
+    if n > 1:
+        big = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+        s = lab != big  # every other ground blob becomes sky
+    return s
+
+
+def boundary_samples(prob: np.ndarray, cols: int) -> np.ndarray:
+    """(x, y) in mask pixel coordinates (continuous, pixel i spans [i, i+1)) of the
+    sky→ground crossing on `cols` evenly spaced columns of the cleaned mask."""
+    h, w = prob.shape
+    sky = clean_mask(prob > 0.5)
+    xs = np.unique(np.linspace(0, w - 1, min(cols, w)).round().astype(int))
+    out = []
+    for x in xs:
+        col = sky[:, x]
+        if not col[0] or col.all():
+            continue
+        y0 = int(np.argmin(col))  # first ground row
+        p0, p1 = float(prob[y0 - 1, x]), float(prob[y0, x])
+        t = 0.5 if p0 == p1 else min(max((p0 - 0.5) / (p0 - p1), 0.0), 1.0)
+        out.append((x + 0.5, y0 - 0.5 + t))
+    return np.array(out, float).reshape(-1, 2)
+
+
+def refine_on_image(pts_full: np.ndarray, gray: np.ndarray, half: int) -> np.ndarray:
+    """Move each point vertically to the strongest luminance edge within ±half pixels
+    (parabolic sub-pixel peak); keep it where the image shows no clear edge."""
+    if half <= 0 or gray is None:
+        return pts_full
+    h, w = gray.shape
+    g = gray.astype(np.float32)
+    out = pts_full.copy()
+    for i, (u, v) in enumerate(pts_full):
+        x = int(round(u))
+        y0, y1 = int(round(v)) - half, int(round(v)) + half
+        if x < 0 or x >= w or y0 < 1 or y1 >= h - 1:
+            continue
+        col = g[y0 - 1 : y1 + 2, x]
+        grad = np.abs(col[2:] - col[:-2]) * 0.5  # central differences at y0..y1
+        k = int(np.argmax(grad))
+        if grad[k] < 4.0:  # no edge worth trusting (DN per pixel)
+            continue
+        off = 0.0
+        if 0 < k < len(grad) - 1:
+            a, b, c = grad[k - 1], grad[k], grad[k + 1]
+            den = a - 2 * b + c
+            off = 0.5 * (a - c) / den if den != 0 else 0.0
+        out[i, 1] = y0 + k + off
+    return out
+
+
+def robust_line(
+    pts: np.ndarray, huber: float, rng: np.random.Generator, iters: int = 60
+) -> LineFit | None:
+    """RANSAC on pairs, then Huber IRLS on the consensus set. v = m u + b."""
+    n = len(pts)
+    if n < 3:
+        return None
+    u, v = pts[:, 0], pts[:, 1]
+    best, best_in = None, -1
+    thr = 3.0 * huber
+    for _ in range(iters):
+        i, j = rng.choice(n, 2, replace=False)
+        if abs(u[j] - u[i]) < 1e-9:
+            continue
+        m = (v[j] - v[i]) / (u[j] - u[i])
+        b = v[i] - m * u[i]
+        inl = int(np.sum(np.abs(v - (m * u + b)) / math.sqrt(1 + m * m) < thr))
+        if inl > best_in:
+            best, best_in = (m, b), inl
+    if best is None:
+        return None
+    m, b = best
+    mask = np.abs(v - (m * u + b)) / math.sqrt(1 + m * m) < thr
+    uu, vv = u[mask], v[mask]
+    if len(uu) < 3:
+        return None
+    wts = np.ones(len(uu))
+    for _ in range(5):  # Huber IRLS
+        A = np.stack([uu, np.ones_like(uu)], 1) * np.sqrt(wts)[:, None]
+        m, b = np.linalg.lstsq(A, vv * np.sqrt(wts), rcond=None)[0]
+        r = np.abs(vv - (m * uu + b))
+        wts = np.where(r <= huber, 1.0, huber / np.maximum(r, 1e-12))
+    res = vv - (m * uu + b)
+    return LineFit(
+        float(m), float(b), float(np.sqrt(np.mean(res**2))), len(uu), np.stack([uu, vv], 1)
+    )
+
+
+class SkylineTracker:
+    def __init__(self, camera: PinholeCamera, params: SkylineParams | None = None) -> None:
+        self.cam = camera
+        self.params = params or SkylineParams()
+        self.state = SkylineState()
+
+    def reset(self) -> None:
+        self.state = SkylineState()
+
+    def fit(
+        self, t_ns: int, prob: np.ndarray, gray: np.ndarray | None, rng: np.random.Generator
+    ) -> LineFit | None:
+        p = self.params
+        pts = boundary_samples(prob, p.cols)
+        if len(pts) == 0:
+            return None
+        sx, sy = self.cam.width / prob.shape[1], self.cam.height / prob.shape[0]
+        full = np.stack([pts[:, 0] * sx - 0.5, pts[:, 1] * sy - 0.5], 1)
+        full = refine_on_image(full, gray, p.refine_px)
+        pred = self.predict(t_ns)
+        if pred is not None:  # the constant-rate prediction bounds the search
+            m, b = pred
+            dist = np.abs(full[:, 1] - (m * full[:, 0] + b)) / math.sqrt(1 + m * m)
+            full = full[dist <= p.band_px]
+        fit = robust_line(full, p.huber_px, rng)
+        if fit is None or fit.n < p.min_pts or fit.rms_px > p.max_rms_px:
+            return None
+        if pred is not None:  # the whole fitted line, not just its inliers, must stay in band
+            m, b = pred
+            for u in (0.0, self.cam.width - 1.0):
+                if abs((fit.m - m) * u + fit.b - b) / math.sqrt(1 + m * m) > p.band_px:
+                    return None
+        return fit
+
+    def predict(self, t_ns: int) -> tuple[float, float] | None:
+        h = self.state.history
+        if len(h) < 2:
+            return None
+        (t0, m0, b0), (t1, m1, b1) = h[-2], h[-1]
+        if t1 <= t0:
+            return m1, b1
+        k = (t_ns - t1) / (t1 - t0)
+        return m1 + (m1 - m0) * k, b1 + (b1 - b0) * k
+
+    def set_reference(
+        self,
+        fit: LineFit,
+        roll_rad: float,
+        pitch_rad: float,
+        alt_m: float | None,
+        yaw_rad: float | None = None,
+    ) -> None:
+        self.state.ref = fit.angles(self.cam)
+        self.state.ref_att = (roll_rad, pitch_rad)
+        self.state.ref_alt_m = alt_m
+        self.state.ref_yaw = yaw_rad
+
+    def observe(
+        self,
+        t_ns: int,
+        prob: np.ndarray,
+        gray: np.ndarray | None,
+        rng: np.random.Generator,
+        alt_m: float | None = None,
+        yaw_rad: float | None = None,
+    ) -> SkyObservation:
+        fit = self.fit(t_ns, prob, gray, rng)
+        st = self.state
+        turned = (
+            yaw_rad is not None
+            and st.ref_yaw is not None
+            and abs((yaw_rad - st.ref_yaw + math.pi) % (2 * math.pi) - math.pi)
+            > self.params.max_yaw
+        )
+        if fit is None or st.ref is None or turned:
+            if fit is not None:
+                st.last_fit = fit
+            return SkyObservation(
+                t_ns, "skyline", math.nan, math.nan, math.inf, False, 0 if fit is None else fit.n
+            )
+        st.last_fit = fit
+        st.history = (st.history + [(t_ns, fit.m, fit.b)])[-2:]
+        phi, app = fit.angles(self.cam)
+        roll = st.ref_att[0] + (phi - st.ref[0])
+        pitch = st.ref_att[1] + (app - st.ref[1])
+        if alt_m is not None and st.ref_alt_m is not None:
+            # Climbing by Δh lowers a skyline at distance D by atan(Δh/D), which reads as a
+            # smaller apparent pitch: add it back.
+            pitch += math.atan((alt_m - st.ref_alt_m) / self.params.dist_m)
+        # Variance of slope and offset from the residuals (least-squares covariance).
+        u = fit.points[:, 0]
+        s2 = fit.rms_px**2
+        var_m = s2 / max(float(np.sum((u - u.mean()) ** 2)), 1e-9)
+        var_roll = var_m / (1 + fit.m**2) ** 2
+        var_pitch = (s2 / fit.n) / self.cam.fy**2
+        var = max(var_roll, var_pitch) + self.params.var_floor
+        return SkyObservation(t_ns, "skyline", roll, pitch, var, True, fit.n)

@@ -1,0 +1,158 @@
+"""The vision pipeline of one frame (segmenter → skyline cue) and how it is scheduled.
+
+On hardware it runs in a worker thread (ONNX Runtime releases the GIL) and its result is
+taken at the first tick after it completes. In sim and replay it runs synchronously and its
+result is released FUS_LAT_TICKS ticks later, so a run stays a pure function of
+(scenario, seed, params). Either way each result keeps its frame's capture time.
+"""
+
+from __future__ import annotations
+
+import math
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_app.estimation.geometry import PinholeCamera
+from firmware_app.estimation.segmenter import Segmenter
+from firmware_app.estimation.skyline import LineFit, SkylineTracker
+from firmware_app.params import Param, ParamGroup
+from firmware_app.records import Frame, SkyObservation
+
+CAM_PARAMS = ParamGroup(
+    "CAM_",
+    [
+        Param(
+            "FOVY",
+            float,
+            math.radians(48.8),
+            range=(0.1, 3.0),
+            units="rad",
+            doc="vertical field of view (Raspberry Pi camera v2: 48.8 deg)",
+            reboot=True,
+        ),
+        Param(
+            "REF_LEVEL",
+            float,
+            math.radians(2.0),
+            range=(0.0, 0.5),
+            units="rad",
+            doc="capture the skyline reference only while the IMU says |roll|,|pitch| < this",
+        ),
+        Param(
+            "REF_AFTER_S",
+            float,
+            1.0,
+            range=(0.0, 60.0),
+            units="s",
+            doc="capture the skyline reference no earlier than this after start",
+        ),
+        Param(
+            "REF_IMU",
+            int,
+            0,
+            range=(0, 1),
+            units="",
+            doc="reference attitude: 0 the start is level by procedure (thesis), 1 the IMU's",
+        ),
+    ],
+)
+
+
+@dataclass(frozen=True, slots=True)
+class VisionResult:
+    t_ns: int  # frame capture time
+    skyline: SkyObservation
+    fit: LineFit | None
+    seg_reason: str = ""
+
+
+class VisionPipeline:
+    def __init__(self, segmenter: Segmenter, tracker_params, fovy_rad: float) -> None:
+        self.seg = segmenter
+        self.tracker_params = tracker_params
+        self.fovy = fovy_rad
+        self.tracker: SkylineTracker | None = None
+
+    def _tracker(self, frame: Frame) -> SkylineTracker:
+        h, w = frame.image.shape[:2]
+        if self.tracker is None or (self.tracker.cam.width, self.tracker.cam.height) != (w, h):
+            self.tracker = SkylineTracker(
+                PinholeCamera.from_fovy(self.fovy, w, h), self.tracker_params
+            )
+        return self.tracker
+
+    def process(
+        self,
+        frame: Frame,
+        rng: np.random.Generator,
+        alt_m: float | None,
+        yaw_rad: float | None = None,
+    ) -> VisionResult:
+        import cv2
+
+        trk = self._tracker(frame)
+        mask = self.seg(frame.image)
+        if not mask.valid:
+            obs = SkyObservation(frame.t_ns, "skyline", math.nan, math.nan, math.inf, False)
+            return VisionResult(frame.t_ns, obs, None, mask.reason)
+        gray = cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
+        obs = trk.observe(frame.t_ns, mask.prob, gray, rng, alt_m, yaw_rad)
+        return VisionResult(frame.t_ns, obs, trk.state.last_fit)
+
+
+class VisionScheduler:
+    """Lockstep (declared latency) or threaded (first tick after completion)."""
+
+    def __init__(self, pipeline: VisionPipeline, threaded: bool, latency_ticks: int) -> None:
+        self.pipeline = pipeline
+        self.threaded = threaded
+        self.latency_ticks = latency_ticks
+        self._pending: list[tuple[int, VisionResult]] = []
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="vision") if threaded else None
+        self._future: Future | None = None
+        self.dropped = 0
+        self.errors = 0
+        self.last_error = ""
+
+    def submit(
+        self,
+        tick: int,
+        frame: Frame,
+        rng: np.random.Generator,
+        alt_m: float | None,
+        yaw_rad: float | None = None,
+    ) -> None:
+        if self._pool is not None:
+            if self._future is not None and not self._future.done():
+                self.dropped += 1  # still busy with the previous frame: skip this one
+                return
+            self._future = self._pool.submit(self.pipeline.process, frame, rng, alt_m, yaw_rad)
+            return
+        try:
+            res = self.pipeline.process(frame, rng, alt_m, yaw_rad)
+        except Exception as e:  # a vision failure degrades to IMU-only, never stops the loop
+            self.errors += 1
+            self.last_error = f"{type(e).__name__}: {e}"
+            return
+        self._pending.append((tick + self.latency_ticks, res))
+
+    def released(self, tick: int) -> list[VisionResult]:
+        if self._pool is not None:
+            f = self._future
+            if f is not None and f.done():
+                self._future = None
+                try:
+                    return [f.result()]
+                except Exception as e:
+                    self.errors += 1
+                    self.last_error = f"{type(e).__name__}: {e}"
+            return []
+        out = [r for t, r in self._pending if t <= tick]
+        self._pending = [(t, r) for t, r in self._pending if t > tick]
+        return out
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)

@@ -1,0 +1,52 @@
+import math
+
+import numpy as np
+import pytest
+
+from firmware_app.estimation.fusion import Fusion, GyroHistory, carry_to_now
+from firmware_app.estimation.particle_filter import PfParams
+from firmware_app.records import SkyObservation
+
+
+def test_gyro_history_delta_is_the_rotation_between_two_times():
+    h = GyroHistory()
+    for k in range(100):  # 0.5 rad/s about body x (roll) for 1 s
+        h.add(k * 10_000_000, (0.5, 0.0, 0.0), 0.01)
+    dR = h.delta(20_000_000, 70_000_000)
+    ang = math.acos((np.trace(dR) - 1) / 2)
+    assert ang == pytest.approx(0.5 * 0.05, abs=1e-9)  # 50 ms at 0.5 rad/s
+    assert h.delta(-5_000_000_000, 70_000_000) is None  # older than the history
+
+
+def test_late_measurement_is_carried_to_now():
+    """A camera rolling at 0.3 rad/s; the frame was taken 150 ms ago at roll 0.10 rad.
+    Carried by the gyro, the cue must say 0.10 + 0.3·0.15 = 0.145 rad now."""
+    h = GyroHistory()
+    for k in range(60):
+        h.add(k * 5_000_000, (0.3, 0.0, 0.0), 0.005)
+    t_now, t_frame = 59 * 5_000_000, 29 * 5_000_000
+    r, p = carry_to_now(0.10, 0.02, 0.0, h.delta(t_frame, t_now))
+    assert r == pytest.approx(0.10 + 0.3 * 0.15, abs=1e-6)
+    assert p == pytest.approx(0.02, abs=2e-3)
+
+
+def test_fusion_with_a_late_cue_tracks_a_rolling_camera():
+    rng = np.random.default_rng(0)
+    f = Fusion(PfParams(n=300))
+    rate = 0.2  # rad/s, roll
+    bias = 0.02  # the IMU estimate drifts by 0.02 rad/s
+    lat = 20  # ticks of 5 ms: the cue describes the camera 100 ms ago
+    for k in range(400):
+        t = k * 5_000_000
+        truth = rate * k * 0.005
+        imu_roll = truth + bias * k * 0.005
+        f.on_imu(t, (rate, 0.0, 0.0), 0.005, imu_roll, 0.0, 0.0, rng)
+        if k % 10 == 0 and k >= lat:
+            t_f = (k - lat) * 5_000_000
+            obs = SkyObservation(t_f, "skyline", rate * (k - lat) * 0.005, 0.0, 0.003**2, True)
+            f.on_cues([obs], rng)
+    est = f.estimate()
+    truth = rate * 399 * 0.005
+    assert est.valid and est.roll_rad == pytest.approx(truth, abs=0.01)
+    imu_err = bias * 399 * 0.005
+    assert abs(est.roll_rad - truth) < 0.5 * imu_err  # better than the drifting IMU

@@ -1,0 +1,132 @@
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from firmware_app.estimation.geometry import PinholeCamera
+from firmware_app.estimation.skyline import SkylineTracker, clean_mask
+
+CAM = PinholeCamera.from_fovy(math.radians(48.8), 320, 240)
+SHARED = Path(__file__).resolve().parents[3] / "shared" / "data" / "horizon_uav"
+
+
+def horizon_mask(roll, pitch, eps=0.0, cam=CAM, ss=4):
+    """Sky where the pixel ray points above elevation eps (supersampled, so soft edges)."""
+    h, w = cam.height * ss, cam.width * ss
+    v, u = np.mgrid[0:h, 0:w]
+    u = (u + 0.5) / ss - 0.5
+    v = (v + 0.5) / ss - 0.5
+    # line: (v - cy) = -tan φ (u - cx) - f tan(θ + ε) / cos φ ; sky above it
+    line = -math.tan(roll) * (u - cam.cx) - cam.fy * math.tan(pitch + eps) / math.cos(roll)
+    sky = (v - cam.cy) < line
+    return cv2.resize(sky.astype(np.float32), (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+
+
+def _prob(full, hw=(128, 128)):
+    return cv2.resize(full, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
+
+
+def test_analytic_masks_give_back_roll_and_pitch():
+    rng = np.random.default_rng(0)
+    trk = SkylineTracker(CAM)
+    ref = trk.fit(0, _prob(horizon_mask(0.0, 0.0)), None, rng)
+    trk.set_reference(ref, 0.0, 0.0, None)
+    for k, (r, p) in enumerate([(10, 5), (-25, -8), (40, 12), (3, -15)]):
+        obs = trk.observe(
+            (k + 1) * 50_000_000, _prob(horizon_mask(math.radians(r), math.radians(p))), None, rng
+        )
+        assert obs.valid
+        assert math.degrees(obs.roll_rad) == pytest.approx(r, abs=0.15)
+        assert math.degrees(obs.pitch_rad) == pytest.approx(p, abs=0.15)
+        assert 0 < obs.var_rad2 < 1e-3
+        trk.state.history.clear()  # large jumps between test frames: no prediction
+
+
+def test_clouds_aircraft_and_dark_corners_do_not_break_it():
+    rng = np.random.default_rng(1)
+    trk = SkylineTracker(CAM)
+    trk.set_reference(trk.fit(0, _prob(horizon_mask(0.0, 0.0)), None, rng), 0.0, 0.0, None)
+    full = horizon_mask(math.radians(12), math.radians(4))
+    full[20:40, 150:190] = 0.0  # a dark cloud / aircraft in the sky
+    full[0:15, 0:25] = 0.0  # vignetted corner touching the top edge
+    full[200:215, 60:100] = 1.0  # a bright lake in the ground
+    obs = trk.observe(1, _prob(full), None, rng)
+    assert obs.valid
+    assert math.degrees(obs.roll_rad) == pytest.approx(12, abs=0.3)
+    assert math.degrees(obs.pitch_rad) == pytest.approx(4, abs=0.3)
+
+
+def test_clean_mask_keeps_top_sky_and_main_ground():
+    m = np.zeros((50, 50), bool)
+    m[:20] = True
+    m[5:8, 10:15] = False  # hole in the sky
+    m[40:45, 5:10] = True  # sky blob inside the ground
+    c = clean_mask(m)
+    assert c[:20].all() and not c[20:].any()
+
+
+def test_prediction_band_rejects_a_jump_and_baro_compensation():
+    rng = np.random.default_rng(2)
+    trk = SkylineTracker(CAM)
+    trk.set_reference(
+        trk.fit(0, _prob(horizon_mask(0.0, 0.0, eps=0.02)), None, rng), 0.0, 0.0, 100.0
+    )
+    # The camera climbs 250 m: a skyline at D = 5 km drops by atan(250/5000).
+    drop = math.atan(250.0 / trk.params.dist_m)
+    obs = trk.observe(1, _prob(horizon_mask(0.0, 0.0, eps=0.02 - drop)), None, rng, alt_m=350.0)
+    assert abs(obs.pitch_rad) < 2e-3  # compensated: the camera did not pitch
+    # Frames at a steady 2°/s roll; then a mask whose line jumps by 30° is outside the band.
+    for k in range(3):
+        trk.observe(10 + k, _prob(horizon_mask(math.radians(0.1 * k), 0.0, eps=0.02)), None, rng)
+    bad = trk.observe(13, _prob(horizon_mask(math.radians(30.0), 0.0, eps=0.02)), None, rng)
+    assert not bad.valid
+
+
+def test_no_horizon_is_invalid():
+    rng = np.random.default_rng(3)
+    trk = SkylineTracker(CAM)
+    trk.set_reference(trk.fit(0, _prob(horizon_mask(0.0, 0.0)), None, rng), 0.0, 0.0, None)
+    assert not trk.observe(1, np.ones((128, 128), np.float32), None, rng).valid
+    assert not trk.observe(2, np.zeros((128, 128), np.float32), None, rng).valid
+
+
+def test_refinement_on_the_full_resolution_image():
+    rng = np.random.default_rng(4)
+    trk = SkylineTracker(CAM)
+    full = horizon_mask(math.radians(7), math.radians(3))
+    gray = (60 + 150 * full).astype(np.uint8)  # bright sky, dark ground
+    coarse = _prob(full, (32, 32))  # a very coarse mask
+    f1 = trk.fit(0, coarse, None, rng)
+    f2 = trk.fit(0, coarse, gray, rng)
+    truth = -math.tan(math.radians(7))
+    assert abs(f2.m - truth) <= abs(f1.m - truth) + 1e-3
+    assert abs(math.degrees(math.atan(f2.m) - math.atan(truth))) < 0.3
+
+
+@pytest.mark.skipif(not SHARED.exists(), reason="../shared/data/horizon_uav is absent")
+def test_real_horizon_uav_ground_truth_masks_geometry():
+    """Skyline roll on the real test split's ground-truth masks, against atan(slope)."""
+    names = json.loads((SHARED / "split.json").read_text())["test"]
+    labels = {}
+    for line in (SHARED / "label.csv").read_text().splitlines()[1:]:
+        f, s, o = line.split(",")
+        labels[f] = float(s)
+    rng = np.random.default_rng(0)
+    errs = []
+    for n in names:
+        m = cv2.imread(
+            str(SHARED / "masks" / "sky" / (Path(n).stem + ".png")), cv2.IMREAD_GRAYSCALE
+        )
+        h, w = m.shape
+        cam = PinholeCamera.from_fovy(math.radians(60), w, h)
+        trk = SkylineTracker(cam)
+        fit = trk.fit(0, (m > 127).astype(np.float32), None, rng)
+        if fit is None:
+            errs.append(90.0)
+            continue
+        errs.append(abs(math.degrees(math.atan(fit.m) - math.atan(labels[n]))))
+    errs = np.array(errs)
+    assert np.median(errs) <= 0.3, (np.median(errs), errs.mean(), np.percentile(errs, 90))
