@@ -18,7 +18,9 @@ from sim.hil import run_scenario  # noqa: E402
 from sim.scenario import load_scenario  # noqa: E402
 
 
-def one(width: int | None, height: int | None, duration: float) -> dict:
+def one(width: int | None, height: int | None, duration: float, vision: bool) -> dict:
+    from firmware_app.app import build_param_table
+
     from dataclasses import replace
 
     sc = load_scenario("demo")
@@ -40,8 +42,14 @@ def one(width: int | None, height: int | None, duration: float) -> dict:
     camdev.CameraEmulator.capture = timed
     with tempfile.TemporaryDirectory() as d:  # with logging, as `make run` does
         try:
+            table = build_param_table()
+            table.set_now("FUS_VISION", int(vision), "bench")
             s = run_scenario(
-                sc, log_path=Path(d) / "b.mcap", duration_s=duration, camera=width is not None
+                sc,
+                table,
+                log_path=Path(d) / "b.mcap",
+                duration_s=duration,
+                camera=width is not None,
             )
         finally:
             camdev.CameraEmulator.capture = orig
@@ -59,8 +67,15 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     rows = {}
-    for label, w, h in (("no camera", None, None), ("320x240", 320, 240), ("640x480", 640, 480)):
-        runs = [one(w, h, args.duration) for _ in range(args.repeats)]
+    configs = (
+        ("no camera", None, None, False),
+        ("320x240", 320, 240, False),
+        ("320x240+vision", 320, 240, True),
+        ("640x480", 640, 480, False),
+        ("640x480+vision", 640, 480, True),
+    )
+    for label, w, h, vis in configs:
+        runs = [one(w, h, args.duration, vis) for _ in range(args.repeats)]
         rtf = statistics.median(r["rtf"] for r in runs)
         cam_share = statistics.median(r["camera_s"] / r["wall_s"] for r in runs)
         rows[label] = {
