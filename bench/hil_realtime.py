@@ -19,9 +19,9 @@ from sim.scenario import load_scenario  # noqa: E402
 
 
 def one(width: int | None, height: int | None, duration: float, vision: bool) -> dict:
-    from firmware_app.app import build_param_table
-
     from dataclasses import replace
+
+    from firmware_app.app import build_param_table
 
     sc = load_scenario("demo")
     cam = sc.camera if width is None else replace(sc.camera, width=width, height=height)
