@@ -243,6 +243,15 @@ class GimbalApp:
             )
         )
         self.sys = self.params.snapshot("SYS_")
+        if getattr(self, "fusion", None) is not None:  # vision tunables apply live too
+            self.fusion.pf.params = self.params.snapshot("PF_")
+            self.fusion.params = self.params.snapshot("FUS_")
+        if getattr(self, "vision", None) is not None:
+            pipe = self.vision.pipeline
+            pipe.tracker_params = self.params.snapshot("SKY_")
+            if pipe.tracker is not None:
+                pipe.tracker.params = pipe.tracker_params
+            pipe.seg.params = self.params.snapshot("SEG_")
         self._param_version = self.params.version
 
     def set_mode(self, mode: str) -> None:

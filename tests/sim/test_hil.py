@@ -232,3 +232,28 @@ def test_vision_runs_in_the_loop_and_a_missing_model_degrades_to_imu(tmp_path, m
     summ = run_scenario(sc, log_path=log2, duration_s=1.0)
     assert any(n.startswith("vision disabled: segmenter model not found") for n in summ.notes)
     assert not read_log(log2).topic("/estimate/fusion") and read_log(log2).topic("/estimate/imu")
+
+
+def test_param_change_applies_at_a_tick_boundary_and_is_logged(tmp_path):
+    from firmware_app.app import GimbalApp, build_param_table
+    from firmware_app.board import BoardConfig, make_board
+    from firmware_app.flightlog import FlightLogWriter
+
+    sc = load_scenario("gentle")
+    board = make_board("sim", BoardConfig(scenario=sc, camera=False))
+    table = build_param_table()
+    log = FlightLogWriter(tmp_path / "p.mcap")
+    app = GimbalApp(board, table, log)
+    try:
+        app.step(6)
+        table.request_set("PF_N", 200, "test")
+        table.request_set("CTL_SLEW", 1.0, "test")
+        assert app.fusion.pf.params.n == 400 and app.controller.params.slew_rad_s == 4.0
+        board.clock.set_ns(35_000_000)
+        app.step(7)
+        assert app.fusion.pf.params.n == 200 and app.controller.params.slew_rad_s == 1.0
+    finally:
+        app.close()
+        board.close()
+    ev = [m.data for m in read_log(tmp_path / "p.mcap").topic("/params/events")]
+    assert [(e["name"], e["new"]) for e in ev] == [("PF_N", 200), ("CTL_SLEW", 1.0)]

@@ -25,6 +25,8 @@ class TrainConfig:
     synth_images: int = 3000
     synth_seed: int = 0
     synth_val_frac: float = 0.1
+    extra_synth_dirs: list[str] = field(default_factory=list)  # more rendered sets (train only)
+    init_weights: str = ""  # start from these weights (a previous run's final.pt)
     # real fine-tuning data: Horizon-UAV layout, restricted to one split list
     real_root: str = DEFAULT_REAL_ROOT
     real_split: str = "finetune"  # never "test"

@@ -35,7 +35,7 @@ class SynthSpec:
     p_no_horizon: float = 0.04
 
 
-def _world(rng: np.random.Generator, idx: int):
+def _world(rng: np.random.Generator, idx: int, p_water: float = 0.3):
     from sim.terrain import WorldConfig
 
     sun_el = float(rng.choice([rng.uniform(-5, 12), rng.uniform(12, 70)], p=[0.2, 0.8]))
@@ -46,7 +46,7 @@ def _world(rng: np.random.Generator, idx: int):
         haze=float(rng.uniform(0.0, 0.6)),
         sun_elevation_deg=sun_el,
         sun_azimuth_deg=float(rng.uniform(0, 360)),
-        water=bool(rng.random() < 0.3),
+        water=bool(rng.random() < p_water),
         ground=str(rng.choice(["grass", "desert", "snow"], p=[0.7, 0.2, 0.1])),
         overcast=float(rng.choice([0.0, rng.uniform(0.2, 1.0)], p=[0.65, 0.35])),
         ground_tint=tuple(float(v) for v in rng.uniform(0.8, 1.2, 3)),
@@ -79,7 +79,7 @@ def render_synthetic(
         bar = tqdm(total=spec.n_images, desc="render", unit="img")
     i = 0
     for w in range(n_worlds):
-        wc = _world(rng, w)
+        wc = _world(rng, w, spec.p_water)
         scene, heights, elev = build_scene(wc, cache)
         m = mujoco.MjModel.from_xml_path(str(scene))
         m.hfield_data[:] = heights.ravel().astype(np.float32)

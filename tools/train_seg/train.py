@@ -51,7 +51,11 @@ def synth_arrays(cfg: TrainConfig):
         render_synthetic(d, spec)
     x, y = load_arrays(list_pairs(d), cfg.input_hw)
     n_val = max(1, int(len(x) * cfg.synth_val_frac))
-    return (x[:-n_val], y[:-n_val]), (x[-n_val:], y[-n_val:])
+    tx, ty = x[:-n_val], y[:-n_val]
+    for extra in cfg.extra_synth_dirs:
+        ex, ey = load_arrays(list_pairs(extra), cfg.input_hw)
+        tx, ty = np.concatenate([tx, ex]), np.concatenate([ty, ey])
+    return (tx, ty), (x[-n_val:], y[-n_val:])
 
 
 def to_tensor(x: np.ndarray, cfg: TrainConfig) -> torch.Tensor:
@@ -107,6 +111,8 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
     if real_names:
         rx, ry = load_arrays(list_pairs(cfg.real_root, real_names), cfg.input_hw)
     model = SkySegNet().to(device)
+    if cfg.init_weights:
+        model.load_state_dict(torch.load(cfg.init_weights, map_location=device))
     state = {"phase": "synth", "epoch": 0, "history": [], "train_s": 0.0}
     ckpt = out / "ckpt_last.pt"
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
