@@ -191,8 +191,8 @@ def test_shipped_model_on_held_out_synthetic_images(held_out):
 
 @pytest.mark.xfail(
     strict=True,
-    reason="open (issue 4): lakes that reflect the sky and views "
-    "with no horizon keep the full held-out set at ~0.956",
+    reason="open (issue 4): lakes that reflect the sky keep the full held-out set at "
+    "0.975 (frames without a lake: 0.993)",
 )
 def test_shipped_model_reaches_098_on_every_held_out_frame(held_out):
     res, _ = held_out
