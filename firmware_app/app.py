@@ -21,6 +21,7 @@ from firmware_app.control.gimbal_controller import (
     GimbalController,
 )
 from firmware_app.estimation import fusion as fusion_mod
+from firmware_app.estimation import ground_plane as gnd_mod
 from firmware_app.estimation import particle_filter as pf_mod
 from firmware_app.estimation import segmenter as seg_mod
 from firmware_app.estimation import skyline as sky_mod
@@ -143,6 +144,7 @@ def param_groups() -> list[ParamGroup]:
         CAM_PARAMS,
         seg_mod.PARAMS,
         sky_mod.PARAMS,
+        gnd_mod.PARAMS,
         pf_mod.PARAMS,
         fusion_mod.PARAMS,
     ]
