@@ -184,6 +184,10 @@ class GimbalApp:
         self.scheduler = Scheduler(TASKS, timer=timer)
         self.madgwick = Madgwick()
         self.controller = GimbalController()
+        self.fusion = fusion_mod.Fusion(params.snapshot("PF_"), params.snapshot("FUS_"))
+        self.vision = None
+        self._vision_errors_seen = 0
+        self._last_gyro = (0.0, 0.0, 0.0)
         self._param_version = -1
         self._refresh_params()
         mode = mode if mode is not None else MODES[self.params.get("CTL_MODE")]
@@ -206,11 +210,6 @@ class GimbalApp:
         self._record: LoopRecord | None = None
         self._start_ns: int | None = None
         self.rng = board.rng
-        self.vision = None
-        self.fusion = fusion_mod.Fusion(
-            self.params.snapshot("PF_"),
-            self.params.snapshot("FUS_"),
-        )
         if board.camera is not None and self.params.get("FUS_VISION"):
             self._start_vision()
 
@@ -245,10 +244,10 @@ class GimbalApp:
             )
         )
         self.sys = self.params.snapshot("SYS_")
-        if getattr(self, "fusion", None) is not None:  # vision tunables apply live too
-            self.fusion.pf.params = self.params.snapshot("PF_")
-            self.fusion.params = self.params.snapshot("FUS_")
-        if getattr(self, "vision", None) is not None:
+        # The filter and vision tunables apply live too.
+        self.fusion.pf.params = self.params.snapshot("PF_")
+        self.fusion.params = self.params.snapshot("FUS_")
+        if self.vision is not None:
             pipe = self.vision.pipeline
             pipe.tracker_params = self.params.snapshot("SKY_")
             if pipe.tracker is not None:
@@ -323,7 +322,7 @@ class GimbalApp:
         if self.vision is None:
             return
         self.fusion.on_imu(s.t_ns, s.gyro_rad_s, dt, roll, pitch, yaw, self.rng)
-        if self.vision.errors != getattr(self, "_vision_errors_seen", 0):
+        if self.vision.errors != self._vision_errors_seen:
             self._vision_errors_seen = self.vision.errors
             if self.vision.errors in (1, 10, 100) or self.vision.errors % 1000 == 0:
                 self._message(f"vision error #{self.vision.errors}: {self.vision.last_error}")
@@ -412,7 +411,7 @@ class GimbalApp:
         valid = self._imu_valid() and est is not None
         jr = self.status.servo.roll_rad if self.status.servo else math.nan
         jp = self.status.servo.pitch_rad if self.status.servo else math.nan
-        gyro = getattr(self, "_last_gyro", (0.0, 0.0, 0.0))
+        gyro = self._last_gyro
         cmd = self.controller.step(
             self._tick_t_ns,
             1.0 / self.scheduler.base_hz,

@@ -75,6 +75,7 @@ class SimWorld:
         self.servo_direction = (1, 1)
         self.dxl = DynamixelBusEmulator(self.servos)
         self.pty: PtyBridge | None = None
+        self._inproc_port: SimPortHandler | None = None
         if sim_bus == "pty":
             self.pty = PtyBridge(self.dxl)
         elif sim_bus != "inproc":
@@ -106,7 +107,7 @@ class SimWorld:
         )
 
     def _port(self) -> SimPortHandler:
-        if not hasattr(self, "_inproc_port"):
+        if self._inproc_port is None:
             self._inproc_port = SimPortHandler(self.dxl)
         return self._inproc_port
 
