@@ -44,16 +44,69 @@ def cmd_params(a: argparse.Namespace) -> int:
     return 0
 
 
+def _mavlink_settings(a: argparse.Namespace) -> tuple[str | None, bytes | None]:
+    """Link URL and signing key: the command line wins over the config's [mavlink] table."""
+    from firmware_app.params import ConfigError, read_settings
+    from firmware_app.telemetry.mavlink_gimbal import signing_key_from_config
+
+    cfg = read_settings(a.params).get("mavlink", {}) if a.params else {}
+    unknown = sorted(set(cfg) - {"url", "signing_key"})
+    if unknown:
+        raise ConfigError(a.params, [f"[mavlink]: unknown setting {k!r}" for k in unknown])
+    url = a.mavlink if a.mavlink is not None else cfg.get("url")
+    key = None
+    raw = a.mavlink_key if a.mavlink_key is not None else cfg.get("signing_key")
+    if raw is not None:
+        if not isinstance(raw, str):
+            raise CliError("[mavlink] signing_key must be a string", EXIT_CONFIG)
+        if raw.startswith("@"):
+            try:
+                raw = Path(raw[1:]).read_text(encoding="utf-8")
+            except OSError as e:
+                raise CliError(f"signing key file: {e}", EXIT_CONFIG) from None
+        try:
+            key = signing_key_from_config(raw)
+        except ValueError as e:
+            raise CliError(str(e), EXIT_CONFIG) from None
+        if url is None:
+            raise CliError("a signing key was given but no MAVLink link", EXIT_CONFIG)
+    if url is not None and url.lower() == "none":
+        url = None
+    return url, key
+
+
+def _open_mavlink(url: str | None):
+    if url is None:
+        return None
+    from firmware_app.telemetry.links import LinkError, open_link
+
+    try:
+        return open_link(url)
+    except LinkError as e:
+        raise CliError(str(e), EXIT_CONFIG) from None
+
+
 def cmd_run(a: argparse.Namespace) -> int:
     table = _params(a.params)
+    url, key = _mavlink_settings(a)
     for p in (a.log, a.report, a.plot):
         if p:
             Path(p).parent.mkdir(parents=True, exist_ok=True)
     if a.board == "hw":
         from firmware_app.board import BoardConfig
         from firmware_app.runner import run_hw
+        from firmware_app.telemetry.links import DEFAULT_URL
 
-        res = run_hw(table, BoardConfig(seed=a.seed or 0), a.log, a.duration)
+        link = _open_mavlink(url if a.mavlink is not None or url else DEFAULT_URL)
+        res = run_hw(
+            table,
+            BoardConfig(seed=a.seed or 0),
+            a.log,
+            a.duration,
+            mavlink=link,
+            signing_key=key,
+            config_path=a.params,
+        )
         print(json.dumps(res))
         return 0
     if a.board != "sim":
@@ -84,6 +137,10 @@ def cmd_run(a: argparse.Namespace) -> int:
         sim_bus=a.sim_bus,
         imu_bus=a.imu_bus,
         progress=progress,
+        mavlink=_open_mavlink(url),
+        signing_key=key,
+        realtime=a.realtime,
+        config_path=a.params,
     )
     if progress:
         sys.stderr.write("\n")
@@ -171,6 +228,26 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--report", help="write the evaluate JSON here")
     r.add_argument("--plot", help="write the evaluate plot (PNG) here")
     r.add_argument("--quiet", action="store_true")
+    r.add_argument(
+        "--mavlink",
+        nargs="?",
+        const="udpout:127.0.0.1:14550",
+        metavar="URL",
+        help="MAVLink link: udpout:HOST:PORT (default udpout:127.0.0.1:14550, where QGC "
+        "listens), udpin:HOST:PORT, /dev/NAME:BAUD, or none. Sim: off unless given; "
+        "hw: on by default",
+    )
+    r.add_argument(
+        "--mavlink-key",
+        metavar="KEY",
+        help="MAVLink 2 signing key: 64 hex digits, a passphrase (SHA-256), or @FILE; "
+        "overrides [mavlink] signing_key in --params",
+    )
+    r.add_argument(
+        "--realtime",
+        action="store_true",
+        help="sim: pace lockstep to the wall clock (true telemetry rates for a GCS)",
+    )
     r.set_defaults(func=cmd_run)
 
     e = sub.add_parser("evaluate", help="score a sim log against truth")

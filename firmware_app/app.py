@@ -1,8 +1,9 @@
 """GimbalApp: the only place that wires estimation, control and telemetry together.
 
 Each 200 Hz tick: apply pending parameter changes (tick boundary), then run the task table
-in its fixed order (imu, baro, camera, control, telemetry, log). Vision and MAVLink land in
-issues 4-6; until then the camera task captures and logs decimated frames only.
+in its fixed order (imu, baro, camera, control, telemetry, log). The telemetry task (50 Hz)
+checks health and, when a link is attached (`attach_mavlink`), runs the MAVLink endpoint:
+commands it accepts arrive through `command()` and take effect on the next control tick.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ TASKS = (
     Task("baro", 25, 400),
     Task("camera", 20, 1500),
     Task("control", 200, 1200),
-    Task("telemetry", 20, 500),
+    Task("telemetry", 50, 2500),
     Task("log", 200, 600),
 )
 
@@ -70,7 +71,14 @@ SYS_PARAMS = ParamGroup(
             units="",
             doc="log one camera frame in N (0: none)",
         ),
-        Param("SYSID", int, 1, range=(1, 255), units="", doc="MAVLink system id (issue 6)"),
+        Param(
+            "SYSID",
+            int,
+            1,
+            range=(1, 255),
+            units="",
+            doc="MAVLink system id (an autopilot's is adopted, MAV_ADOPT_SYSID)",
+        ),
     ],
 )
 SRV_PARAMS = ParamGroup(
@@ -133,6 +141,7 @@ SRV_PARAMS = ParamGroup(
 
 def param_groups() -> list[ParamGroup]:
     """Every declared parameter group, in the fixed order that gives MAVLink indices."""
+    from firmware_app.telemetry.mavlink_gimbal import PARAMS as MAV_PARAMS
     from firmware_app.vision import CAM_PARAMS
 
     return [
@@ -147,6 +156,7 @@ def param_groups() -> list[ParamGroup]:
         gnd_mod.PARAMS,
         pf_mod.PARAMS,
         fusion_mod.PARAMS,
+        MAV_PARAMS,
     ]
 
 
@@ -207,9 +217,13 @@ class GimbalApp:
         }
         self._tick_t_ns = 0
         self._tick = 0
+        self._reported_health = 0
         self._record: LoopRecord | None = None
         self._start_ns: int | None = None
         self.rng = board.rng
+        self.mavlink = None
+        self.config_path: str | None = None  # where a MAVLink "save parameters" writes
+        self.commands: list[tuple[int, str, float, float, str]] = []
         if board.camera is not None and self.params.get("FUS_VISION"):
             self._start_vision()
 
@@ -261,6 +275,53 @@ class GimbalApp:
         if mode != self.status.mode:
             self._message(f"mode {self.status.mode} -> {mode}")
             self.status.mode = mode
+
+    # ----- MAVLink side ----------------------------------------------------------------------
+    def attach_mavlink(self, transport, signing_key: bytes | None = None) -> None:
+        from firmware_app.clock import wall_time_s
+        from firmware_app.telemetry.mavlink_gimbal import MavlinkGimbal
+
+        self.mavlink = MavlinkGimbal(
+            transport, self, signing_key, wall_time_s() if signing_key else None
+        )
+
+    @property
+    def last_gyro(self) -> tuple[float, float, float]:
+        return self._last_gyro
+
+    def command(self, mode: str, roll_rad: float, pitch_rad: float, source: str) -> None:
+        """A mode and setpoint from outside (MAVLink); applies from the next control tick.
+        In `stabilize` the setpoint is the camera's roll/pitch to the horizon, in `hold`
+        the joint angles (follow the vehicle)."""
+        if mode not in MODES or not (math.isfinite(roll_rad) and math.isfinite(pitch_rad)):
+            raise ValueError(f"bad command {mode!r} {roll_rad!r} {pitch_rad!r}")
+        self.set_mode(mode)
+        new = (float(roll_rad), float(pitch_rad))
+        if new != self.setpoint:
+            self.setpoint = new
+            self.commands.append((self._tick_t_ns, mode, new[0], new[1], source))
+            if self.log is not None:
+                self.log.write_json(
+                    "/telemetry/command",
+                    "GimbalCommand",
+                    {
+                        "t_ns": self._tick_t_ns,
+                        "mode": mode,
+                        "roll_rad": new[0],
+                        "pitch_rad": new[1],
+                        "source": source,
+                    },
+                    self._tick_t_ns,
+                )
+
+    def note(self, text: str) -> None:
+        self._message(text)
+
+    def save_params(self) -> str | None:
+        if self.config_path is None:
+            return None
+        self.params.save_toml(self.config_path)
+        return self.config_path
 
     def _message(self, text: str) -> None:
         self.status.messages.append(text)
@@ -442,8 +503,18 @@ class GimbalApp:
         if b.camera is not None and self.status.control_source != "fusion":
             h |= HEALTH_VISION
         if h != self.status.health:
-            self._message(f"health 0x{self.status.health:02X} -> 0x{h:02X}")
             self.status.health = h
+            self._message(f"health 0x{self._reported_health:02X} -> 0x{h:02X}")
+            self._reported_health = h
+        if self.mavlink is not None:
+            from firmware_app.clock import wall_time_s
+
+            self.mavlink.tick(self._tick_t_ns, wall_time_s() if self.mavlink.signing else None)
+            if self.log is not None and self._tick % (self.scheduler.base_hz) == 0:
+                c = self.mavlink.counters.as_dict()
+                c["t_ns"] = self._tick_t_ns
+                c["sysid"] = self.mavlink.sysid
+                self.log.write_json("/telemetry/mavlink", "MavlinkCounters", c, self._tick_t_ns)
 
     def _task_log(self) -> None:
         rec = self._make_record(self.scheduler.due(self._tick))
@@ -454,6 +525,8 @@ class GimbalApp:
     def close(self) -> None:
         if self.vision is not None:
             self.vision.close()
+        if self.mavlink is not None:
+            self.mavlink.close()
         if self.log is not None:
             stats = self.scheduler.stats()
             self.log.write("/loop/stats", stats, log_time_ns=self._tick_t_ns)

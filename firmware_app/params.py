@@ -28,6 +28,9 @@ from firmware_app.records import ParamEvent
 MAX_NAME_LEN = 16  # MAVLink PARAM_VALUE.param_id is char[16]
 MAV_PARAM_TYPE_INT32 = 6
 MAV_PARAM_TYPE_REAL32 = 9
+# Config-file tables that are settings, not parameters: kept verbatim, never served over
+# MAVLink (a signing key must not be readable by PARAM_REQUEST_LIST).
+SETTINGS_TABLES = ("mavlink",)
 
 
 class ParamError(ValueError):
@@ -227,6 +230,8 @@ class ParamTable:
         problems: list[str] = []
         prefixes = {g.prefix.rstrip("_"): g.prefix for g in self._groups}
         for key, value in data.items():
+            if key in SETTINGS_TABLES:
+                continue
             if isinstance(value, dict):
                 if key not in prefixes:
                     problems.append(f"unknown parameter group [{key}]")
@@ -248,11 +253,15 @@ class ParamTable:
         return [self.set_now(n, v, source) for n, v in checked]
 
     def save_toml(self, path: str | os.PathLike[str]) -> None:
-        """Write every non-default value, atomically (temp file + rename)."""
+        """Write every non-default value, atomically (temp file + rename). Settings tables
+        already in the file (`[mavlink]`) are kept."""
         import tomli_w
 
-        changed = {n: v for n, v in self._values.items() if v != self._specs[n].default}
+        changed: dict[str, Any] = {
+            n: v for n, v in self._values.items() if v != self._specs[n].default
+        }
         p = Path(path)
+        changed.update(read_settings(p))
         fd, tmp = tempfile.mkstemp(dir=p.parent if str(p.parent) else ".", prefix=p.name)
         try:
             with os.fdopen(fd, "wb") as f:
@@ -277,6 +286,24 @@ class ParamTable:
                 f"{p.units} | {'yes' if p.reboot else ''} | {p.doc} |"
             )
         return "\n".join(lines) + "\n"
+
+
+def read_settings(path: str | os.PathLike[str]) -> dict[str, dict[str, Any]]:
+    """The settings tables of a config file ({} if the file is absent)."""
+    p = Path(path)
+    if not p.exists():
+        return {}
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(str(p), [f"not valid TOML: {e}"]) from None
+    out = {}
+    for k in SETTINGS_TABLES:
+        if k in data:
+            if not isinstance(data[k], dict):
+                raise ConfigError(str(p), [f"[{k}] must be a table"])
+            out[k] = data[k]
+    return out
 
 
 def _coerce(name: str, p: Param, value: Any) -> Any:

@@ -19,13 +19,22 @@ TICK_NS = 1_000_000_000 // BASE_RATE_HZ
 
 
 def run_hw(
-    params: ParamTable, cfg: BoardConfig, log_path: str | None, duration_s: float | None
+    params: ParamTable,
+    cfg: BoardConfig,
+    log_path: str | None,
+    duration_s: float | None,
+    mavlink=None,
+    signing_key: bytes | None = None,
+    config_path: str | None = None,
 ) -> dict:
     """Real-time loop on MonotonicClock. SIGTERM/SIGINT end it cleanly: the log is finalised
-    and the servos' torque turned off."""
+    and the servos' torque turned off. `mavlink` is an open telemetry transport."""
     board = make_board("hw", cfg)
     log = FlightLogWriter(log_path, metadata={"board": "hw"}) if log_path else None
     app = GimbalApp(board, params, log, timer=perf_ns)
+    app.config_path = config_path
+    if mavlink is not None:
+        app.attach_mavlink(mavlink, signing_key)
     stop = {"flag": False}
 
     def _stop(signum: int, frame: Any) -> None:

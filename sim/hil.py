@@ -214,9 +214,20 @@ def run_scenario(
     imu_bus: str = "i2c",
     truth_every: int = 2,
     progress=None,
+    mavlink=None,
+    signing_key: bytes | None = None,
+    realtime: bool = False,
+    config_path: str | None = None,
+    on_tick=None,
 ) -> RunSummary:
     """Run one scenario in lockstep and write its flight log. Deterministic given
-    (scenario, seed, params): only the /loop/stats channel holds wall-clock timings."""
+    (scenario, seed, params) and no MAVLink peer: only the /loop/stats channel holds
+    wall-clock timings.
+
+    `mavlink` is a telemetry transport (or a link URL) for the gimbal's MAVLink endpoint.
+    `realtime` paces lockstep to the wall clock, so a ground station sees true rates;
+    without it the sim runs as fast as it can and telemetry rates are in sim time.
+    `on_tick(tick, app, world)` runs after each tick (tests drive peers with it)."""
     from dataclasses import replace
 
     from firmware_app.app import GimbalApp, build_param_table
@@ -264,13 +275,28 @@ def run_scenario(
             log.write_json("/params/initial", "Param", {"name": name, "value": value}, 0)
     sp = (math.radians(scenario.control.roll_deg), math.radians(scenario.control.pitch_deg))
     app = GimbalApp(board, table, log, mode=scenario.control.mode, setpoint_rad=sp, timer=perf_ns)
+    app.config_path = config_path
+    if mavlink is not None:
+        if isinstance(mavlink, str):
+            from firmware_app.telemetry.links import open_link
+
+            mavlink = open_link(mavlink)
+        app.attach_mavlink(mavlink, signing_key)
+    pacer = None
+    if realtime:
+        from firmware_app.clock import MonotonicClock
+
+        pacer = MonotonicClock(spin_ns=0)  # sleep only: the sim need not be µs-exact
     # Boot took sim time (driver init waits): bring physics up to the first tick after it.
     first_tick = -(-board.boot_ns // TICK_NS)
     world.advance(first_tick * STEPS_PER_TICK)
     total = n_ticks(scenario.duration_s)
     t0 = perf_ns()
+    pace0 = pacer.now_ns() if pacer is not None else 0
     try:
         for tick in range(first_tick, total):
+            if pacer is not None:
+                pacer.sleep_until_ns(pace0 + (tick - first_tick) * TICK_NS)
             n_events = len(faults.log)
             faults.update(world.t_ns)
             if log is not None:
@@ -283,6 +309,8 @@ def run_scenario(
             if log is not None and tick % truth_every == 0:
                 log.write("/sim/truth", world.truth_sample())
             world.advance()
+            if on_tick is not None:
+                on_tick(tick, app, world)
             if progress is not None and tick % 200 == 0:
                 progress(tick, total)
     finally:

@@ -203,7 +203,10 @@ class GimbalController:
 
     def _target(self, mode, dt_s, est_roll, est_pitch, gyro, jr, jp, roll_sp, pitch_sp):
         p = self.params
-        if mode in ("hold", "neutral"):
+        if mode == "hold":  # follow the vehicle: the setpoint is the joint angles
+            ok = math.isfinite(roll_sp) and math.isfinite(pitch_sp)
+            return (roll_sp, pitch_sp) if ok else (0.0, 0.0)
+        if mode == "neutral":
             return 0.0, 0.0
         if mode == "retract":
             return 0.0, p.retract_pitch
