@@ -115,7 +115,6 @@ def cmd_run(a: argparse.Namespace) -> int:
         raise CliError(
             "--board sim needs --scenario FILE (or a name from sim/scenarios)", EXIT_CONFIG
         )
-    from sim.hil import run_scenario
     from sim.scenario import load_scenario
 
     sc = load_scenario(a.scenario)
@@ -127,21 +126,20 @@ def cmd_run(a: argparse.Namespace) -> int:
         def progress(i: int, n: int) -> None:
             sys.stderr.write(f"\r{sc.name}: {100 * i / max(n, 1):5.1f} %")
 
-    summ = run_scenario(
-        sc,
-        table,
-        log,
-        seed=a.seed,
-        duration_s=a.duration,
-        camera=False if a.no_camera else None,
-        sim_bus=a.sim_bus,
-        imu_bus=a.imu_bus,
-        progress=progress,
-        mavlink=_open_mavlink(url),
-        signing_key=key,
-        realtime=a.realtime,
-        config_path=a.params,
-    )
+    import signal
+
+    stop = {"flag": False}
+
+    def _stop(signum, frame) -> None:
+        stop["flag"] = True
+
+    old = signal.signal(signal.SIGTERM, _stop)
+    try:
+        summ = _run_sim(sc, table, log, a, progress, url, key, lambda: stop["flag"])
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    if stop["flag"]:
+        print(f"{sc.name}: stopped by SIGTERM", file=sys.stderr)
     if progress:
         sys.stderr.write("\n")
     print(
@@ -161,6 +159,27 @@ def cmd_run(a: argparse.Namespace) -> int:
             plot_log(log, a.plot)
             print(f"plot {a.plot}", file=sys.stderr)
     return 0
+
+
+def _run_sim(sc, table, log, a, progress, url, key, should_stop):
+    from sim.hil import run_scenario
+
+    return run_scenario(
+        sc,
+        table,
+        log,
+        seed=a.seed,
+        duration_s=a.duration,
+        camera=False if a.no_camera else None,
+        sim_bus=a.sim_bus,
+        imu_bus=a.imu_bus,
+        progress=progress,
+        mavlink=_open_mavlink(url),
+        signing_key=key,
+        realtime=a.realtime,
+        config_path=a.params,
+        should_stop=should_stop,
+    )
 
 
 def cmd_evaluate(a: argparse.Namespace) -> int:

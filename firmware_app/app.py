@@ -295,9 +295,10 @@ class GimbalApp:
         the joint angles (follow the vehicle)."""
         if mode not in MODES or not (math.isfinite(roll_rad) and math.isfinite(pitch_rad)):
             raise ValueError(f"bad command {mode!r} {roll_rad!r} {pitch_rad!r}")
+        changed_mode = mode != self.status.mode
         self.set_mode(mode)
         new = (float(roll_rad), float(pitch_rad))
-        if new != self.setpoint:
+        if new != self.setpoint or changed_mode:
             self.setpoint = new
             self.commands.append((self._tick_t_ns, mode, new[0], new[1], source))
             if self.log is not None:

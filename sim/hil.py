@@ -219,6 +219,7 @@ def run_scenario(
     realtime: bool = False,
     config_path: str | None = None,
     on_tick=None,
+    should_stop=None,
 ) -> RunSummary:
     """Run one scenario in lockstep and write its flight log. Deterministic given
     (scenario, seed, params) and no MAVLink peer: only the /loop/stats channel holds
@@ -227,7 +228,8 @@ def run_scenario(
     `mavlink` is a telemetry transport (or a link URL) for the gimbal's MAVLink endpoint.
     `realtime` paces lockstep to the wall clock, so a ground station sees true rates;
     without it the sim runs as fast as it can and telemetry rates are in sim time.
-    `on_tick(tick, app, world)` runs after each tick (tests drive peers with it)."""
+    `on_tick(tick, app, world)` runs after each tick (tests drive peers with it);
+    `should_stop()` true ends the run early, cleanly (the CLI wires SIGTERM to it)."""
     from dataclasses import replace
 
     from firmware_app.app import GimbalApp, build_param_table
@@ -295,6 +297,9 @@ def run_scenario(
     pace0 = pacer.now_ns() if pacer is not None else 0
     try:
         for tick in range(first_tick, total):
+            if should_stop is not None and should_stop():
+                total = tick
+                break
             if pacer is not None:
                 pacer.sleep_until_ns(pace0 + (tick - first_tick) * TICK_NS)
             n_events = len(faults.log)

@@ -190,7 +190,8 @@ def open_link(url: str) -> Transport:
     kind, _, rest = url.partition(":")
     if kind in ("udpout", "udpin", "udp"):
         host, _, port = rest.rpartition(":")
-        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        lo = 0 if kind in ("udpin", "udp") else 1  # udpin:HOST:0 binds an ephemeral port
+        if not host or not port.isdigit() or not lo <= int(port) < 65536:
             raise LinkError(f"bad UDP link {url!r}: expected {kind}:HOST:PORT")
         return UdpTransport("udpin" if kind in ("udpin", "udp") else "udpout", host, int(port))
     dev = rest if kind == "serial" else url

@@ -117,7 +117,7 @@ PARAMS = ParamGroup(
         Param(
             "CMD_TIMEOUT",
             float,
-            0.5,
+            0.25,
             range=(0.05, 5.0),
             units="s",
             doc="a rate command older than this stops the motion",
@@ -681,6 +681,8 @@ class MavlinkGimbal:
         spec = table.spec(name)
         if spec.type is not float:
             value = int(value) if math.isfinite(value) and value == int(value) else value
+        elif math.isfinite(value):
+            value = float(f"{value:.7g}")  # the decimal the sender meant, not float32 noise
         try:
             table.request_set(name, value, "mavlink")
         except ValueError as e:  # ParamError: out of range, wrong type, not finite
