@@ -9,13 +9,19 @@ export PYOPENGL_PLATFORM ?= egl
 # Mesa EGL + llvmpipe for headless MuJoCo rendering (Debian package names).
 APT_PKGS := libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libglx-mesa0 libgles2
 
+PEERS := mavproxy==1.8.75 mavsdk==4.1.0
+
 .PHONY: run test bench deps install lint format protocol clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml Makefile
 	@$(MAKE) --no-print-directory deps
 	@test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e ".[all]"
+	@# MAVLink peers for the telemetry tests. --no-deps: MAVProxy declares its GUI stack
+	@# (vtk, wx-era opencv-python that would replace our headless OpenCV) as hard
+	@# requirements; its daemon mode needs only pymavlink and pyserial, already installed.
+	$(PY) -m pip install --quiet --no-deps $(PEERS)
 	@touch $@
 
 install: $(STAMP)
