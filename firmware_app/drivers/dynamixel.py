@@ -168,7 +168,9 @@ class DynamixelBus:
             t = self.angle_to_ticks(axis, angle)
             sw.addParam(self.ids[axis], list(t.to_bytes(4, "little")))
         self.stats.writes += 1
-        self._count(sw.txPacket())
+        # A broadcast write gets no reply: it proves nothing about the servos, so it must
+        # not reset the failure count that the reads build up.
+        self._count(sw.txPacket(), proves_link=False)
 
     def read_state(self) -> ServoState | None:
         sdk = self._sdk
@@ -209,10 +211,11 @@ class DynamixelBus:
             self.voltage_v = v * VOLT_PER_UNIT
         self.hw_error = err_all
 
-    def _count(self, res: int) -> bool:
+    def _count(self, res: int, proves_link: bool = True) -> bool:
         sdk = self._sdk
         if res == sdk.COMM_SUCCESS:
-            self.stats.consecutive_failures = 0
+            if proves_link:
+                self.stats.consecutive_failures = 0
             return True
         if res == sdk.COMM_RX_TIMEOUT:
             self.stats.timeouts += 1

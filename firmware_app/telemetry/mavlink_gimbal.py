@@ -303,12 +303,14 @@ class MavlinkGimbal:
     # ----- receive --------------------------------------------------------------------------
     def _receive(self) -> None:
         p = self.params
-        data = self.link.read(p.rx_bytes)
         mav = self.mav
+        # Read only what the parser can hold: the rest waits in the link (a socket's
+        # kernel buffer, which drops on overflow), so a flood costs no more per tick.
         backlog = mav.buf_len()
-        if backlog + len(data) > _MAX_PARSER_BACKLOG:
+        data = self.link.read(max(0, p.rx_bytes - backlog))
+        if backlog + len(data) > max(_MAX_PARSER_BACKLOG, p.rx_bytes):
             # A flood we cannot keep up with: keep the newest bytes, count the rest.
-            drop = backlog + len(data) - _MAX_PARSER_BACKLOG
+            drop = backlog + len(data) - max(_MAX_PARSER_BACKLOG, p.rx_bytes)
             self.counters.rx_dropped_bytes += drop
             buf = bytes(mav.buf[mav.buf_index :]) + data
             mav.buf = bytearray()

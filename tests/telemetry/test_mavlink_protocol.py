@@ -402,3 +402,79 @@ def test_link_urls():
     a.capacity = 10
     b.write(b"x" * 11)
     assert a.read(100) == b"" and a.stats.rx_dropped_bytes == 11
+
+
+def test_faults_make_heartbeat_critical_with_failure_flags_and_statustext():
+    from sim.scenario import parse_scenario
+
+    sc = parse_scenario(
+        {
+            "scenario": {"name": "f", "duration_s": 4.0, "seed": 1},
+            "camera": {"enabled": False},
+            "faults": [
+                {"t_s": 1.5, "kind": "imu_silent", "duration_s": 1.2},
+                {"t_s": 1.5, "kind": "servo_unplugged", "duration_s": 1.2},
+            ],
+        }
+    )
+    p = Peer()
+    p.at(100, lambda app, w: app.set_mode("hold"))
+    run_scenario(sc, duration_s=4.0, camera=False, mavlink=p.gimbal_end, on_tick=p.on_tick)
+    hb = p.timed("HEARTBEAT")
+    status = {round(t * 1e-9): m.system_status for t, m in hb}
+    assert status[1] == mavlink.MAV_STATE_ACTIVE
+    assert mavlink.MAV_STATE_CRITICAL in {s for t, s in status.items() if 2 <= t <= 3}
+    assert status[max(status)] == mavlink.MAV_STATE_ACTIVE  # recovered
+    flags = [
+        m.failure_flags for t, m in p.timed("GIMBAL_DEVICE_ATTITUDE_STATUS") if 2.0e9 < t < 2.6e9
+    ]
+    want = (
+        mavlink.GIMBAL_DEVICE_ERROR_FLAGS_COMMS_ERROR
+        | mavlink.GIMBAL_DEVICE_ERROR_FLAGS_SOFTWARE_ERROR
+    )
+    assert flags and all(f & want == want for f in flags)
+    assert any(f & mavlink.GIMBAL_DEVICE_ERROR_FLAGS_MOTOR_ERROR for f in flags)
+    texts = [(s.severity, s.text) for s in p.of("STATUSTEXT")]
+    assert (mavlink.MAV_SEVERITY_INFO, "mode stabilize -> hold") in texts
+    assert any(sev == mavlink.MAV_SEVERITY_CRITICAL and t.startswith("health") for sev, t in texts)
+
+
+def test_serial_link_over_a_pty():
+    import os
+
+    from firmware_app.telemetry.links import SerialTransport
+
+    master, slave = os.openpty()
+    try:
+        t = open_link(f"{os.ttyname(slave)}:921600")
+        assert isinstance(t, SerialTransport)
+        t.write(b"\xfdhello")
+        assert os.read(master, 100) == b"\xfdhello"
+        os.write(master, b"abc")
+        got = b""
+        for _ in range(100):
+            got += t.read(100)
+            if got:
+                break
+        assert got == b"abc"
+        t.close()
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_cli_mavlink_settings_from_config(tmp_path, capsys):
+    from firmware_app.__main__ import main
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[mavlink]\nurl = "udpout:127.0.0.1:1"\nsigning_key = "pass"\nbogus = 1\n')
+    assert main(["run", "--scenario", "hover", "--duration", "0.1", "--params", str(cfg)]) == 2
+    assert "unknown setting 'bogus'" in capsys.readouterr().err
+    cfg.write_text('[mavlink]\nurl = "tcp:x"\n')
+    assert main(["run", "--scenario", "hover", "--duration", "0.1", "--params", str(cfg)]) == 2
+    assert "unknown link 'tcp:x'" in capsys.readouterr().err
+    log = tmp_path / "ok.mcap"
+    cfg.write_text(f'[mavlink]\nurl = "udpout:127.0.0.1:9"\nsigning_key = "{"ab" * 32}"\n')
+    args = ["run", "--scenario", "hover", "--duration", "2.5", "--no-camera", "--log", str(log)]
+    assert main([*args, "--params", str(cfg)]) == 0
+    assert any(m.topic == "/telemetry/mavlink" for m in read_log(log).messages)
