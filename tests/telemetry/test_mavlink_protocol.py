@@ -12,6 +12,7 @@ import tomllib
 from pymavlink.dialects.v20 import common as mavlink
 
 from firmware_app.app import build_param_table
+from firmware_app.estimation.geometry import quat_to_euler_zyx
 from firmware_app.flightlog import iter_records, read_log
 from firmware_app.telemetry.links import LinkError, MemoryTransport, open_link
 from firmware_app.telemetry.mavlink_gimbal import (
@@ -215,6 +216,9 @@ def test_sysid_adoption_and_mount_control_and_rates():
             ),
         )
     p.at(1600, lambda app, w: seen.update(after_rate=app.setpoint))
+    # ATTITUDE from the autopilot is the vehicle attitude when no 286 arrives.
+    p.at(1700, lambda app, w: p.send(p.mav.attitude_encode(0, 0.1, -0.05, 1.0, 0, 0, 0)))
+    p.at(1710, lambda app, w: seen.update(vehicle=app.mavlink.vehicle))
     p.at(1800, lambda app, w: seen.update(later=app.setpoint))
     run(p, 9.5)
     hb = p.of("HEARTBEAT")
@@ -226,6 +230,10 @@ def test_sysid_adoption_and_mount_control_and_rates():
     moved = 10.0 * (0.95 + build_param_table().get("MAV_CMD_TIMEOUT"))
     assert math.degrees(seen["after_rate"][1]) == pytest.approx(20.0 - moved, abs=0.5)
     assert seen["later"] == seen["after_rate"]
+    v = seen["vehicle"]
+    assert v.source == "ATTITUDE"
+    yaw, pitch, roll = quat_to_euler_zyx(v.q_ned)
+    assert (roll, pitch, yaw) == pytest.approx((0.1, -0.05, 1.0))
 
 
 def test_param_protocol_and_save(tmp_path):
@@ -318,9 +326,7 @@ def test_legacy_286_crc_extra_is_accepted():
     p.at(120, lambda app, w: got.update(v=app.mavlink.vehicle, c=app.mavlink.counters))
     run(p, 1.0)
     assert got["c"].rx_legacy_286 == 1 and got["c"].rx_bad_crc == 0
-    yaw, pitch, roll = __import__(
-        "firmware_app.estimation.geometry", fromlist=["x"]
-    ).quat_to_euler_zyx(got["v"].q_ned)
+    yaw, pitch, roll = quat_to_euler_zyx(got["v"].q_ned)
     assert math.degrees(roll) == pytest.approx(10.0, abs=1e-3)
 
 
