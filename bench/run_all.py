@@ -5,7 +5,13 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).parent
-BENCHES = ["hil_realtime.py", "segmenter_latency.py", "vision_speed.py", "mavlink_flood.py"]
+BENCHES = [
+    "hil_realtime.py",
+    "segmenter_latency.py",
+    "vision_speed.py",
+    "broad_inclination.py",
+    "mavlink_flood.py",
+]
 
 if __name__ == "__main__":
     rc = 0
