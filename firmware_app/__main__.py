@@ -115,6 +115,11 @@ def cmd_run(a: argparse.Namespace) -> int:
         raise CliError(
             "--board sim needs --scenario FILE (or a name from sim/scenarios)", EXIT_CONFIG
         )
+    import os
+
+    if not os.environ.get("DISPLAY"):  # headless: MuJoCo renders through EGL (Mesa)
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     from sim.scenario import load_scenario
 
     sc = load_scenario(a.scenario)
@@ -212,6 +217,22 @@ def _table(rep: dict) -> str:
     return "\n".join(lines)
 
 
+def cmd_protocol(a: argparse.Namespace) -> int:
+    import os
+
+    if not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    from firmware_app.protocol import run_protocol
+
+    res = run_protocol(
+        a.out, short=a.short, only=a.only, progress=lambda s: print(s, file=sys.stderr)
+    )
+    print((Path(a.out) / "protocol.md").read_text())
+    _ = res
+    return 0
+
+
 def cmd_replay(a: argparse.Namespace) -> int:
     from firmware_app.runner import run_replay
 
@@ -280,6 +301,12 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--log", required=True, help="output log")
     rp.add_argument("--params", help="parameter overrides (TOML)")
     rp.set_defaults(func=cmd_replay)
+
+    pr = sub.add_parser("protocol", help="run the thesis's Chapter 3 protocol in the sim")
+    pr.add_argument("--out", required=True, help="directory for logs, reports and the table")
+    pr.add_argument("--short", action="store_true", help="short runs (CI smoke test)")
+    pr.add_argument("--only", nargs="+", help="run only these (e.g. roll_test01 turning)")
+    pr.set_defaults(func=cmd_protocol)
 
     pa = sub.add_parser("params", help="list the parameters")
     pa.add_argument("--markdown", action="store_true", help="print the parameter table")

@@ -23,6 +23,7 @@ from firmware_app.control.gimbal_controller import (
 )
 from firmware_app.estimation import fusion as fusion_mod
 from firmware_app.estimation import ground_plane as gnd_mod
+from firmware_app.estimation import gyro_cal as gcal_mod
 from firmware_app.estimation import particle_filter as pf_mod
 from firmware_app.estimation import segmenter as seg_mod
 from firmware_app.estimation import skyline as sky_mod
@@ -147,6 +148,7 @@ def param_groups() -> list[ParamGroup]:
     return [
         SYS_PARAMS,
         AHRS_PARAMS,
+        gcal_mod.PARAMS,
         CTL_PARAMS,
         MNT_PARAMS,
         SRV_PARAMS,
@@ -193,6 +195,7 @@ class GimbalApp:
         self.log = log
         self.scheduler = Scheduler(TASKS, timer=timer)
         self.madgwick = Madgwick()
+        self.gyro_cal = gcal_mod.GyroCalibrator(params.snapshot("GCAL_"))
         self.controller = GimbalController()
         self.fusion = fusion_mod.Fusion(params.snapshot("PF_"), params.snapshot("FUS_"))
         self.vision = None
@@ -218,6 +221,7 @@ class GimbalApp:
         self._tick_t_ns = 0
         self._tick = 0
         self._reported_health = 0
+        self._rerefs = 0
         self._record: LoopRecord | None = None
         self._start_ns: int | None = None
         self.rng = board.rng
@@ -240,6 +244,7 @@ class GimbalApp:
             seg,
             self.params.snapshot("SKY_"),
             self.params.get("CAM_FOVY"),
+            self.params.snapshot("GND_"),
         )
         self.vision = VisionScheduler(
             pipe, threaded=self.board.kind == "hw", latency_ticks=self.params.get("FUS_LAT_TICKS")
@@ -267,6 +272,7 @@ class GimbalApp:
             if pipe.tracker is not None:
                 pipe.tracker.params = pipe.tracker_params
             pipe.seg.params = self.params.snapshot("SEG_")
+            pipe.ground_params = self.params.snapshot("GND_")
         self._param_version = self.params.version
 
     def set_mode(self, mode: str) -> None:
@@ -372,30 +378,56 @@ class GimbalApp:
         if dt <= 0.0 or dt > 0.5:
             dt = 0.01
             self.madgwick.init_from_accel(np.asarray(s.accel_m_s2))
-        self.madgwick.update(np.asarray(s.gyro_rad_s), np.asarray(s.accel_m_s2), dt)
+        cal = self.gyro_cal
+        if not (cal.done or cal.failed):
+            if cal.add(s.t_ns, s.gyro_rad_s, s.accel_m_s2):
+                b = np.degrees(cal.bias)
+                self._message(f"gyro offset {b[0]:+.3f} {b[1]:+.3f} {b[2]:+.3f} deg/s removed")
+            elif cal.failed:
+                self._message("gyro calibration: never still; offset not removed")
+        gyro = np.asarray(s.gyro_rad_s) - cal.bias
+        self.madgwick.update(gyro, np.asarray(s.accel_m_s2), dt)
         roll, pitch = self.madgwick.roll_pitch()
         yaw = quat_to_euler_zyx(self.madgwick.state.q)[0]
         self.status.last_imu_ns = s.t_ns
         self.status.imu_estimate = AttitudeEstimate(s.t_ns, "imu", roll, pitch, yaw)
-        self._last_gyro = s.gyro_rad_s
+        self._last_gyro = (float(gyro[0]), float(gyro[1]), float(gyro[2]))
         if self.log is not None:
             self.log.write("/imu", s)
             self.log.write("/estimate/imu", self.status.imu_estimate)
         if self.vision is None:
             return
-        self.fusion.on_imu(s.t_ns, s.gyro_rad_s, dt, roll, pitch, yaw, self.rng)
+        self.fusion.on_imu(s.t_ns, self._last_gyro, dt, roll, pitch, yaw, self.rng)
         if self.vision.errors != self._vision_errors_seen:
             self._vision_errors_seen = self.vision.errors
             if self.vision.errors in (1, 10, 100) or self.vision.errors % 1000 == 0:
                 self._message(f"vision error #{self.vision.errors}: {self.vision.last_error}")
         for res in self.vision.released(self._tick):
-            self.fusion.on_cues([res.skyline], self.rng)
-            sk = res.skyline
-            if self.log is not None and sk.valid:
-                est = AttitudeEstimate(
-                    sk.t_ns, "skyline", sk.roll_rad, sk.pitch_rad, 0.0, sk.var_rad2
+            cues = [res.skyline] + ([res.ground] if res.ground is not None else [])
+            self.fusion.on_cues(cues, self.rng)
+            if self.log is not None:
+                f = res.fit
+                self.log.write_json(
+                    "/vision/line",
+                    "VisionLine",
+                    {
+                        "t_ns": res.t_ns,
+                        "m": f.m if f is not None else None,
+                        "b": f.b if f is not None else None,
+                        "rms_px": f.rms_px if f is not None else None,
+                        "n": f.n if f is not None else 0,
+                        "skyline_valid": res.skyline.valid,
+                        "ground_valid": bool(res.ground is not None and res.ground.valid),
+                        "seg_reason": res.seg_reason,
+                    },
+                    self._tick_t_ns,
                 )
-                self.log.write("/estimate/skyline", est, log_time_ns=self._tick_t_ns)
+            for ob in cues:
+                if self.log is not None and ob.valid:
+                    est = AttitudeEstimate(
+                        ob.t_ns, ob.cue, ob.roll_rad, ob.pitch_rad, 0.0, ob.var_rad2
+                    )
+                    self.log.write(f"/estimate/{ob.cue}", est, log_time_ns=self._tick_t_ns)
         fused = self.fusion.estimate()
         self.status.fused = fused
         if self.log is not None and fused.valid:
@@ -427,6 +459,8 @@ class GimbalApp:
         trk = pipe.tracker
         if trk is not None and trk.state.ref is None:
             self._maybe_reference(trk)
+        elif trk is not None and self.params.get("SKY_REREF"):
+            self._maybe_rereference(trk)
         yaw = self.status.imu_estimate.yaw_rad if self.status.imu_estimate else None
         self.vision.submit(self._tick, f, self._vision_rng, self.status.baro_alt_m, yaw)
 
@@ -443,6 +477,27 @@ class GimbalApp:
             r, p = (est.roll_rad, est.pitch_rad) if self.params.get("CAM_REF_IMU") else (0.0, 0.0)
             trk.set_reference(fit, r, p, self.status.baro_alt_m, est.yaw_rad)
             self._message("skyline reference captured")
+
+    def _maybe_rereference(self, trk) -> None:
+        """The heading has left the reference's skyline (SKY_MAX_YAW): take this skyline as
+        the new reference, at the fused attitude (which the old reference and the IMU
+        kept accurate until now). Each hand-over adds the fused error of that moment; the
+        IMU's absolute level in the filter (FUS_IMU_SIGMA) keeps the chain from drifting."""
+        st = trk.state
+        est, fused = self.status.imu_estimate, self.status.fused
+        if est is None or fused is None or not fused.valid or st.frame_fit is None:
+            return
+        if st.ref_yaw is None:
+            return
+        dyaw = abs((est.yaw_rad - st.ref_yaw + math.pi) % (2 * math.pi) - math.pi)
+        if dyaw <= self.params.get("SKY_MAX_YAW"):
+            return
+        trk.set_reference(
+            st.frame_fit, fused.roll_rad, fused.pitch_rad, self.status.baro_alt_m, est.yaw_rad
+        )
+        self._rerefs += 1
+        if self._rerefs in (1, 10, 100) or self._rerefs % 1000 == 0:
+            self._message(f"skyline re-referenced (#{self._rerefs}) at a new heading")
 
     def _imu_valid(self) -> bool:
         last = self.status.last_imu_ns

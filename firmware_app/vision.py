@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_app.estimation.geometry import PinholeCamera
+from firmware_app.estimation.ground_plane import GroundParams, ground_observation
 from firmware_app.estimation.segmenter import Segmenter
 from firmware_app.estimation.skyline import LineFit, SkylineTracker
 from firmware_app.params import Param, ParamGroup
@@ -66,13 +67,24 @@ class VisionResult:
     skyline: SkyObservation
     fit: LineFit | None
     seg_reason: str = ""
+    ground: SkyObservation | None = None
+    mask: np.ndarray | None = None  # the sky probability map (kept for the overlay video)
 
 
 class VisionPipeline:
-    def __init__(self, segmenter: Segmenter, tracker_params, fovy_rad: float) -> None:
+    def __init__(
+        self,
+        segmenter: Segmenter,
+        tracker_params,
+        fovy_rad: float,
+        ground_params: GroundParams | None = None,
+        keep_mask: bool = False,
+    ) -> None:
         self.seg = segmenter
         self.tracker_params = tracker_params
+        self.ground_params = ground_params or GroundParams()
         self.fovy = fovy_rad
+        self.keep_mask = keep_mask
         self.tracker: SkylineTracker | None = None
 
     def _tracker(self, frame: Frame) -> SkylineTracker:
@@ -96,10 +108,20 @@ class VisionPipeline:
         mask = self.seg(frame.image)
         if not mask.valid:
             obs = SkyObservation(frame.t_ns, "skyline", math.nan, math.nan, math.inf, False)
-            return VisionResult(frame.t_ns, obs, None, mask.reason)
+            gnd = SkyObservation(frame.t_ns, "ground", math.nan, math.nan, math.inf, False)
+            return VisionResult(frame.t_ns, obs, None, mask.reason, gnd)
         gray = cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
         obs = trk.observe(frame.t_ns, mask.prob, gray, rng, alt_m, yaw_rad)
-        return VisionResult(frame.t_ns, obs, trk.state.last_fit)
+        gnd = ground_observation(
+            frame.t_ns, trk.state.frame_fit, trk.cam, alt_m, self.ground_params
+        )
+        return VisionResult(
+            frame.t_ns,
+            obs,
+            trk.state.frame_fit,
+            ground=gnd,
+            mask=mask.prob if self.keep_mask else None,
+        )
 
 
 class VisionScheduler:

@@ -45,6 +45,14 @@ PARAMS = ParamGroup(
             doc="no cue for this long: fused estimate invalid, control falls back to IMU",
         ),
         Param("HIST_S", float, 2.0, range=(0.1, 10.0), units="s", doc="gyro history kept"),
+        Param(
+            "IMU_SIGMA",
+            float,
+            0.03,
+            range=(0.0, 1.0),
+            units="rad",
+            doc="the IMU's absolute level as a weak cue with each vision update (0: off)",
+        ),
     ],
     name="FusionParams",
 )
@@ -142,7 +150,13 @@ class Fusion:
             r, p = carry_to_now(o.roll_rad, o.pitch_rad, self.yaw, dR)
             cues.append((r, p, o.var_rad2))
         if cues:
-            self.pf.update(cues, rng)
+            sig = self.params.imu_sigma
+            anchor = None
+            if sig > 0 and self._last_imu is not None:
+                # Madgwick's level is absolute but disturbed by vehicle accelerations: a
+                # weak cue that anchors relative (skyline) chains without following gusts.
+                anchor = (self._last_imu[0], self._last_imu[1], sig * sig)
+            self.pf.update(cues, rng, anchor)
             self.last_cue_ns = self.t_ns
         return cues
 

@@ -63,6 +63,22 @@ PARAMS = ParamGroup(
             doc="radius of the flat world's ground disk (DIP_MODEL 1)",
         ),
         Param(
+            "MAX_RMS_PX",
+            float,
+            1.0,
+            range=(0.05, 50.0),
+            units="px",
+            doc="boundary fit RMS above this is terrain, not the horizon: invalid",
+        ),
+        Param(
+            "MIN_SPAN",
+            float,
+            0.6,
+            range=(0.0, 1.0),
+            units="",
+            doc="boundary points must span this fraction of the image width",
+        ),
+        Param(
             "VAR_FLOOR",
             float,
             3e-5,
@@ -113,11 +129,15 @@ def ground_observation(
     t_ns: int, fit: LineFit | None, cam: PinholeCamera, height_m: float | None, params=None
 ) -> SkyObservation:
     p = params or GroundParams()
+    bad = SkyObservation(t_ns, "ground", math.nan, math.nan, math.inf, False)
     if fit is None or height_m is None or not math.isfinite(height_m) or height_m < p.min_alt:
-        return SkyObservation(t_ns, "ground", math.nan, math.nan, math.inf, False)
+        return bad
+    u = fit.points[:, 0]
+    if fit.rms_px > p.max_rms_px or (u.max() - u.min()) < p.min_span * (cam.width - 1):
+        # A curved (mountain) or short boundary is not the flat horizon the cue models.
+        return SkyObservation(t_ns, "ground", math.nan, math.nan, math.inf, False, fit.n)
     dip = horizon_dip(height_m, p.dip_model, p.flat_r)
     roll, pitch = attitude_from_line(fit, cam, dip)
-    u = fit.points[:, 0]
     s2 = fit.rms_px**2
     var_m = s2 / max(float(np.sum((u - u.mean()) ** 2)), 1e-9)
     var = max(var_m / (1 + fit.m**2) ** 2, (s2 / fit.n) / cam.fy**2) + p.var_floor

@@ -183,15 +183,24 @@ class ParticleFilter:
             st.w[cull] = 0.0
             st.w /= st.w.sum()
 
-    def update(self, cues: list[tuple[float, float, float]], rng: np.random.Generator) -> None:
-        """Weight by each cue (roll, pitch, variance rad²) and spawn children (Ω2 or Ω3)."""
+    def update(
+        self,
+        cues: list[tuple[float, float, float]],
+        rng: np.random.Generator,
+        anchor: tuple[float, float, float] | None = None,
+    ) -> None:
+        """Weight by each cue (roll, pitch, variance rad²) and spawn children (Ω2 or Ω3).
+        `anchor` (the IMU's absolute level, large variance) weights but spawns nothing."""
         st, p = self.state, self.params
         cues = [c for c in cues if all(math.isfinite(v) for v in c) and c[2] > 0]
         if not self.initialised or not cues:
             return
         om = omegas(p)[st.level]
         logw = np.log(np.maximum(st.w, 1e-300))
-        for r, pi, var in cues:
+        weigh = list(cues)
+        if anchor is not None and all(math.isfinite(v) for v in anchor) and anchor[2] > 0:
+            weigh.append(anchor)
+        for r, pi, var in weigh:
             d = gravity_distance(st.x, (r, pi))
             logw += -0.5 * d**2 / (var + om**2 / 12.0)
         logw -= logw.max()

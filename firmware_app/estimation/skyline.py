@@ -80,6 +80,14 @@ PARAMS = ParamGroup(
             doc="variance floor (model error of a straight-line skyline)",
         ),
         Param(
+            "REREF",
+            int,
+            1,
+            range=(0, 1),
+            units="",
+            doc="past MAX_YAW, take the new skyline as reference at the fused attitude",
+        ),
+        Param(
             "MAX_YAW",
             float,
             math.radians(5.0),
@@ -117,6 +125,7 @@ class SkylineState:
     ref_yaw: float | None = None
     history: list[tuple[int, float, float]] = field(default_factory=list)  # (t_ns, m, b)
     last_fit: LineFit | None = None
+    frame_fit: LineFit | None = None  # this frame's fit (None: no valid line)
 
 
 def clean_mask(sky: np.ndarray) -> np.ndarray:
@@ -290,6 +299,7 @@ class SkylineTracker:
     ) -> SkyObservation:
         fit = self.fit(t_ns, prob, gray, rng)
         st = self.state
+        st.frame_fit = fit
         turned = (
             yaw_rad is not None
             and st.ref_yaw is not None

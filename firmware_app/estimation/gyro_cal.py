@@ -1,0 +1,134 @@
+"""Gyro zero-rate offset, measured while the gimbal is still at start-up.
+
+The BNO055's gyro zero-rate offset is up to ±1 °/s (datasheet); a 6-DoF Madgwick filter
+does not estimate it, so it drifts the heading at up to 1 °/s and tilts roll/pitch by
+about offset/β. ArduPilot and PX4 measure it at boot, with the vehicle still; so do we.
+
+For GCAL_S seconds of stillness the mean gyro is the offset. Still means: gyro and
+accelerometer standard deviations below GCAL_STD and GCAL_ACC_STD on every axis, gravity
+turning by less than 8° between the first and last third of the window (in flight, gusts
+swing the apparent vertical by ~5°), and a mean rate within GCAL_MAX_OFS. A rotation
+slower than that, held for the whole window, cannot be told from an offset by any IMU
+test: the calibration assumes a rotation-free start (on the ground before take-off, or
+the thesis protocol's static start), as ArduPilot's boot-time gyro calibration does.
+Motion restarts the window; after GCAL_MAX_S without a still window the offset stays zero
+and the app says so.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_app.params import Param, ParamGroup
+
+PARAMS = ParamGroup(
+    "GCAL_",
+    [
+        Param(
+            "S",
+            float,
+            2.0,
+            range=(0.0, 30.0),
+            units="s",
+            doc="still time averaged for the gyro offset (0: no calibration)",
+        ),
+        Param(
+            "STD",
+            float,
+            math.radians(0.5),
+            range=(1e-4, 0.2),
+            units="rad/s",
+            doc="gyro std above this on any axis: not still",
+        ),
+        Param(
+            "ACC_STD",
+            float,
+            0.6,
+            range=(0.01, 10.0),
+            units="m/s/s",
+            doc="accelerometer std above this on any axis: not still",
+        ),
+        Param(
+            "MAX_OFS",
+            float,
+            math.radians(1.5),
+            range=(0.0, 0.5),
+            units="rad/s",
+            doc="a mean rate above this is motion, not offset (BNO055: within 1 deg/s)",
+            reboot=True,
+        ),
+        Param(
+            "MAX_S",
+            float,
+            10.0,
+            range=(0.0, 600.0),
+            units="s",
+            doc="give up (offset 0) if no still window within this",
+            reboot=True,
+        ),
+    ],
+    name="GyroCalParams",
+)
+GyroCalParams = PARAMS.snapshot_class
+_MAX_TURN_RAD = math.radians(8.0)  # gravity may not turn more (in-flight gusts: ~5 deg)
+
+
+@dataclass
+class GyroCalibrator:
+    params: GyroCalParams
+    done: bool = False
+    failed: bool = False
+    bias: np.ndarray | None = None
+    _t0: int | None = None
+    _start: int | None = None
+    _g: list | None = None
+    _a: list | None = None
+
+    def __post_init__(self) -> None:
+        self.bias = np.zeros(3)
+        self._g, self._a = [], []
+        if self.params.s <= 0.0:
+            self.done = True
+
+    def add(self, t_ns: int, gyro, accel) -> bool:
+        """Feed one sample; returns True on the sample that completes the calibration."""
+        if self.done or self.failed:
+            return False
+        if self._start is None:
+            self._start = t_ns
+        if self._t0 is None:
+            self._t0 = t_ns
+        g, a = np.asarray(gyro, float), np.asarray(accel, float)
+        if not (np.all(np.isfinite(g)) and np.all(np.isfinite(a))):
+            return False
+        self._g.append(g)
+        self._a.append(a)
+        p = self.params
+        if len(self._g) >= 10:
+            gs, as_ = np.std(self._g, axis=0), np.std(self._a, axis=0)
+            if np.any(gs > p.std) or np.any(as_ > p.acc_std):
+                self._g, self._a, self._t0 = [], [], None  # moved: start again
+                if (t_ns - self._start) * 1e-9 > p.max_s:
+                    self.failed = True
+                return False
+        if (t_ns - self._t0) * 1e-9 >= p.s and len(self._g) >= 20:
+            k = len(self._a) // 3  # first and last third: averages out vibration
+            a0, a1 = np.mean(self._a[:k], axis=0), np.mean(self._a[-k:], axis=0)
+            c = float(np.dot(a0, a1) / max(np.linalg.norm(a0) * np.linalg.norm(a1), 1e-12))
+            if math.acos(min(1.0, max(-1.0, c))) > _MAX_TURN_RAD:
+                self._g, self._a, self._t0 = [], [], None  # a slow steady rotation
+                return False
+            mean = np.mean(self._g, axis=0)
+            if np.any(np.abs(mean) > p.max_ofs):
+                self._g, self._a, self._t0 = [], [], None  # a steady rotation, not an offset
+                return False
+            self.bias = mean
+            self.done = True
+            self._g, self._a = [], []
+            return True
+        if (t_ns - self._start) * 1e-9 > p.max_s:
+            self.failed = True
+        return False
