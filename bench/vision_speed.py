@@ -1,4 +1,5 @@
-"""Per-frame vision cost at 640×480 capture (segmenter incl. resize, skyline cue), and the
+"""Per-frame vision cost at 640×480 capture (segmenter incl. resize, skyline cue, ground-plane
+cue), and the
 particle-filter update at the default N, medians over repeated runs. Peers: the frame
 budget (50 ms at 20 Hz; the issue's target is 25 ms for the whole vision step) and the
 1 ms PF target."""
@@ -51,15 +52,18 @@ def main() -> None:
     import cv2
 
     from firmware_app.estimation.geometry import PinholeCamera
+    from firmware_app.estimation.ground_plane import GroundParams, ground_observation
     from firmware_app.estimation.particle_filter import ParticleFilter, PfParams
     from firmware_app.estimation.segmenter import Segmenter
     from firmware_app.estimation.skyline import SkylineTracker
 
     imgs = frames()
     seg = Segmenter()
-    trk = SkylineTracker(PinholeCamera.from_fovy(math.radians(48.8), 640, 480))
+    cam = PinholeCamera.from_fovy(math.radians(48.8), 640, 480)
+    trk = SkylineTracker(cam)
+    gp = GroundParams()
     rng = np.random.default_rng(0)
-    t_seg, t_sky = [], []
+    t_seg, t_sky, t_gnd = [], [], []
     for k in range(200):
         img = imgs[k % len(imgs)]
         t0 = time.perf_counter()
@@ -67,10 +71,13 @@ def main() -> None:
         t1 = time.perf_counter()
         gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
         trk.state.history.clear()
-        trk.fit(0, mask.prob, gray, rng)
+        fit = trk.fit(0, mask.prob, gray, rng)
         t2 = time.perf_counter()
+        ground_observation(0, fit, cam, 400.0, gp)
+        t3 = time.perf_counter()
         t_seg.append(t1 - t0)
         t_sky.append(t2 - t1)
+        t_gnd.append(t3 - t2)
     pf = ParticleFilter(PfParams())
     pf.reset(0.0, 0.0, rng)
     t_pf = []
@@ -81,10 +88,11 @@ def main() -> None:
         pf.estimate()
         t_pf.append(time.perf_counter() - t0)
     ms = lambda v: statistics.median(v) * 1000  # noqa: E731
-    total = ms(t_seg) + ms(t_sky)
+    total = ms(t_seg) + ms(t_sky) + ms(t_gnd)
     print(
-        f"vision @640x480: segmenter {ms(t_seg):.2f} ms + skyline {ms(t_sky):.2f} ms = "
-        f"{total:.2f} ms per frame (median of 200); ratio to the 25 ms target {total / 25:.2f}"
+        f"vision @640x480: segmenter {ms(t_seg):.2f} ms + skyline {ms(t_sky):.2f} ms + "
+        f"ground plane {ms(t_gnd):.3f} ms = {total:.2f} ms per frame (median of 200); "
+        f"ratio to the 25 ms target {total / 25:.2f}"
     )
     print(
         f"particle filter N={pf.params.n}: predict+update+estimate {ms(t_pf):.3f} ms "
@@ -97,7 +105,7 @@ def main() -> None:
                     "segmenter_ms": round(ms(t_seg), 3),
                     "skyline_ms": round(ms(t_sky), 3),
                     "pf_ms": round(ms(t_pf), 4),
-                    "ground_plane_ms": None,
+                    "ground_plane_ms": round(ms(t_gnd), 4),
                 }
             }
         )

@@ -195,7 +195,12 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
     rep = evaluate_log(a.log)
     if a.plot:
         plot_log(a.log, a.plot)
-    if a.json or not a.plot:
+    if a.video:
+        from firmware_app.overlay import write_video
+
+        n = write_video(a.log, a.video)
+        print(f"video {a.video}: {n} frames", file=sys.stderr)
+    if a.json or not (a.plot or a.video):
         print(dumps(rep) if a.json else _table(rep))
     return 0
 
@@ -294,6 +299,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("log")
     e.add_argument("--json", action="store_true", help="one JSON object on stdout")
     e.add_argument("--plot", help="PNG of truth against estimates and servo commands")
+    e.add_argument(
+        "--video",
+        help="MP4 overlay: frame, mask contour, fitted skyline, estimated vs true horizon",
+    )
     e.set_defaults(func=cmd_evaluate)
 
     rp = sub.add_parser("replay", help="re-run the estimators over a log")

@@ -1,0 +1,135 @@
+"""Camera overlay video of a flight log: `python -m firmware_app evaluate LOG --video OUT.mp4`.
+
+Each logged camera frame with
+- the sky mask's contour (green), recomputed by the shipped segmenter from the logged JPEG
+  (the cleaned mask, as the skyline cue sees it);
+- the skyline line the firmware fitted for that frame (yellow, from /vision/line);
+- the horizon of the estimated attitude (blue: fused, or IMU-only when fusion was not
+  valid) against the true horizon (red, sim logs only).
+The horizon of a camera at roll φ and pitch θ is v = c_y − tan φ (u − c_x) − f tan θ / cos φ.
+
+Frames are logged one in SYS_FRAME_LOG_N (20 by default: 1 fps at 20 Hz); set it to 1 for
+a full-rate video.
+"""
+
+from __future__ import annotations
+
+import base64
+import math
+from pathlib import Path
+
+import numpy as np
+
+from firmware_app.flightlog import read_log
+
+
+class OverlayError(RuntimeError):
+    pass
+
+
+def _series(res, topic: str, keys: tuple[str, ...], valid_only: bool = True):
+    rows = [m.data for m in res.topic(topic) if not valid_only or m.data.get("valid", True)]
+    if not rows:
+        return None
+    t = np.array([r["t_ns"] for r in rows], float)
+    return t, {k: np.array([r[k] for r in rows], float) for k in keys}
+
+
+def _at(series, t: float, key: str, max_dt_ns: float = 0.2e9) -> float | None:
+    if series is None:
+        return None
+    ts, vals = series
+    i = int(np.searchsorted(ts, t))
+    best = min((j for j in (i - 1, i) if 0 <= j < len(ts)), key=lambda j: abs(ts[j] - t))
+    return float(vals[key][best]) if abs(ts[best] - t) <= max_dt_ns else None
+
+
+def horizon_points(roll: float, pitch: float, w: int, h: int, fovy: float):
+    f = 0.5 * h / math.tan(0.5 * fovy)
+    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+    c = math.cos(roll)
+    if abs(c) < 1e-6:
+        return None
+    v0 = cy - math.tan(roll) * (0 - cx) - f * math.tan(pitch) / c
+    v1 = cy - math.tan(roll) * (w - 1 - cx) - f * math.tan(pitch) / c
+    return (0, int(round(v0))), (w - 1, int(round(v1)))
+
+
+def write_video(log_path: str | Path, out_path: str | Path, fps: float = 10.0) -> int:
+    """Render the overlay video; returns the number of frames written."""
+    import cv2
+
+    from firmware_app.app import build_param_table
+    from firmware_app.estimation.segmenter import Segmenter
+    from firmware_app.estimation.skyline import clean_mask
+
+    res = read_log(log_path)
+    frames = res.topic("/camera/image")
+    if not frames:
+        raise OverlayError(
+            f"{log_path}: no camera frames in the log (run with a camera; SYS_FRAME_LOG_N > 0)"
+        )
+    fovy = float(
+        next(
+            (m.data["value"] for m in res.topic("/params/initial") if m.data["name"] == "CAM_FOVY"),
+            build_param_table().get("CAM_FOVY"),
+        )
+    )
+    truth = _series(res, "/sim/truth", ("cam_roll_rad", "cam_pitch_rad"), valid_only=False)
+    fused = _series(res, "/estimate/fusion", ("roll_rad", "pitch_rad"))
+    imu = _series(res, "/estimate/imu", ("roll_rad", "pitch_rad"))
+    lines = {m.data["t_ns"]: m.data for m in res.topic("/vision/line")}
+    seg = Segmenter()
+    writer = None
+    n = 0
+    try:
+        for m in frames:
+            buf = np.frombuffer(base64.b64decode(m.data["data"]), np.uint8)
+            bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+            if bgr is None:
+                continue
+            h, w = bgr.shape[:2]
+            t = float(m.log_time_ns)
+            if writer is None:
+                writer = cv2.VideoWriter(
+                    str(out_path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h)
+                )
+                if not writer.isOpened():
+                    raise OverlayError(f"cannot write {out_path} (OpenCV has no mp4v encoder?)")
+            mask = seg(np.ascontiguousarray(bgr[..., ::-1]))
+            if mask.valid:
+                sky = clean_mask(mask.prob > 0.5).astype(np.uint8)
+                sky = cv2.resize(sky, (w, h), interpolation=cv2.INTER_NEAREST)
+                cs, _ = cv2.findContours(sky, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+                cv2.drawContours(bgr, cs, -1, (0, 200, 0), 1)
+            ln = lines.get(int(t))
+            if ln and ln.get("m") is not None:
+                p0 = (0, int(round(ln["b"])))
+                p1 = (w - 1, int(round(ln["m"] * (w - 1) + ln["b"])))
+                cv2.line(bgr, p0, p1, (0, 220, 255), 1)
+            label = "fusion"
+            r, p = _at(fused, t, "roll_rad"), _at(fused, t, "pitch_rad")
+            if r is None:
+                label, r, p = "imu", _at(imu, t, "roll_rad"), _at(imu, t, "pitch_rad")
+            text = [f"t {t * 1e-9:7.2f} s"]
+            if r is not None:
+                hp = horizon_points(r, p, w, h, fovy)
+                if hp:
+                    cv2.line(bgr, *hp, (255, 80, 0), 1)
+                text.append(f"{label} r {math.degrees(r):+6.2f} p {math.degrees(p):+6.2f}")
+            tr, tp = _at(truth, t, "cam_roll_rad"), _at(truth, t, "cam_pitch_rad")
+            if tr is not None:
+                hp = horizon_points(tr, tp, w, h, fovy)
+                if hp:
+                    cv2.line(bgr, *hp, (0, 0, 255), 1)
+                text.append(f"true   r {math.degrees(tr):+6.2f} p {math.degrees(tp):+6.2f}")
+            for i, s in enumerate(text):
+                cv2.putText(
+                    bgr, s, (4, 12 + 12 * i), cv2.FONT_HERSHEY_PLAIN, 0.8, (255, 255, 255), 1
+                )
+            writer.write(bgr)
+            n += 1
+    finally:
+        if writer is not None:
+            writer.release()
+    return n

@@ -1,0 +1,38 @@
+"""`evaluate --video`: the overlay video of a short vision run."""
+
+from __future__ import annotations
+
+import cv2
+
+from firmware_app.__main__ import main
+from firmware_app.flightlog import read_log
+from sim.hil import run_scenario
+from sim.scenario import parse_scenario
+
+
+def test_overlay_video_from_a_vision_run(tmp_path):
+    sc = parse_scenario(
+        {
+            "scenario": {"name": "ov", "duration_s": 3.0, "seed": 2},
+            "motion": {"keyframes": [[0.0, 0, 0, 0], [1.5, 0, 0, 0], [3.0, 8, -3, 0]]},
+            "vehicle": {"altitude_m": 400.0},
+            "camera": {"enabled": True, "width": 160, "height": 120, "rate_hz": 10},
+            "control": {"mode": "hold"},
+            "params": {"SYS_FRAME_LOG_N": 2, "CAM_REF_AFTER_S": 0.5},
+        }
+    )
+    log = tmp_path / "ov.mcap"
+    run_scenario(sc, log_path=log)
+    res = read_log(log)
+    assert res.topic("/vision/line")
+    out = tmp_path / "ov.mp4"
+    assert main(["evaluate", str(log), "--video", str(out)]) == 0
+    cap = cv2.VideoCapture(str(out))
+    n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    ok, frame = cap.read()
+    assert ok and frame.shape == (120, 160, 3)
+    assert n == len(res.topic("/camera/image")) >= 10
+    missing = tmp_path / "none.mcap"
+    log2 = tmp_path / "nocam.mcap"
+    run_scenario(sc, log_path=log2, camera=False, duration_s=1.0)
+    assert main(["evaluate", str(log2), "--video", str(missing)]) == 1
