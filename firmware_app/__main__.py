@@ -184,6 +184,7 @@ def _run_sim(sc, table, log, a, progress, url, key, should_stop):
         realtime=a.realtime,
         config_path=a.params,
         should_stop=should_stop,
+        oracle_masks=a.oracle_masks,
     )
 
 
@@ -292,6 +293,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--realtime",
         action="store_true",
         help="sim: pace lockstep to the wall clock (true telemetry rates for a GCS)",
+    )
+    r.add_argument(
+        "--oracle-masks",
+        action="store_true",
+        help="sim diagnosis: the cues run on the simulator's ground-truth sky masks",
     )
     r.set_defaults(func=cmd_run)
 

@@ -235,8 +235,13 @@ class GimbalApp:
         """Load the segmenter; if that fails the gimbal runs IMU-only and says why."""
         from firmware_app.vision import VisionPipeline, VisionScheduler
 
+        oracle = getattr(self.board, "oracle_masks", None)
         try:
-            seg = seg_mod.Segmenter(params=self.params.snapshot("SEG_"))
+            if oracle is not None:  # sim diagnosis: ground-truth masks, no network
+                seg = seg_mod.OracleSegmenter(oracle, self.params.snapshot("SEG_"))
+                self._message("vision on ORACLE masks (simulator ground truth)")
+            else:
+                seg = seg_mod.Segmenter(params=self.params.snapshot("SEG_"))
         except Exception as e:
             self._message(f"vision disabled: {e}")
             return

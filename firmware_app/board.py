@@ -29,6 +29,7 @@ class BoardConfig:
     sim_bus: str = "inproc"  # inproc | pty (Dynamixel transport)
     imu_bus: str = "i2c"  # i2c | uart
     camera: bool | None = None  # override the scenario's camera switch
+    oracle_masks: bool = False  # sim: ground-truth masks instead of the segmenter
     cache_dir: Path | None = None
     # hardware
     i2c_bus: int = 1  # Jetson Nano header pins 3/5 are /dev/i2c-1
@@ -58,6 +59,7 @@ class Board:
     link: Any | None
     rng: np.random.Generator  # for the app's stochastic algorithms (particle filter)
     sim: Any | None = None  # sim.hil.SimWorld on sim boards
+    oracle_masks: Any | None = None  # sim diagnosis: t_ns -> ground-truth sky mask
     replay: Any | None = None
     boot_ns: int = 0
     notes: list[str] = field(default_factory=list)
@@ -138,8 +140,22 @@ def _sim_board(
     except Exception:
         world.close()
         raise
+    oracle = None
+    if cfg.oracle_masks and buses.camera is not None:
+        buses.camera.keep_masks = True
+        oracle = buses.camera.mask_at
     return Board(
-        "sim", clock, imu, baro, camera, servos, None, app_rng, sim=world, boot_ns=clock.now_ns()
+        "sim",
+        clock,
+        imu,
+        baro,
+        camera,
+        servos,
+        None,
+        app_rng,
+        sim=world,
+        boot_ns=clock.now_ns(),
+        oracle_masks=oracle,
     )
 
 

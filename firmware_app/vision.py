@@ -105,7 +105,7 @@ class VisionPipeline:
         import cv2
 
         trk = self._tracker(frame)
-        mask = self.seg(frame.image)
+        mask = self.seg.segment(frame)
         if not mask.valid:
             obs = SkyObservation(frame.t_ns, "skyline", math.nan, math.nan, math.inf, False)
             gnd = SkyObservation(frame.t_ns, "ground", math.nan, math.nan, math.inf, False)

@@ -220,6 +220,7 @@ def run_scenario(
     config_path: str | None = None,
     on_tick=None,
     should_stop=None,
+    oracle_masks: bool = False,
 ) -> RunSummary:
     """Run one scenario in lockstep and write its flight log. Deterministic given
     (scenario, seed, params) and no MAVLink peer: only the /loop/stats channel holds
@@ -255,6 +256,7 @@ def run_scenario(
         servo_center=(srv.roll_ctr, srv.pit_ctr),
         servo_direction=(srv.roll_dir, srv.pit_dir),
         servo_profile_velocity=srv.prof_vel,
+        oracle_masks=oracle_masks,
     )
     from sim.faults import FaultInjector, validate_faults
 

@@ -195,6 +195,9 @@ class Segmenter:
         )[0]
         return out[0, 0]
 
+    def segment(self, frame) -> SkyMask:
+        return self(frame.image)
+
     def __call__(self, rgb: np.ndarray) -> SkyMask:
         reason = self.check_frame(rgb)
         h, w = self.input_hw
@@ -205,3 +208,21 @@ class Segmenter:
         if not np.all(np.isfinite(prob)):
             return SkyMask(np.full((h, w), 0.5, np.float32), False, "non-finite output")
         return SkyMask(prob, True)
+
+
+class OracleSegmenter:
+    """Diagnosis only (`run --oracle-masks`, sim): the simulator's ground-truth sky mask of
+    each frame instead of the network, so the cues can be judged apart from segmentation.
+    `mask_source(t_ns)` returns the frame's boolean mask, or None if it has none."""
+
+    providers = ["oracle"]
+
+    def __init__(self, mask_source, params=None) -> None:
+        self.mask_source = mask_source
+        self.params = params
+
+    def segment(self, frame) -> SkyMask:
+        m = self.mask_source(frame.t_ns)
+        if m is None:
+            return SkyMask(np.full((2, 2), 0.5, np.float32), False, "no oracle mask")
+        return SkyMask(np.asarray(m, np.float32), True)

@@ -52,6 +52,9 @@ class CameraEmulator:
         self.blackout = False
         self.frozen = False
         self._seg = None
+        # --oracle-masks: the ground-truth mask of every captured frame, by capture time.
+        self.keep_masks = False
+        self._masks: dict[int, np.ndarray] = {}
 
     def capture(self, t_ns: int, cam_quat: np.ndarray, gyro_rad_s: np.ndarray) -> None:
         """Render a frame of the current physics state; it becomes readable via read()."""
@@ -75,6 +78,10 @@ class CameraEmulator:
             img = np.zeros_like(img)
         self._pending = (t_ns, img)
         self.frames += 1
+        if self.keep_masks:
+            self._masks[t_ns] = self.sky_mask()
+            while len(self._masks) > 64:
+                self._masks.pop(next(iter(self._masks)))
 
     def _sun(self, rgb: np.ndarray, cam_quat: np.ndarray) -> np.ndarray:
         if self.sun_dir is None:
@@ -128,6 +135,10 @@ class CameraEmulator:
             x, y = int(round(c + a * du)), int(round(c + a * dv))
             k[min(max(y, 0), n - 1), min(max(x, 0), n - 1)] += 1.0
         return k / k.sum()
+
+    def mask_at(self, t_ns: int) -> np.ndarray | None:
+        """The ground-truth sky mask of the frame captured at t_ns (oracle diagnosis)."""
+        return self._masks.get(int(t_ns))
 
     def sky_mask(self) -> np.ndarray:
         """Ground-truth sky mask of the current state: pixels no geometry covers (bool)."""

@@ -36,3 +36,24 @@ def test_overlay_video_from_a_vision_run(tmp_path):
     log2 = tmp_path / "nocam.mcap"
     run_scenario(sc, log_path=log2, camera=False, duration_s=1.0)
     assert main(["evaluate", str(log2), "--video", str(missing)]) == 1
+
+
+def test_oracle_masks_feed_the_cues_ground_truth(tmp_path):
+    sc = parse_scenario(
+        {
+            "scenario": {"name": "or", "duration_s": 3.0, "seed": 2},
+            "motion": {"keyframes": [[0.0, 0, 0, 0], [1.5, 0, 0, 0], [3.0, 8, -3, 0]]},
+            "vehicle": {"altitude_m": 400.0},
+            "camera": {"enabled": True, "width": 160, "height": 120, "rate_hz": 10},
+            "control": {"mode": "hold"},
+            "params": {"CAM_REF_AFTER_S": 0.5},
+        }
+    )
+    log = tmp_path / "or.mcap"
+    summ = run_scenario(sc, log_path=log, oracle_masks=True)
+    assert any("ORACLE" in n for n in summ.notes)
+    from firmware_app.evaluate import evaluate_log
+
+    sky = evaluate_log(log)["estimation"]["skyline"]
+    assert sky is not None and sky["samples"] >= 10
+    assert max(sky["roll_rmse_rad"], sky["pitch_rmse_rad"]) < 0.01
