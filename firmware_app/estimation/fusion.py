@@ -95,6 +95,16 @@ class GyroHistory:
         return quat_to_rotmat(a).T @ quat_to_rotmat(b)
 
 
+def euler_rates(roll: float, pitch: float, gyro_rad_s) -> tuple[float, float]:
+    """ZYX roll and pitch rates from body rates (R = Rz Ry Rx, ω in the body frame)."""
+    wx, wy, wz = (float(v) for v in gyro_rad_s)
+    if not (math.isfinite(roll) and math.isfinite(pitch)):
+        return wx, wy
+    sr, cr = math.sin(roll), math.cos(roll)
+    cp = max(math.cos(pitch), 1e-3)
+    return wx + (wy * sr + wz * cr) * math.sin(pitch) / cp, wy * cr - wz * sr
+
+
 def carry_to_now(roll: float, pitch: float, yaw: float, dR: np.ndarray) -> tuple[float, float]:
     R = euler_zyx_to_rotmat(yaw, pitch, roll) @ dR
     _, p, r = rotmat_to_euler_zyx(R)
@@ -131,9 +141,10 @@ class Fusion:
         self.hist.add(t_ns, gyro_rad_s, dt_s)
         if not self.pf.initialised:
             self.pf.reset(imu_roll, imu_pitch, rng)
-        elif self._last_imu is not None:
-            d_r = (imu_roll - self._last_imu[0] + math.pi) % (2 * math.pi) - math.pi
-            self.pf.predict(d_r, imu_pitch - self._last_imu[1], dt_s, rng)
+        else:
+            r, p, _ = self.pf.estimate()
+            d_r, d_p = euler_rates(r, p, gyro_rad_s)
+            self.pf.predict(d_r * dt_s, d_p * dt_s, dt_s, rng)
         self._last_imu = (imu_roll, imu_pitch)
 
     def on_cues(

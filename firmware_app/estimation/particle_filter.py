@@ -1,12 +1,19 @@
 """Adaptive multi-resolution particle filter on the roll/pitch manifold (thesis Algorithm 1,
 seed line 835, and eq. 21, line 873), in the sound form ARCHITECTURE.md describes.
 
-- A particle is the centre of a cell at one of three resolutions Ω1 > Ω2 > Ω3 and carries a
-  birth time. Its (roll, pitch) stays on its cell grid after every move.
+- A particle is born at the centre of a cell at one of three resolutions Ω1 > Ω2 > Ω3 and
+  carries its resolution and birth time. It then moves continuously with the gyro.
+  (Snapping every 10 ms move back onto the grid, as a literal reading would, needs process
+  noise of half a cell per step for a particle to move at all: a 1.25°/√s random walk at
+  Ω2 = 0.25°, which swamps cues good to 0.1°. The resolution still sets the particle's
+  likelihood width, Ω²/12, and where demotion re-centres it.)
 - The distance between two particles, or a particle and a measurement, is the angle between
   the gravity directions the two (roll, pitch) pairs imply.
-- Prediction adds the IMU attitude increment, the gyro-bias offset b·dt and process noise
-  scaled to the cell size.
+- Prediction adds the attitude increment of the (bias-corrected) gyro, the residual bias
+  offset b·dt and process noise PF_Q·√dt. The increment comes from the body rates through
+  the ZYX kinematics, not from differences of the Madgwick estimate: those carry the
+  accelerometer's corrections, which in turbulence follow the gusts (a 3× worse fusion on
+  roll_test01 in replay).
 - Weights use a Gaussian likelihood of that distance, exp(−d²/2σ²). (The printed
   `exp(s − S)` is a typo: it does not decay with distance.)
 - One cue spawns children on Ω2 around it; two cues spawn children on Ω3 around the
@@ -59,13 +66,18 @@ PARAMS = ParamGroup(
         Param(
             "Q",
             float,
-            0.01,
+            0.0003,
             range=(0.0, 1.0),
             units="rad/sqrt(s)",
-            doc="process noise of the attitude random walk",
+            doc="process noise: the gyro's angle random walk (BNO055 0.014 deg/s/sqrt(Hz))",
         ),
         Param(
-            "SPAWN", float, 0.2, range=(0.0, 0.9), units="", doc="fraction respawned per cue update"
+            "SPAWN",
+            float,
+            0.05,
+            range=(0.0, 0.9),
+            units="",
+            doc="fraction respawned per cue update",
         ),
         Param("LIFE_S", float, 1.0, range=(0.05, 60.0), units="s", doc="age before demotion"),
         Param("ESS", float, 0.5, range=(0.0, 1.0), units="", doc="resample below ESS/N"),
@@ -165,10 +177,8 @@ class ParticleFilter:
         st.t_s += dt_s
         drift = np.array([d_roll + p.bias_r * dt_s, d_pitch + p.bias_p * dt_s])
         sigma = p.q * math.sqrt(dt_s)
-        om = omegas(p)[st.level][:, None]
-        # Noise at least half a cell, so a particle can leave its cell.
-        noise = rng.normal(0.0, 1.0, st.x.shape) * np.maximum(sigma, 0.5 * om)
-        st.x = self._snap(st.x + drift + noise, st.level)
+        noise = rng.normal(0.0, sigma, st.x.shape)
+        st.x = np.clip(st.x + drift + noise, -p.lim, p.lim)
         self._age()
 
     def _age(self) -> None:

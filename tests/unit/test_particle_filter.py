@@ -55,18 +55,22 @@ def test_fixed_seed_gives_identical_output():
     assert (a[0], a[1]) != (c[0], c[1])
 
 
-def test_particles_stay_on_their_cells_and_within_limits():
+def test_particles_are_born_on_their_cells_and_stay_within_limits():
     rng = np.random.default_rng(1)
-    p = PfParams(n=200, lim=0.5)
+    p = PfParams(n=200, lim=0.5, spawn=0.2)
     pf = ParticleFilter(p)
     pf.reset(0.45, -0.45, rng, spread=0.3)
+    s = pf.state
+    om = omegas(p)[s.level][:, None]
+    np.testing.assert_allclose(s.x / om, np.round(s.x / om), atol=1e-6)  # Ω1 centres
     for _ in range(20):
         pf.predict(0.05, -0.05, 0.01, rng)
         pf.update([(0.6, -0.6, 1e-4)], rng)
-    s = pf.state
+        born = s.born_s == s.t_s  # children of this update: centres of Ω2 cells
+        assert born.any() and np.all(s.level[born] == 2)  # (resampling may copy some)
+        om = omegas(p)[s.level[born]][:, None]
+        np.testing.assert_allclose(s.x[born] / om, np.round(s.x[born] / om), atol=1e-6)
     assert np.all(np.abs(s.x) <= 0.5 + 1e-12)
-    om = omegas(p)[s.level][:, None]
-    np.testing.assert_allclose(s.x / om, np.round(s.x / om), atol=1e-6)
     assert set(np.unique(s.level)) <= {1, 2, 3}
 
 
