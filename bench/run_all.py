@@ -9,6 +9,7 @@ BENCHES = [
     "hil_realtime.py",
     "segmenter_latency.py",
     "vision_speed.py",
+    "skyline_bias.py",
     "broad_inclination.py",
     "mavlink_flood.py",
 ]
