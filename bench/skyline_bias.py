@@ -50,15 +50,15 @@ def masks(terrain: str, headings: int = 8):
     return out
 
 
-def score(views_by_heading):
+def score(views_by_heading, mode: int):
     from firmware_app.estimation.geometry import PinholeCamera
-    from firmware_app.estimation.skyline import SkylineTracker
+    from firmware_app.estimation.skyline import SkylineParams, SkylineTracker
 
     cam = PinholeCamera.from_fovy(math.radians(48.8), 320, 240)
     rng = np.random.default_rng(0)
     rows = {r: [] for r in ROLLS}
     for views in views_by_heading:
-        trk = SkylineTracker(cam)
+        trk = SkylineTracker(cam, SkylineParams(mode=mode))
         ref = trk.fit(0, views[0][0].astype(np.float32), None, rng)
         if ref is None:
             continue
@@ -74,8 +74,13 @@ def score(views_by_heading):
 
 
 def main() -> None:
-    res = {t: score(masks(t)) for t in ("mountains", "flat")}
-    print("relative skyline error (deg) vs |roll|, pitch ±4°, 8 headings, GT masks 320×240")
+    views = {t: masks(t) for t in ("mountains", "flat")}
+    for mode, name in ((0, "straight-line model (thesis)"), (1, "curve registration (SKY_MODE 1)")):
+        table(name, {t: score(v, mode) for t, v in views.items()})
+
+
+def table(name: str, res: dict) -> None:
+    print(f"{name}: relative skyline error RMS (deg) vs |roll|, pitch ±4°, 8 headings, GT masks")
     print(
         f"{'|roll|':>7} {'mountains roll':>15} {'pitch':>8} {'flat roll':>10} {'pitch':>8}"
         f" {'ratio':>7}"

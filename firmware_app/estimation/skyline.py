@@ -25,7 +25,7 @@ mountain skylines are not, and `bench/skyline_bias.py` measures the bias that ca
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -80,6 +80,14 @@ PARAMS = ParamGroup(
             doc="variance floor (model error of a straight-line skyline)",
         ),
         Param(
+            "MODE",
+            int,
+            1,
+            range=(0, 1),
+            units="",
+            doc="0: straight-line model (thesis eqs. 1-4); 1: register the skyline curve",
+        ),
+        Param(
             "REREF",
             int,
             1,
@@ -110,6 +118,7 @@ class LineFit:
     rms_px: float
     n: int
     points: np.ndarray  # (n, 2) inlier (u, v)
+    boundary: np.ndarray | None = None  # (k, 2) every boundary point of the frame (u, v)
 
     def angles(self, cam: PinholeCamera) -> tuple[float, float]:
         """(φ, θ+ε): roll and apparent pitch of the line (rad)."""
@@ -123,6 +132,7 @@ class SkylineState:
     ref_att: tuple[float, float] = (0.0, 0.0)  # true (roll, pitch) at the reference
     ref_alt_m: float | None = None
     ref_yaw: float | None = None
+    ref_boundary: np.ndarray | None = None  # reference skyline (u, v), sorted by u
     history: list[tuple[int, float, float]] = field(default_factory=list)  # (t_ns, m, b)
     last_fit: LineFit | None = None
     frame_fit: LineFit | None = None  # this frame's fit (None: no valid line)
@@ -258,6 +268,7 @@ class SkylineTracker:
         fit = robust_line(full, p.huber_px, rng)
         if fit is None or fit.n < p.min_pts or fit.rms_px > p.max_rms_px:
             return None
+        fit = replace(fit, boundary=full)
         if pred is not None:  # the whole fitted line, not just its inliers, must stay in band
             m, b = pred
             for u in (0.0, self.cam.width - 1.0):
@@ -285,6 +296,8 @@ class SkylineTracker:
     ) -> None:
         self.state.ref = fit.angles(self.cam)
         self.state.ref_att = (roll_rad, pitch_rad)
+        b = fit.boundary if fit.boundary is not None else fit.points
+        self.state.ref_boundary = b[np.argsort(b[:, 0])]
         self.state.ref_alt_m = alt_m
         self.state.ref_yaw = yaw_rad
 
@@ -317,6 +330,13 @@ class SkylineTracker:
         phi, app = fit.angles(self.cam)
         roll = st.ref_att[0] + (phi - st.ref[0])
         pitch = st.ref_att[1] + (app - st.ref[1])
+        reg = None
+        if self.params.mode == 1 and st.ref_boundary is not None and fit.boundary is not None:
+            reg = register_skyline(
+                self.cam, st.ref_boundary, st.ref_att, fit.boundary, (roll, pitch), self.params
+            )
+        if reg is not None:
+            roll, pitch, var_reg, n_reg = reg
         if alt_m is not None and st.ref_alt_m is not None:
             # Climbing by Δh lowers a skyline at distance D by atan(Δh/D), which reads as a
             # smaller apparent pitch: add it back.
@@ -328,4 +348,99 @@ class SkylineTracker:
         var_roll = var_m / (1 + fit.m**2) ** 2
         var_pitch = (s2 / fit.n) / self.cam.fy**2
         var = max(var_roll, var_pitch) + self.params.var_floor
+        if reg is not None:
+            var = var_reg + self.params.var_floor
         return SkyObservation(t_ns, "skyline", roll, pitch, var, True, fit.n)
+
+
+_PSI_PRIOR = 0.5 / math.radians(2.0)  # px per rad of heading: σψ = 2° against 0.5 px
+
+
+def _r_wb(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    from firmware_app.estimation.geometry import euler_zyx_to_rotmat
+
+    return euler_zyx_to_rotmat(yaw, pitch, roll)
+
+
+def register_skyline(
+    cam: PinholeCamera,
+    ref_pts: np.ndarray,
+    ref_att: tuple[float, float],
+    cur_pts: np.ndarray,
+    guess: tuple[float, float],
+    params: SkylineParams,
+    iters: int = 6,
+) -> tuple[float, float, float, int] | None:
+    """Attitude (roll, pitch) that maps the current skyline onto the reference one.
+
+    A straight-line fit of a mountain ridge is biased by the ridge's shape, and a rolled
+    view sees another part of it (bench/skyline_bias.py: 0.2-0.3° on GT masks). Instead,
+    every current boundary pixel is turned into a ray, rotated into the reference camera by
+    the candidate attitude (roll, pitch, and a small heading change ψ that the IMU cannot
+    see well), projected, and compared with the reference skyline curve at that column:
+    Gauss-Newton with Huber weights on the vertical residuals, started from the line
+    model's answer. Returns (roll, pitch, variance, points used) or None (too little
+    overlap, or residuals above SKY_MAX_RMS_PX)."""
+    from firmware_app.estimation.geometry import R_BODY_CAM
+
+    ref_u, ref_v = ref_pts[:, 0], ref_pts[:, 1]
+    if len(ref_u) < 3 or len(cur_pts) < params.min_pts:
+        return None
+    kinv = np.linalg.inv(cam.K)
+    rays = (kinv @ np.c_[cur_pts, np.ones(len(cur_pts))].T).T  # (n, 3) current camera
+    r_ref_wb = _r_wb(ref_att[0], ref_att[1], 0.0)
+    m_ref = (r_ref_wb @ R_BODY_CAM).T  # world → reference camera
+
+    def residuals(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        r_cur = _r_wb(x[0], x[1], x[2]) @ R_BODY_CAM  # current camera → world
+        q = (m_ref @ r_cur @ rays.T).T
+        ok = q[:, 2] > 1e-6
+        u = np.where(ok, cam.fx * q[:, 0] / np.where(ok, q[:, 2], 1.0) + cam.cx, np.nan)
+        v = np.where(ok, cam.fy * q[:, 1] / np.where(ok, q[:, 2], 1.0) + cam.cy, np.nan)
+        inside = ok & (u >= ref_u[0]) & (u <= ref_u[-1])
+        res = np.full(len(u), np.nan)
+        res[inside] = v[inside] - np.interp(u[inside], ref_u, ref_v)
+        return res, inside
+
+    x = np.array([guess[0], guess[1], 0.0])
+    eps = 1e-5
+    huber = params.huber_px
+    for _ in range(iters):
+        r0, ok = residuals(x)
+        if ok.sum() < params.min_pts:
+            return None
+        jac = np.empty((len(r0), 3))
+        for k in range(3):
+            dx = np.zeros(3)
+            dx[k] = eps
+            jac[:, k] = (residuals(x + dx)[0] - r0) / eps
+        good = ok & np.all(np.isfinite(jac), axis=1) & np.isfinite(r0)
+        if good.sum() < params.min_pts:
+            return None
+        a, b = jac[good], r0[good]
+        w = np.where(np.abs(b) <= huber, 1.0, huber / np.maximum(np.abs(b), 1e-12))
+        sw = np.sqrt(w)
+        # A weak prior ψ ≈ 0 (σ 2°, against ~0.5 px residuals): a straight horizon does not
+        # constrain the heading at all, and must not let it trade against roll.
+        a = np.vstack([a * sw[:, None], [0.0, 0.0, _PSI_PRIOR]])
+        b = np.concatenate([b * sw, [_PSI_PRIOR * x[2]]])
+        step, *_ = np.linalg.lstsq(a, -b, rcond=None)
+        step = np.clip(step, -0.05, 0.05)
+        x = x + step
+        if np.max(np.abs(step)) < 1e-7:
+            break
+    r, ok = residuals(x)
+    good = ok & np.isfinite(r)
+    n = int(good.sum())
+    if n < params.min_pts:
+        return None
+    rms = float(np.sqrt(np.mean(r[good] ** 2)))
+    if rms > params.max_rms_px or abs(x[2]) > 0.2:
+        return None
+    jtj = jac[good].T @ jac[good]
+    try:
+        cov = np.linalg.inv(jtj) * max(rms**2, 0.05)
+    except np.linalg.LinAlgError:
+        return None
+    var = float(max(cov[0, 0], cov[1, 1]))
+    return float(x[0]), float(x[1]), var, n
