@@ -130,3 +130,40 @@ def test_real_horizon_uav_ground_truth_masks_geometry():
         errs.append(abs(math.degrees(math.atan(fit.m) - math.atan(labels[n]))))
     errs = np.array(errs)
     assert np.median(errs) <= 0.3, (np.median(errs), errs.mean(), np.percentile(errs, 90))
+
+
+def ridge_mask(roll, pitch, yaw=0.0, cam=CAM, ss=2):
+    """A mountain ridge at infinity: sky where the ray's elevation is above
+    ε(azimuth) = 2° + 1.5° sin 3α + 0.8° sin(7α + 1) (pure geometry, no renderer)."""
+    from firmware_app.estimation.geometry import R_BODY_CAM, euler_zyx_to_rotmat
+
+    h, w = cam.height * ss, cam.width * ss
+    v, u = np.mgrid[0:h, 0:w]
+    u = (u + 0.5) / ss - 0.5
+    v = (v + 0.5) / ss - 0.5
+    rays = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones_like(u)], -1)
+    d = rays @ (euler_zyx_to_rotmat(yaw, pitch, roll) @ R_BODY_CAM).T  # world (ENU)
+    az = np.arctan2(d[..., 1], d[..., 0])
+    el = np.arctan2(d[..., 2], np.hypot(d[..., 0], d[..., 1]))
+    ridge = np.radians(2.0 + 1.5 * np.sin(3 * az) + 0.8 * np.sin(7 * az + 1.0))
+    sky = (el > ridge).astype(np.float32)
+    return cv2.resize(sky, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+
+
+@pytest.mark.parametrize("roll_deg,pitch_deg", [(10.0, 0.0), (-25.0, 3.0), (5.0, -4.0)])
+def test_curve_registration_removes_the_ridge_bias_of_the_line_model(roll_deg, pitch_deg):
+    """On a curved ridge the straight-line model (SKY_MODE 0) is biased; registering the
+    skyline curve (SKY_MODE 1) recovers the attitude."""
+    from firmware_app.estimation.skyline import SkylineParams
+
+    rng = np.random.default_rng(0)
+    r, p = math.radians(roll_deg), math.radians(pitch_deg)
+    errs = {}
+    for mode in (0, 1):
+        trk = SkylineTracker(CAM, SkylineParams(mode=mode))
+        trk.set_reference(trk.fit(0, ridge_mask(0.0, 0.0), None, rng), 0.0, 0.0, None)
+        obs = trk.observe(1, ridge_mask(r, p), None, rng)
+        assert obs.valid
+        errs[mode] = max(abs(obs.roll_rad - r), abs(obs.pitch_rad - p))
+    assert math.degrees(errs[1]) < 0.05, math.degrees(errs[1])
+    assert errs[1] <= errs[0] + 1e-4  # never worse than the line model (bench: 7x better)
