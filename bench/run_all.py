@@ -6,6 +6,7 @@ from pathlib import Path
 
 HERE = Path(__file__).parent
 BENCHES = [
+    "skyline_real.py",
     "hil_realtime.py",
     "segmenter_latency.py",
     "vision_speed.py",

@@ -1,4 +1,3 @@
-import json
 import math
 from pathlib import Path
 
@@ -107,29 +106,16 @@ def test_refinement_on_the_full_resolution_image():
 
 
 @pytest.mark.skipif(not SHARED.exists(), reason="../shared/data/horizon_uav is absent")
-def test_real_horizon_uav_ground_truth_masks_geometry():
-    """Skyline roll on the real test split's ground-truth masks, against atan(slope)."""
-    names = json.loads((SHARED / "split.json").read_text())["test"]
-    labels = {}
-    for line in (SHARED / "label.csv").read_text().splitlines()[1:]:
-        f, s, o = line.split(",")
-        labels[f] = float(s)
-    rng = np.random.default_rng(0)
-    errs = []
-    for n in names:
-        m = cv2.imread(
-            str(SHARED / "masks" / "sky" / (Path(n).stem + ".png")), cv2.IMREAD_GRAYSCALE
-        )
-        h, w = m.shape
-        cam = PinholeCamera.from_fovy(math.radians(60), w, h)
-        trk = SkylineTracker(cam)
-        fit = trk.fit(0, (m > 127).astype(np.float32), None, rng)
-        if fit is None:
-            errs.append(90.0)
-            continue
-        errs.append(abs(math.degrees(math.atan(fit.m) - math.atan(labels[n]))))
-    errs = np.array(errs)
-    assert np.median(errs) <= 0.3, (np.median(errs), errs.mean(), np.percentile(errs, 90))
+def test_real_horizon_uav_skyline_roll_on_gt_and_segmenter_masks():
+    """Skyline roll on the real test split against atan(slope): median ≤ 0.3° on the
+    ground-truth masks (geometry), ≤ 1.0° on the shipped segmenter's masks."""
+    from firmware_app.estimation.segmenter import Segmenter
+    from tools.horizon_skyline import roll_errors, summary
+
+    gt = summary(roll_errors(SHARED))
+    assert gt["n"] == 381 and gt["median_deg"] <= 0.3, gt
+    seg = summary(roll_errors(SHARED, Segmenter()))
+    assert seg["median_deg"] <= 1.0, seg
 
 
 def ridge_mask(roll, pitch, yaw=0.0, cam=CAM, ss=2):
