@@ -356,12 +356,6 @@ class SkylineTracker:
 _PSI_PRIOR = 0.5 / math.radians(2.0)  # px per rad of heading: σψ = 2° against 0.5 px
 
 
-def _r_wb(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    from firmware_app.estimation.geometry import euler_zyx_to_rotmat
-
-    return euler_zyx_to_rotmat(yaw, pitch, roll)
-
-
 def register_skyline(
     cam: PinholeCamera,
     ref_pts: np.ndarray,
@@ -381,18 +375,18 @@ def register_skyline(
     Gauss-Newton with Huber weights on the vertical residuals, started from the line
     model's answer. Returns (roll, pitch, variance, points used) or None (too little
     overlap, or residuals above SKY_MAX_RMS_PX)."""
-    from firmware_app.estimation.geometry import R_BODY_CAM
+    from firmware_app.estimation.geometry import R_BODY_CAM, euler_zyx_to_rotmat
 
     ref_u, ref_v = ref_pts[:, 0], ref_pts[:, 1]
     if len(ref_u) < 3 or len(cur_pts) < params.min_pts:
         return None
     kinv = np.linalg.inv(cam.K)
     rays = (kinv @ np.c_[cur_pts, np.ones(len(cur_pts))].T).T  # (n, 3) current camera
-    r_ref_wb = _r_wb(ref_att[0], ref_att[1], 0.0)
+    r_ref_wb = euler_zyx_to_rotmat(0.0, ref_att[1], ref_att[0])
     m_ref = (r_ref_wb @ R_BODY_CAM).T  # world → reference camera
 
     def residuals(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        r_cur = _r_wb(x[0], x[1], x[2]) @ R_BODY_CAM  # current camera → world
+        r_cur = euler_zyx_to_rotmat(x[2], x[1], x[0]) @ R_BODY_CAM  # current camera → world
         q = (m_ref @ r_cur @ rays.T).T
         ok = q[:, 2] > 1e-6
         u = np.where(ok, cam.fx * q[:, 0] / np.where(ok, q[:, 2], 1.0) + cam.cx, np.nan)

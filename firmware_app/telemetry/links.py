@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import errno
 import socket
+from abc import ABC, abstractmethod
 from collections import deque
 from dataclasses import dataclass
 
@@ -33,20 +34,22 @@ class LinkStats:
     rx_dropped_bytes: int = 0  # bytes discarded because the receive budget overflowed
 
 
-class Transport:
+class Transport(ABC):
     url = ""
 
     def __init__(self) -> None:
         self.stats = LinkStats()
 
-    def read(self, max_bytes: int) -> bytes:  # pragma: no cover - interface
-        raise NotImplementedError
+    @abstractmethod
+    def read(self, max_bytes: int) -> bytes:
+        """What has arrived, at most max_bytes; b"" if nothing. Never blocks."""
 
-    def write(self, data: bytes) -> None:  # pragma: no cover - interface
-        raise NotImplementedError
+    @abstractmethod
+    def write(self, data: bytes) -> None:
+        """Send, or count the failure in stats.tx_errors. Never blocks, never raises."""
 
     def close(self) -> None:
-        pass
+        return None
 
 
 class UdpTransport(Transport):

@@ -47,8 +47,8 @@ import numpy as np
 
 from firmware_app.estimation.geometry import (
     euler_zyx_to_quat,
+    euler_zyx_to_rotmat,
     quat_to_euler_zyx,
-    quat_to_rotmat,
     roll_pitch_from_up,
     rot_x,
     rot_y,
@@ -958,11 +958,11 @@ class MavlinkGimbal:
         v = self.vehicle
         if v.q_ned is not None and self._t_ns - v.t_ns < 500_000_000:
             yaw_v, pitch_v, roll_v = quat_to_euler_zyx(v.q_ned)
-            r_world_base = rotmat_from_rp(roll_v, -pitch_v)
+            r_world_base = euler_zyx_to_rotmat(0.0, -pitch_v, roll_v)
         else:
             up_base = r_base_cam @ up_in_body(roll, pitch)
             rb, pb = roll_pitch_from_up(up_base)
-            r_world_base = rotmat_from_rp(rb, pb)
+            r_world_base = euler_zyx_to_rotmat(0.0, pb, rb)
         yaw, _, _ = rotmat_to_euler_zyx(r_world_base @ r_base_cam)
         return wrap_pi(yaw)
 
@@ -988,11 +988,6 @@ class MavlinkGimbal:
 
 def _allow_unsigned(mav: Any, msg_id: int) -> bool:
     return msg_id == mavlink.MAVLINK_MSG_ID_RADIO_STATUS
-
-
-def rotmat_from_rp(roll: float, pitch: float) -> np.ndarray:
-    """Zero-yaw attitude with the given ZYX roll and pitch (FLU)."""
-    return rot_y(pitch) @ rot_x(roll)
 
 
 def _param_name(raw: Any) -> str:
@@ -1043,5 +1038,4 @@ __all__ = [
     "PARAMS",
     "legacy_286_crc_extra",
     "signing_key_from_config",
-    "quat_to_rotmat",
 ]
