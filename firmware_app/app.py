@@ -27,12 +27,23 @@ from firmware_app.estimation import gyro_cal as gcal_mod
 from firmware_app.estimation import particle_filter as pf_mod
 from firmware_app.estimation import segmenter as seg_mod
 from firmware_app.estimation import skyline as sky_mod
-from firmware_app.estimation.geometry import quat_to_euler_zyx
+from firmware_app.estimation.geometry import quat_to_euler_zyx, wrap_pi
 from firmware_app.estimation.madgwick import PARAMS as AHRS_PARAMS
 from firmware_app.estimation.madgwick import Madgwick
 from firmware_app.flightlog import FlightLogWriter
 from firmware_app.params import Param, ParamGroup, ParamTable
-from firmware_app.records import AttitudeEstimate, LoopRecord, ServoCommand, ServoState
+from firmware_app.records import (
+    HEALTH_BARO,
+    HEALTH_ESTIMATOR,
+    HEALTH_IMU,
+    HEALTH_LOG,
+    HEALTH_SERVO,
+    HEALTH_VISION,
+    AttitudeEstimate,
+    LoopRecord,
+    ServoCommand,
+    ServoState,
+)
 from firmware_app.scheduler import Scheduler, Task
 
 # Task table (STYLE rule 7): name, rate (Hz), budget (µs). Order within a tick is fixed.
@@ -45,13 +56,6 @@ TASKS = (
     Task("log", 200, 600),
 )
 
-HEALTH_IMU = 1 << 0
-HEALTH_BARO = 1 << 1
-HEALTH_CAMERA = 1 << 2
-HEALTH_SERVO = 1 << 3
-HEALTH_LOG = 1 << 4
-HEALTH_ESTIMATOR = 1 << 5
-HEALTH_VISION = 1 << 6  # vision unavailable or stale: control on the IMU estimate
 
 SYS_PARAMS = ParamGroup(
     "SYS_",
@@ -494,7 +498,7 @@ class GimbalApp:
             return
         if st.ref_yaw is None:
             return
-        dyaw = abs((est.yaw_rad - st.ref_yaw + math.pi) % (2 * math.pi) - math.pi)
+        dyaw = abs(wrap_pi(est.yaw_rad - st.ref_yaw))
         if dyaw <= self.params.get("SKY_MAX_YAW"):
             return
         trk.set_reference(

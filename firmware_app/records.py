@@ -15,6 +15,16 @@ import numpy as np
 Vec3 = tuple[float, float, float]
 
 
+# Health bits (LoopRecord.health, the MAVLink failure flags).
+HEALTH_IMU = 1 << 0
+HEALTH_BARO = 1 << 1
+HEALTH_CAMERA = 1 << 2
+HEALTH_SERVO = 1 << 3
+HEALTH_LOG = 1 << 4
+HEALTH_ESTIMATOR = 1 << 5
+HEALTH_VISION = 1 << 6  # vision unavailable or stale: control on the IMU estimate
+
+
 @dataclass(frozen=True, slots=True)
 class ImuSample:
     t_ns: int

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from firmware_app.estimation.geometry import PinholeCamera
+from firmware_app.estimation.geometry import PinholeCamera, wrap_pi
 from firmware_app.params import Param, ParamGroup
 from firmware_app.records import SkyObservation
 
@@ -316,8 +316,7 @@ class SkylineTracker:
         turned = (
             yaw_rad is not None
             and st.ref_yaw is not None
-            and abs((yaw_rad - st.ref_yaw + math.pi) % (2 * math.pi) - math.pi)
-            > self.params.max_yaw
+            and abs(wrap_pi(yaw_rad - st.ref_yaw)) > self.params.max_yaw
         )
         if fit is None or st.ref is None or turned:
             if fit is not None:

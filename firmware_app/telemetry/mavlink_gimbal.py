@@ -57,6 +57,7 @@ from firmware_app.estimation.geometry import (
     wrap_pi,
 )
 from firmware_app.params import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, Param, ParamGroup
+from firmware_app.records import HEALTH_ESTIMATOR, HEALTH_IMU, HEALTH_SERVO
 from firmware_app.telemetry.links import Transport
 
 try:  # the generated dialect; pymavlink is a core dependency
@@ -126,10 +127,7 @@ PARAMS = ParamGroup(
     name="MavParams",
 )
 
-# Our health bits (app.py) → GIMBAL_DEVICE_ERROR_FLAGS.
-_HEALTH_IMU, _HEALTH_BARO, _HEALTH_CAMERA, _HEALTH_SERVO = 1, 2, 4, 8
-_HEALTH_LOG, _HEALTH_ESTIMATOR = 16, 32
-_CRITICAL = _HEALTH_IMU | _HEALTH_SERVO | _HEALTH_ESTIMATOR
+_CRITICAL = HEALTH_IMU | HEALTH_SERVO | HEALTH_ESTIMATOR  # → MAV_STATE_CRITICAL
 _NAN4 = [math.nan] * 4
 _MAX_PARSER_BACKLOG = 8192  # bytes held in the parser between ticks before dropping
 
@@ -916,11 +914,11 @@ class MavlinkGimbal:
     def failure_flags(self) -> int:
         h = self.app.status.health
         f = 0
-        if h & _HEALTH_SERVO:
+        if h & HEALTH_SERVO:
             f |= mavlink.GIMBAL_DEVICE_ERROR_FLAGS_MOTOR_ERROR
-        if h & _HEALTH_IMU:
+        if h & HEALTH_IMU:
             f |= mavlink.GIMBAL_DEVICE_ERROR_FLAGS_COMMS_ERROR  # the IMU is lost on its bus
-        if h & _HEALTH_ESTIMATOR:
+        if h & HEALTH_ESTIMATOR:
             f |= mavlink.GIMBAL_DEVICE_ERROR_FLAGS_SOFTWARE_ERROR
         if getattr(self.app.status, "calibrating", False):
             f |= mavlink.GIMBAL_DEVICE_ERROR_FLAGS_CALIBRATION_RUNNING
