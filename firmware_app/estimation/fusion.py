@@ -119,6 +119,7 @@ class Fusion:
         self.pf = ParticleFilter(pf_params)
         self.hist = GyroHistory(self.params.hist_s)
         self._last_imu: tuple[float, float] | None = None
+        self._last_gyro: np.ndarray | None = None
         self.last_cue_ns: int | None = None
         self.t_ns = 0
         self.yaw = 0.0
@@ -138,12 +139,18 @@ class Fusion:
     ) -> None:
         self.t_ns = t_ns
         self.yaw = imu_yaw
-        self.hist.add(t_ns, gyro_rad_s, dt_s)
+        # The rotation over (t - dt, t] is that of the mean rate of the interval: the
+        # trapezoid of the two samples. Integrating the end sample alone (rectangle) puts
+        # the attitude half a sample (5 ms) ahead whenever the rate changes.
+        w = np.asarray(gyro_rad_s, float)
+        w_mid = w if self._last_gyro is None else 0.5 * (w + self._last_gyro)
+        self._last_gyro = w
+        self.hist.add(t_ns, w_mid, dt_s)
         if not self.pf.initialised:
             self.pf.reset(imu_roll, imu_pitch, rng)
         else:
             r, p, _ = self.pf.estimate()
-            d_r, d_p = euler_rates(r, p, gyro_rad_s)
+            d_r, d_p = euler_rates(r, p, w_mid)
             self.pf.predict(d_r * dt_s, d_p * dt_s, dt_s, rng)
         self._last_imu = (imu_roll, imu_pitch)
 

@@ -6,7 +6,7 @@ seed line 835, and eq. 21, line 873), in the sound form ARCHITECTURE.md describe
   (Snapping every 10 ms move back onto the grid, as a literal reading would, needs process
   noise of half a cell per step for a particle to move at all: a 1.25°/√s random walk at
   Ω2 = 0.25°, which swamps cues good to 0.1°. The resolution still sets the particle's
-  likelihood width, Ω²/12, and where demotion re-centres it.)
+  likelihood width, Ω²/12; demotion coarsens it without moving it.)
 - The distance between two particles, or a particle and a measurement, is the angle between
   the gravity directions the two (roll, pitch) pairs imply.
 - Prediction adds the attitude increment of the (bias-corrected) gyro, the residual bias
@@ -66,10 +66,10 @@ PARAMS = ParamGroup(
         Param(
             "Q",
             float,
-            0.0003,
+            0.0006,
             range=(0.0, 1.0),
             units="rad/sqrt(s)",
-            doc="process noise: the gyro's angle random walk (BNO055 0.014 deg/s/sqrt(Hz))",
+            doc="process noise: twice the gyro's angle random walk (BNO055, with quantisation)",
         ),
         Param(
             "SPAWN",
@@ -186,8 +186,8 @@ class ParticleFilter:
         old = (st.t_s - st.born_s) > p.life_s
         demote = old & (st.level > 1)
         st.level[demote] -= 1
-        st.born_s[demote] = st.t_s
-        st.x[demote] = self._snap(st.x[demote], st.level[demote])
+        st.born_s[demote] = st.t_s  # (its position stays: re-centring on the coarser grid
+        # would jump it by up to half a coarse cell, 0.5°, and bias the mean)
         cull = old & (st.level == 1) & (st.w < 0.5 / len(st.w))
         if cull.any() and not cull.all():
             st.w[cull] = 0.0

@@ -74,10 +74,10 @@ PARAMS = ParamGroup(
         Param(
             "VAR_FLOOR",
             float,
-            1e-5,
+            1e-6,
             range=(0.0, 1.0),
             units="rad2",
-            doc="variance floor (model error of a straight-line skyline)",
+            doc="variance floor: model error (registration ~0.05 deg; the line model: raise it)",
         ),
         Param(
             "MODE",
@@ -423,7 +423,12 @@ def register_skyline(
         if np.max(np.abs(step)) < 1e-7:
             break
     r, ok = residuals(x)
-    good = ok & np.isfinite(r)
+    jac = np.empty((len(r), 3))
+    for k in range(3):  # the Jacobian at the solution, for the covariance
+        dx = np.zeros(3)
+        dx[k] = eps
+        jac[:, k] = (residuals(x + dx)[0] - r) / eps
+    good = ok & np.isfinite(r) & np.all(np.isfinite(jac), axis=1)
     n = int(good.sum())
     if n < params.min_pts:
         return None
@@ -431,9 +436,12 @@ def register_skyline(
     if rms > params.max_rms_px or abs(x[2]) > 0.2:
         return None
     jtj = jac[good].T @ jac[good]
+    jtj[2, 2] += _PSI_PRIOR**2  # the heading prior, as in the solve
     try:
         cov = np.linalg.inv(jtj) * max(rms**2, 0.05)
     except np.linalg.LinAlgError:
         return None
     var = float(max(cov[0, 0], cov[1, 1]))
+    if not math.isfinite(var):
+        return None
     return float(x[0]), float(x[1]), var, n
