@@ -80,9 +80,13 @@ def run_protocol(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     results: dict[str, Any] = {"short": short, "sequences": {}, "stabilise": {}}
-    for kind, seq, full_s in SEQUENCES:
-        if only and seq not in only:
-            continue
+
+    def save() -> None:  # after every run, so a long protocol leaves a table as it goes
+        results["checks"] = checks(results)
+        (out / "protocol.json").write_text(json.dumps(results, indent=2) + "\n")
+        (out / "protocol.md").write_text(to_markdown(results))
+
+    def sequence(kind: str, seq: str, full_s: float) -> None:
         dur = SHORT_S[kind] if short else None
         progress(f"{seq}_hold: {dur or full_s:.0f} s")
         rep = _run(seq, f"{seq}_hold", out, dur, None)
@@ -91,14 +95,22 @@ def run_protocol(
         row["failed"] = {c: (est[c]["failed"] if est[c] else None) for c in CUES}
         row["per_axis"] = est
         results["sequences"][seq] = row
+        save()
+
+    # The short sequences and the stabilise scenario first, the 960 s mixed runs last.
+    for kind, seq, full_s in SEQUENCES:
+        if kind != "mixed" and (not only or seq in only):
+            sequence(kind, seq, full_s)
     if not only or "turning" in only:
         for label, params in (("turning_fusion", None), ("turning_imu", {"FUS_VISION": 0})):
             progress(f"{label}")
             rep = _run(label, "turning", out, 20.0 if short else None, params)
             results["stabilise"][label] = rep["stabilization"]
-    results["checks"] = checks(results)
-    (out / "protocol.json").write_text(json.dumps(results, indent=2) + "\n")
-    (out / "protocol.md").write_text(to_markdown(results))
+            save()
+    for kind, seq, full_s in SEQUENCES:
+        if kind == "mixed" and (not only or seq in only):
+            sequence(kind, seq, full_s)
+    save()
     return results
 
 
@@ -146,7 +158,8 @@ def to_markdown(results: dict) -> str:
         "fusion ≤ ½ thesis | fusion ≤ each cue |",
         "|---|---|---|---|---|---|---|",
     ]
-    for seq, row in results["sequences"].items():
+    order = [s for _, s, _ in SEQUENCES]
+    for seq, row in sorted(results["sequences"].items(), key=lambda kv: order.index(kv[0])):
         th = THESIS[seq]
         cells = []
         for cue in CUES:
