@@ -1,0 +1,21 @@
+"""`python -m firmware_app protocol --short`: the CI variant of the thesis protocol."""
+
+from __future__ import annotations
+
+import json
+
+from firmware_app.__main__ import main
+
+
+def test_protocol_short_writes_the_table_and_the_checks(tmp_path, capsys):
+    out = tmp_path / "proto"
+    assert main(["protocol", "--out", str(out), "--short", "--only", "roll_test01"]) == 0
+    md = (out / "protocol.md").read_text()
+    assert "SHORT" in md and "| roll_test01 |" in md and "0.0090" in md  # thesis beside ours
+    res = json.loads((out / "protocol.json").read_text())
+    row = res["sequences"]["roll_test01"]
+    assert row["imu"] is not None and row["fusion"] is not None
+    assert set(res["checks"]["roll_test01"]) == {"fusion_half_thesis", "fusion_le_each_cue"}
+    rep = json.loads((out / "roll_test01.json").read_text())
+    assert rep["duration_s"] < 21 and (out / "roll_test01.mcap").exists()
+    assert "| roll_test01 |" in capsys.readouterr().out
