@@ -71,7 +71,10 @@ def main() -> None:
         t1 = time.perf_counter()
         gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
         trk.state.history.clear()
-        fit = trk.fit(0, mask.prob, gray, rng)
+        if trk.state.ref is None:
+            trk.set_reference(trk.fit(0, mask.prob, gray, rng), 0.0, 0.0, None)
+        trk.observe(0, mask.prob, gray, rng)  # line fit + curve registration (SKY_MODE 1)
+        fit = trk.state.frame_fit
         t2 = time.perf_counter()
         ground_observation(0, fit, cam, 400.0, gp)
         t3 = time.perf_counter()
