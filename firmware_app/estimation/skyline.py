@@ -109,6 +109,7 @@ PARAMS = ParamGroup(
 
 
 SkylineParams = PARAMS.snapshot_class
+_PREDICT_MAX_NS = 250_000_000  # the line prediction is trusted over gaps up to 0.25 s
 
 
 @dataclass(frozen=True, slots=True)
@@ -281,6 +282,10 @@ class SkylineTracker:
         if len(h) < 2:
             return None
         (t0, m0, b0), (t1, m1, b1) = h[-2], h[-1]
+        if t_ns - t1 > _PREDICT_MAX_NS or t1 - t0 > _PREDICT_MAX_NS:
+            # After a gap (the skyline left the view) a constant-rate extrapolation is
+            # meaningless and its band would lock the skyline out for good: search freely.
+            return None
         if t1 <= t0:
             return m1, b1
         k = (t_ns - t1) / (t1 - t0)

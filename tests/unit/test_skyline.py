@@ -154,3 +154,18 @@ def test_curve_registration_removes_the_ridge_bias_of_the_line_model(roll_deg, p
     assert math.degrees(errs[1]) < 0.05, math.degrees(errs[1])
     # (The line model's error here depends on which part of this ridge the pose sees;
     # bench/skyline_bias.py compares the two on rendered mountains: 0.22-0.32° vs 0.03°.)
+
+
+def test_the_skyline_is_reacquired_after_leaving_the_view():
+    """Pitched until the skyline left the image for a second, then back: the constant-rate
+    prediction must not lock it out."""
+    rng = np.random.default_rng(0)
+    trk = SkylineTracker(CAM)
+    trk.set_reference(trk.fit(0, _prob(horizon_mask(0.0, 0.0)), None, rng), 0.0, 0.0, None)
+    ms = 1_000_000
+    for k, pitch in enumerate([0.0, 0.05, 0.10]):  # moving at 1 rad/s: a steep prediction
+        assert trk.observe(k * 50 * ms, _prob(horizon_mask(0.0, pitch)), None, rng).valid
+    gone = np.ones((128, 128), np.float32)  # all sky: no boundary
+    assert not trk.observe(200 * ms, gone, None, rng).valid
+    back = trk.observe(1200 * ms, _prob(horizon_mask(0.0, -0.05)), None, rng)
+    assert back.valid and back.pitch_rad == pytest.approx(-0.05, abs=2e-3)
