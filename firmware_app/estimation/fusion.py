@@ -46,6 +46,30 @@ PARAMS = ParamGroup(
         ),
         Param("HIST_S", float, 2.0, range=(0.1, 10.0), units="s", doc="gyro history kept"),
         Param(
+            "GATE",
+            float,
+            6.0,
+            range=(0.0, 100.0),
+            units="sigma",
+            doc="reject a cue this many sigmas from the gyro-carried estimate (0: off)",
+        ),
+        Param(
+            "GATE_MIN",
+            float,
+            0.01,
+            range=(0.0, 0.5),
+            units="rad",
+            doc="the gate is never narrower than this",
+        ),
+        Param(
+            "GATE_N",
+            int,
+            10,
+            range=(1, 1000),
+            units="",
+            doc="after this many rejections in a row, accept and restart around the cues",
+        ),
+        Param(
             "IMU_SIGMA",
             float,
             0.03,
@@ -123,6 +147,9 @@ class Fusion:
         self.last_cue_ns: int | None = None
         self.t_ns = 0
         self.yaw = 0.0
+        self.rejected = 0
+        self.rejected_in_row = 0
+        self.restarts = 0
 
     def reset(self) -> None:
         self.__init__(self.pf.params, self.params)
@@ -167,6 +194,7 @@ class Fusion:
                 continue  # older than the history: drop rather than apply it wrongly
             r, p = carry_to_now(o.roll_rad, o.pitch_rad, self.yaw, dR)
             cues.append((r, p, o.var_rad2))
+        cues = self._gate(cues, rng)
         if cues:
             sig = self.params.imu_sigma
             anchor = None
@@ -177,6 +205,33 @@ class Fusion:
             self.pf.update(cues, rng, anchor)
             self.last_cue_ns = self.t_ns
         return cues
+
+    def _gate(self, cues: list, rng: np.random.Generator) -> list:
+        """Innovation gate: a cue far outside what the gyro-carried estimate allows is an
+        outlier (a skyline at the image edge, a wrong segmentation) and is dropped. If the
+        cues keep disagreeing (FUS_GATE_N in a row) the estimate is what is wrong, e.g.
+        after a long gap: restart the filter around them."""
+        p = self.params
+        if p.gate <= 0 or not cues or not self.pf.initialised:
+            return cues
+        r0, p0, cov = self.pf.estimate()
+        spread = float(np.trace(cov) / 2) if np.all(np.isfinite(cov)) else 0.0
+        keep = []
+        for r, pi, var in cues:
+            d = math.hypot(r - r0, pi - p0)
+            if d <= max(p.gate * math.sqrt(var + spread), p.gate_min):
+                keep.append((r, pi, var))
+        if keep:
+            self.rejected_in_row = 0
+            return keep
+        self.rejected += len(cues)
+        self.rejected_in_row += 1
+        if self.rejected_in_row >= p.gate_n:
+            self.rejected_in_row = 0
+            self.restarts += 1
+            self.pf.reset(cues[0][0], cues[0][1], rng, spread=math.sqrt(cues[0][2]))
+            return cues
+        return []
 
     def estimate(self) -> AttitudeEstimate:
         roll, pitch, cov = self.pf.estimate()

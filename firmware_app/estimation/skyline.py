@@ -55,6 +55,15 @@ PARAMS = ParamGroup(
         ),
         Param("MIN_PTS", int, 12, range=(3, 640), units="", doc="fewest inliers for a valid fit"),
         Param(
+            "MIN_SPAN",
+            float,
+            0.6,
+            range=(0.0, 1.0),
+            units="",
+            doc="boundary points must span this fraction of the width (a skyline leaving "
+            "the view is a short piece that pins roll badly)",
+        ),
+        Param(
             "MAX_RMS_PX",
             float,
             8.0,
@@ -268,6 +277,8 @@ class SkylineTracker:
             full = full[dist <= p.band_px]
         fit = robust_line(full, p.huber_px, rng)
         if fit is None or fit.n < p.min_pts or fit.rms_px > p.max_rms_px:
+            return None
+        if np.ptp(full[:, 0]) < p.min_span * (self.cam.width - 1):
             return None
         fit = replace(fit, boundary=full)
         if pred is not None:  # the whole fitted line, not just its inliers, must stay in band
