@@ -50,3 +50,19 @@ def test_fusion_with_a_late_cue_tracks_a_rolling_camera():
     assert est.valid and est.roll_rad == pytest.approx(truth, abs=0.01)
     imu_err = bias * 399 * 0.005
     assert abs(est.roll_rad - truth) < 0.5 * imu_err  # better than the drifting IMU
+
+
+def test_innovation_gate_drops_an_outlier_and_restarts_on_persistent_disagreement():
+    rng = np.random.default_rng(0)
+    f = Fusion(PfParams(n=300))
+    t = 0
+    for k in range(200):  # a still camera at roll 0.1, skyline at 20 Hz
+        t = k * 10_000_000
+        f.on_imu(t, (0.0, 0.0, 0.0), 0.01, 0.1, 0.0, 0.0, rng)
+        if k % 5 == 0:
+            f.on_cues([SkyObservation(t, "skyline", 0.1, 0.0, 1e-6, True)], rng)
+    f.on_cues([SkyObservation(t, "skyline", 0.14, 0.0, 1e-6, True)], rng)  # 2.3° off
+    assert f.rejected == 1 and f.estimate().roll_rad == pytest.approx(0.1, abs=1e-3)
+    for _ in range(f.params.gate_n):  # the world agrees on 0.14: restart there
+        f.on_cues([SkyObservation(t, "skyline", 0.14, 0.0, 1e-6, True)], rng)
+    assert f.restarts == 1 and f.estimate().roll_rad == pytest.approx(0.14, abs=3e-3)

@@ -169,3 +169,10 @@ def test_the_skyline_is_reacquired_after_leaving_the_view():
     assert not trk.observe(200 * ms, gone, None, rng).valid
     back = trk.observe(1200 * ms, _prob(horizon_mask(0.0, -0.05)), None, rng)
     assert back.valid and back.pitch_rad == pytest.approx(-0.05, abs=2e-3)
+
+
+def test_a_short_piece_of_skyline_is_not_a_fit():
+    """A skyline leaving the top of the view leaves a short piece: refused (SKY_MIN_SPAN)."""
+    m = horizon_mask(0.0, 0.0)
+    m[:, int(0.4 * m.shape[1]) :] = 0.0  # ground (or no sky at the top) right of 40 %
+    assert SkylineTracker(CAM).fit(0, _prob(m), None, np.random.default_rng(0)) is None
