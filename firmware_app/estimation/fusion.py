@@ -3,8 +3,12 @@ cues and the particle filter, with the late-measurement correction.
 
 Vision results arrive after their frame's capture time t_f (segmentation takes several
 ticks). Each cue is carried from t_f to now by the gyro-integrated body rotation since t_f,
-R(now) = R(t_f) · ΔR(t_f → now), before it weights the particles. The IMU-only, per-cue and
-fused estimates are all kept so the log can compare them, as the thesis's tables do.
+R(now) = R(t_f) · ΔR(t_f → now), before it weights the particles. A cue far outside what
+the gyro-carried estimate allows is dropped (innovation gate, FUS_GATE); if cues keep
+disagreeing the filter restarts around them. The IMU's own level weighs in as a weak
+anchor (FUS_IMU_SIGMA), so a chain of re-referenced skylines cannot drift without bound.
+The IMU-only, per-cue and fused estimates are all kept so the log can compare them, as
+the thesis's tables do.
 """
 
 from __future__ import annotations

@@ -12,8 +12,10 @@ The sound version ARCHITECTURE.md asks for:
 - roll from the slope, pitch from the line's distance to the principal point, both relative
   to a reference captured at start (static, level) and re-referencable;
 - a barometer height change Δh lowers a skyline at distance D by atan(Δh/D): compensated;
-- the variance comes from the fit residuals, and gates (enough points, fit RMS, band)
-  decide validity.
+- the variance comes from the fit residuals, and gates (enough points, fit RMS, band,
+  span across the width) decide validity; no prediction band across a gap;
+- SKY_MODE 1 (default) registers the whole skyline curve against the reference one
+  (`register_skyline`), which removes the straight-line model's ridge bias.
 
 Pinhole geometry (OpenCV camera, FLU body, see geometry.py): a horizontal direction at
 elevation ε projects onto the line (v − c_y) = −tan φ (u − c_x) − f tan(θ + ε)/cos φ for a
