@@ -1,0 +1,88 @@
+"""Replay a flight log's IMU and vision cues through `Fusion`, offline, in seconds.
+
+It reproduces the in-loop fusion of a sim log (same gyro calibration, same cue release
+latency FUS_LAT_TICKS × 5 ms), so filter parameters can be tuned without re-rendering:
+
+    python -m tools.fusion_replay runs/protocol_final/roll_test02.mcap [PF_SPAWN=0.1 ...]
+
+Prints the fused roll and pitch RMSE (rad) against the simulator's truth.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import replace
+
+import numpy as np
+
+from firmware_app.estimation.fusion import Fusion, FusionParams
+from firmware_app.estimation.gyro_cal import GyroCalibrator, GyroCalParams
+from firmware_app.estimation.particle_filter import PfParams
+from firmware_app.flightlog import iter_records, read_log
+from firmware_app.records import SkyObservation
+
+
+def load(path: str):
+    r = read_log(path)
+    topics = ("/imu", "/estimate/imu", "/estimate/skyline", "/estimate/ground", "/sim/truth")
+    return [list(iter_records(r, t)) for t in topics]
+
+
+def replay(data, pf: PfParams | None = None, fu: FusionParams | None = None, lat_ns=60_000_000):
+    imu, est, sky, gnd, tr = data
+    f = Fusion(pf or PfParams(), fu or FusionParams())
+    rng = np.random.default_rng(0)
+    cal = GyroCalibrator(GyroCalParams())
+    cues = sorted(((s["t_ns"] + lat_ns, s) for s in sky + gnd), key=lambda x: x[0])
+    ci, last, out = 0, None, []
+    for m, e in zip(imu, est):
+        t = m["t_ns"]
+        if not cal.done and not cal.failed:
+            cal.add(t, m["gyro_rad_s"], m["accel_m_s2"])
+        g = np.asarray(m["gyro_rad_s"]) - cal.bias
+        dt = 0.01 if last is None else (t - last) * 1e-9
+        last = t
+        f.on_imu(t, g, dt, e["roll_rad"], e["pitch_rad"], e["yaw_rad"], rng)
+        batch = []
+        while ci < len(cues) and cues[ci][0] <= t:
+            s = cues[ci][1]
+            ci += 1
+            batch.append(
+                SkyObservation(
+                    s["t_ns"], s["source"], s["roll_rad"], s["pitch_rad"], s["var_rad2"], True
+                )
+            )
+        if batch:
+            f.on_cues(batch, rng)
+        e2 = f.estimate()
+        if e2.valid:
+            out.append((t, e2.roll_rad, e2.pitch_rad))
+    o = np.array(out)
+    tt = np.array([x["t_ns"] for x in tr])
+    roll = np.unwrap([x["cam_roll_rad"] for x in tr])
+    pitch = np.array([x["cam_pitch_rad"] for x in tr])
+    er = o[:, 1] - np.interp(o[:, 0], tt, roll)
+    ep = o[:, 2] - np.interp(o[:, 0], tt, pitch)
+    return math.sqrt(np.mean(er**2)), math.sqrt(np.mean(ep**2)), len(o)
+
+
+def main(argv: list[str]) -> int:
+    if not argv:
+        print(__doc__)
+        return 2
+    pf, fu = PfParams(), FusionParams()
+    for kv in argv[1:]:
+        k, v = kv.split("=")
+        grp, name = k.split("_", 1)
+        if grp == "PF":
+            pf = replace(pf, **{name.lower(): type(getattr(pf, name.lower()))(float(v))})
+        else:
+            fu = replace(fu, **{name.lower(): type(getattr(fu, name.lower()))(float(v))})
+    r, p, n = replay(load(argv[0]), pf, fu)
+    print(f"fusion replay: roll {r:.6f} pitch {p:.6f} rad RMSE over {n} estimates")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
