@@ -4,6 +4,7 @@
     python -m firmware_app evaluate runs/demo.mcap --json [--plot runs/demo.png]
     python -m firmware_app replay runs/demo.mcap --log runs/replay.mcap
     python -m firmware_app params --markdown
+    python -m firmware_app faults --table
 
 Errors print one line and exit non-zero (2 for bad configuration or usage); --debug
 shows the traceback.
@@ -239,6 +240,34 @@ def cmd_protocol(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_faults(a: argparse.Namespace) -> int:
+    """Inject every fault in HIL, check the documented response, measure the recovery."""
+    import dataclasses
+    import os
+
+    if not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    try:
+        from sim.fault_suite import markdown_table, run_suite
+    except ImportError as e:
+        raise CliError(f"the simulator is not installed ({e}); pip install -e .[sim]") from None
+
+    def progress(r) -> None:
+        state = "ok" if r.passed else "FAIL " + "; ".join(r.problems)
+        print(f"{r.name}: {state} ({r.wall_s:.1f} s)", file=sys.stderr)
+
+    try:
+        results = run_suite(a.only, progress=progress)
+    except ValueError as e:
+        raise CliError(str(e), EXIT_CONFIG) from None
+    if a.json:
+        Path(a.json).write_text(json.dumps([dataclasses.asdict(r) for r in results], indent=1))
+    if a.table or not a.json:
+        sys.stdout.write(markdown_table(results))
+    return 0 if all(r.passed for r in results) else 1
+
+
 def cmd_replay(a: argparse.Namespace) -> int:
     from firmware_app.runner import run_replay
 
@@ -322,6 +351,12 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--short", action="store_true", help="short runs (CI smoke test)")
     pr.add_argument("--only", nargs="+", help="run only these (e.g. roll_test01 turning)")
     pr.set_defaults(func=cmd_protocol)
+
+    fa = sub.add_parser("faults", help="inject every fault in HIL and measure the recovery")
+    fa.add_argument("--table", action="store_true", help="print the markdown table")
+    fa.add_argument("--only", nargs="+", help="run only these cases (e.g. imu_silent disk_full)")
+    fa.add_argument("--json", help="write the results here as JSON")
+    fa.set_defaults(func=cmd_faults)
 
     pa = sub.add_parser("params", help="list the parameters")
     pa.add_argument("--markdown", action="store_true", help="print the parameter table")

@@ -9,6 +9,7 @@ commands it accepts arrive through `command()` and take effect on the next contr
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +35,7 @@ from firmware_app.flightlog import FlightLogWriter
 from firmware_app.params import Param, ParamGroup, ParamTable
 from firmware_app.records import (
     HEALTH_BARO,
+    HEALTH_CAMERA,
     HEALTH_ESTIMATOR,
     HEALTH_IMU,
     HEALTH_LOG,
@@ -75,6 +77,22 @@ SYS_PARAMS = ParamGroup(
             range=(0, 1000),
             units="",
             doc="log one camera frame in N (0: none)",
+        ),
+        Param(
+            "CAM_TIMEOUT",
+            float,
+            0.5,
+            range=(0.05, 10.0),
+            units="s",
+            doc="no camera frame this long (camera enabled): camera unhealthy",
+        ),
+        Param(
+            "FROZEN_N",
+            int,
+            3,
+            range=(2, 100),
+            units="",
+            doc="this many identical frames in a row: camera frozen, frames not used",
         ),
         Param(
             "SYSID",
@@ -140,8 +158,52 @@ SRV_PARAMS = ParamGroup(
             doc="Profile Velocity (0: unlimited)",
             reboot=True,
         ),
+        Param(
+            "REBOOT_N",
+            int,
+            3,
+            range=(0, 20),
+            units="",
+            doc="servo hardware error: reboot it at most this many times per run (0: never)",
+        ),
+        Param(
+            "REBOOT_S",
+            float,
+            1.0,
+            range=(0.1, 30.0),
+            units="s",
+            doc="servo hardware error: wait this long before rebooting the servo",
+        ),
     ],
 )
+
+
+_HEALTH_NAMES = (
+    (HEALTH_IMU, "IMU"),
+    (HEALTH_BARO, "BARO"),
+    (HEALTH_CAMERA, "CAMERA"),
+    (HEALTH_SERVO, "SERVO"),
+    (HEALTH_LOG, "LOG"),
+    (HEALTH_ESTIMATOR, "ESTIMATOR"),
+    (HEALTH_VISION, "VISION"),
+)
+_HW_ERRORS = (
+    (0x01, "input voltage"),
+    (0x04, "overheating"),
+    (0x08, "encoder"),
+    (0x10, "electrical shock"),
+    (0x20, "overload"),
+)
+
+
+def health_change_text(old: int, new: int) -> str:
+    """'+IMU +ESTIMATOR -VISION': the bits raised and cleared."""
+    parts = [("+" if new & bit else "-") + name for bit, name in _HEALTH_NAMES if (old ^ new) & bit]
+    return " ".join(parts) or "no change"
+
+
+def hw_error_text(bits: int) -> str:
+    return ", ".join(n for b, n in _HW_ERRORS if bits & b) or "unknown"
 
 
 def param_groups() -> list[ParamGroup]:
@@ -226,6 +288,19 @@ class GimbalApp:
         self._tick = 0
         self._reported_health = 0
         self._rerefs = 0
+        self._imu_rejected = 0
+        self._hold_over = False
+        self._imu_lost_since: int | None = None
+        self._last_frame_ns: int | None = None
+        self._frame_digest: int | None = None
+        self._same_frames = 0
+        self._seg_reason = ""
+        self._camera_problem = ""
+        self._log_error_reported = False
+        self._servo_fault = [None, None]  # per axis: (first seen ns, hardware error bits)
+        self._servo_reboots = 0
+        self._servo_restore_at: list[int | None] = [None, None]
+        self._servo_msg_seen: str | None = None
         self._record: LoopRecord | None = None
         self._start_ns: int | None = None
         self.rng = board.rng
@@ -382,6 +457,11 @@ class GimbalApp:
         s = imu.read() if imu is not None else None
         if s is None:
             return
+        if not all(math.isfinite(v) for v in (*s.gyro_rad_s, *s.accel_m_s2)):
+            self._imu_rejected += 1  # never from the registers (int16); a bad driver or log
+            if self._imu_rejected in (1, 10, 100) or self._imu_rejected % 1000 == 0:
+                self._message(f"IMU: non-finite sample rejected (#{self._imu_rejected})")
+            return
         dt = 0.01 if self._last_imu_t is None else (s.t_ns - self._last_imu_t) * 1e-9
         self._last_imu_t = s.t_ns
         if dt <= 0.0 or dt > 0.5:
@@ -412,6 +492,7 @@ class GimbalApp:
             if self.vision.errors in (1, 10, 100) or self.vision.errors % 1000 == 0:
                 self._message(f"vision error #{self.vision.errors}: {self.vision.last_error}")
         for res in self.vision.released(self._tick):
+            self._seg_reason = res.seg_reason
             cues = [res.skyline] + ([res.ground] if res.ground is not None else [])
             self.fusion.on_cues(cues, self.rng)
             if self.log is not None:
@@ -457,10 +538,25 @@ class GimbalApp:
         if f is None:
             return
         self._frames += 1
+        self._last_frame_ns = self._tick_t_ns
+        # A stalled driver hands out the same buffer again: real sensor noise never repeats
+        # a frame bit for bit (a black or uniform frame is the segmenter's to judge).
+        img = f.image
+        digest = zlib.crc32(img[::8, ::8].tobytes()) if img is not None else None
+        self._same_frames = self._same_frames + 1 if digest == self._frame_digest else 1
+        self._frame_digest = digest
+        frozen = self._same_frames >= self.sys.frozen_n and img is not None and img.std() > 2.0
+        if frozen != (self._camera_problem == "frozen"):
+            self._camera_problem = "frozen" if frozen else ""
+            self._message(
+                f"camera: frozen ({self._same_frames} identical frames): vision off"
+                if frozen
+                else "camera: frames changing again"
+            )
         n = self.sys.frame_log_n
         if self.log is not None and n and self._frames % n == 1 % n:
             self.log.write_frame("/camera/image", f)
-        if self.vision is not None:
+        if self.vision is not None and not frozen:
             self._vision_frame(f)
 
     def _vision_frame(self, f) -> None:
@@ -508,6 +604,19 @@ class GimbalApp:
         if self._rerefs in (1, 10, 100) or self._rerefs % 1000 == 0:
             self._message(f"skyline re-referenced (#{self._rerefs}) at a new heading")
 
+    def _calibrating(self) -> bool:
+        """Servos held at neutral for the boot gyro calibration (see gyro_cal.py)."""
+        cal = self.gyro_cal
+        if self._hold_over or cal.done or cal.failed or self._start_ns is None:
+            return False
+        moved = cal.last_restart_ns is not None and cal.last_restart_ns - self._start_ns > 3e8
+        if moved or self._tick_t_ns - self._start_ns >= cal.params.hold_s * 1e9:
+            self._hold_over = True
+            if moved:
+                self._message("gyro calibration: the base is moving; stabilising without it")
+            return False
+        return True
+
     def _imu_valid(self) -> bool:
         last = self.status.last_imu_ns
         return last is not None and (self._tick_t_ns - last) <= self.sys.imu_timeout * 1e9
@@ -538,38 +647,132 @@ class GimbalApp:
         jr = self.status.servo.roll_rad if self.status.servo else math.nan
         jp = self.status.servo.pitch_rad if self.status.servo else math.nan
         gyro = self._last_gyro
+        mode, sp = self.status.mode, self.setpoint
+        if self._calibrating():
+            mode, sp = "hold", (0.0, 0.0)  # a still camera for the gyro offset (gyro_cal.py)
         cmd = self.controller.step(
             self._tick_t_ns,
             1.0 / self.scheduler.base_hz,
-            self.status.mode,
+            mode,
             est.roll_rad if valid else math.nan,
             est.pitch_rad if valid else math.nan,
             gyro,
             jr,
             jp,
-            self.setpoint[0],
-            self.setpoint[1],
+            sp[0],
+            sp[1],
         )
         self.status.command = cmd
         if servos is not None:
             servos.write(cmd)
+            if self._tick % 20 == 0:
+                self._servo_faults()
 
-    def _task_telemetry(self) -> None:
+    def _health(self) -> int:
+        """Health bits, and one STATUSTEXT per fault onset saying what happened and what the
+        gimbal does about it (docs/faults.md lists them all)."""
         h = 0
         b = self.board
+        t = self._tick_t_ns
         if not self._imu_valid():
             h |= HEALTH_IMU | HEALTH_ESTIMATOR
+            if self._imu_lost_since is None:
+                self._imu_lost_since = t
+                st = getattr(b.imu, "stats", None)
+                why = ""
+                if st is not None and hasattr(st, "io_errors"):
+                    why = (
+                        f" ({st.io_errors} bus errors, {st.garbage} bad frames, "
+                        f"{st.reinits} re-inits)"
+                    )
+                self._message(
+                    f"IMU: no valid sample for {self.sys.imu_timeout:.2f} s{why}: "
+                    "estimator invalid, servos hold their position"
+                )
+        elif self._imu_lost_since is not None:
+            self._message(f"IMU: back after {(t - self._imu_lost_since) * 1e-9:.2f} s")
+            self._imu_lost_since = None
         if b.baro is not None and not getattr(b.baro, "healthy", True):
             h |= HEALTH_BARO
         if b.servos is not None and not getattr(b.servos, "healthy", True):
             h |= HEALTH_SERVO
+        msg = getattr(b.servos, "fault_message", None)
+        if msg is not None and msg != self._servo_msg_seen:
+            self._servo_msg_seen = msg
+            self._message(msg)
         if self.log is not None and not self.log.ok:
             h |= HEALTH_LOG
-        if b.camera is not None and self.status.control_source != "fusion":
-            h |= HEALTH_VISION
+            if not self._log_error_reported and self.log.error:
+                self._log_error_reported = True
+                self._message(f"{self.log.error}: logging stopped, the loop goes on")
+        elif self._log_error_reported and self.log is not None and self.log.ok:
+            self._log_error_reported = False
+            self._message(f"flight log resumed in {self.log.path.name}")
+        if b.camera is not None:
+            stale = self._last_frame_ns is None or (
+                t - self._last_frame_ns > self.sys.cam_timeout * 1e9
+            )
+            if self._start_ns is not None and t - self._start_ns < self.sys.cam_timeout * 1e9:
+                stale = False  # the first frame is on its way
+            problem = self._camera_problem or ("no frames" if stale else "")
+            if self._seg_reason in ("too dark", "saturated", "uniform"):
+                problem = problem or f"frames {self._seg_reason}"
+            if problem:
+                h |= HEALTH_CAMERA
+            if self.status.control_source != "fusion":
+                h |= HEALTH_VISION
+        return h
+
+    def _servo_faults(self) -> None:
+        """A servo that reports a hardware error has turned its own torque off (Shutdown
+        register): say so, then reboot it after SRV_REBOOT_S, at most SRV_REBOOT_N times a
+        run; the other axis goes on stabilising."""
+        bus = self.board.servos
+        axes = getattr(bus, "hw_error_axes", None)
+        if axes is None:
+            return
+        t = self._tick_t_ns
+        srv = self.params.snapshot("SRV_")
+        for axis, err in enumerate(axes):
+            name = ("roll", "pitch")[axis]
+            seen = self._servo_fault[axis]
+            due = self._servo_restore_at[axis]
+            if due is not None and t >= due:
+                self._servo_restore_at[axis] = None
+                ok = bus.restore(axis)
+                self._message(
+                    f"servo {name}: "
+                    + ("back after reboot" if ok else "still in error after reboot")
+                )
+                if ok:
+                    self._servo_fault[axis] = None
+                    continue
+                seen = self._servo_fault[axis] = (t, bus.hw_error_axes[axis])
+            if err and seen is None:
+                self._servo_fault[axis] = (t, err)
+                self._message(
+                    f"servo {name}: hardware error 0x{err:02X} ({hw_error_text(err)}): "
+                    "torque off on that axis"
+                )
+            elif seen is not None and due is None and t - seen[0] >= srv.reboot_s * 1e9:
+                if self._servo_reboots >= srv.reboot_n:
+                    if self._servo_reboots == srv.reboot_n:
+                        self._message(f"servo {name}: no reboots left (SRV_REBOOT_N); axis off")
+                        self._servo_reboots += 1
+                    continue
+                self._servo_reboots += 1
+                if bus.reboot(axis):
+                    self._servo_restore_at[axis] = t + 200_000_000  # boot time of an XM430
+                    self._message(f"servo {name}: rebooting (#{self._servo_reboots})")
+                else:
+                    self._servo_fault[axis] = (t, seen[1])
+
+    def _task_telemetry(self) -> None:
+        h = self._health()
         if h != self.status.health:
+            old = self._reported_health
             self.status.health = h
-            self._message(f"health 0x{self._reported_health:02X} -> 0x{h:02X}")
+            self._message(f"health 0x{old:02X} -> 0x{h:02X}: {health_change_text(old, h)}")
             self._reported_health = h
         if self.mavlink is not None:
             from firmware_app.clock import wall_time_s

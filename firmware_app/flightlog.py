@@ -13,6 +13,7 @@ import base64
 import dataclasses
 import io
 import json
+import os
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -71,8 +72,42 @@ def record_schema(cls: type) -> dict[str, Any]:
     return {"title": cls.__name__, "type": "object", "properties": props}
 
 
+class LogFile:
+    """The log's file. `fail_errno` makes every write fail as the OS would (the sim's
+    disk-full fault sets it: PX4-style in-firmware failure injection)."""
+
+    def __init__(self, path: Path) -> None:
+        self._f: BinaryIO = open(path, "wb")  # noqa: SIM115 (closed in close())
+        self.fail_errno: int | None = None
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, b) -> int:
+        if self.fail_errno is not None:
+            raise OSError(self.fail_errno, os.strerror(self.fail_errno))
+        return self._f.write(b)
+
+    def flush(self) -> None:
+        if self.fail_errno is not None:
+            raise OSError(self.fail_errno, os.strerror(self.fail_errno))
+        self._f.flush()
+
+    def tell(self) -> int:
+        return self._f.tell()
+
+    def close(self) -> None:
+        self._f.close()
+
+
 class FlightLogWriter:
-    """Append-only MCAP writer. Not thread-safe: call it from the loop thread only."""
+    """Append-only MCAP writer. Not thread-safe: call it from the loop thread only.
+
+    When a write fails (disk full, I/O error) logging stops and `error` says why; the loop
+    goes on. Every `retry_ns` of log time after that the writer tries a continuation file
+    (`run.1.mcap`, `run.2.mcap`, ... beside `run.mcap`, each a complete MCAP with the same
+    metadata and `continues` naming the one before), so logging resumes once space is
+    freed. What was being written when the disk filled is lost, nothing before it."""
 
     def __init__(
         self,
@@ -80,25 +115,67 @@ class FlightLogWriter:
         flush_interval_ns: int = 100_000_000,
         metadata: dict[str, str] | None = None,
         compression: str = "zstd",
+        retry_ns: int = 5_000_000_000,
     ) -> None:
         self.path = Path(path)
+        self.first_path = self.path
         self.flush_interval_ns = int(flush_interval_ns)
-        self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115 (closed in close())
-        comp = {
+        self.retry_ns = int(retry_ns)
+        self._compression = {
             "zstd": CompressionType.ZSTD,
             "lz4": CompressionType.LZ4,
             "none": CompressionType.NONE,
-        }
-        self._w = Writer(self._file, chunk_size=64 * 1024 * 1024, compression=comp[compression])
+        }[compression]
+        self._metadata = {k: str(v) for k, v in (metadata or {}).items()}
+        self.messages = 0
+        self.error: str | None = None  # set when the disk fails; logging then stops
+        self.parts = 0  # continuation files opened after a failure
+        self._error_ns: int | None = None
+        self._closed = False
+        self._open(self.path, self._metadata)
+        # Continuation files only beside a regular file (never for /dev/full or a pipe).
+        self._can_continue = self.path.is_file()
+
+    def _open(self, path: Path, metadata: dict[str, str]) -> None:
+        self._file = LogFile(path)
+        self._w = Writer(self._file, chunk_size=64 * 1024 * 1024, compression=self._compression)
         self._w.start(profile=PROFILE, library=LIBRARY)
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
         self._last_flush_ns: int | None = None
-        self.messages = 0
-        self.error: str | None = None  # set when the disk fails; logging then stops
-        self._closed = False
         if metadata:
-            self._w.add_metadata("run", {k: str(v) for k, v in metadata.items()})
+            self._w.add_metadata("run", metadata)
+
+    def _fail(self, what: str, e: OSError, log_time_ns: int | None) -> None:
+        self.error = f"flight log {what} failed: {e.strerror or e}"
+        self._error_ns = log_time_ns
+
+    def _retry(self, log_time_ns: int) -> None:
+        """After a failure: try a continuation file every retry_ns of log time."""
+        if not self._can_continue:
+            return
+        if self._error_ns is None:
+            self._error_ns = log_time_ns
+        if log_time_ns - self._error_ns < self.retry_ns:
+            return
+        self._error_ns = log_time_ns
+        old = self._file
+        fail = old.fail_errno
+        try:
+            old.close()
+        except OSError:
+            pass
+        nxt = self.first_path.with_suffix(f".{self.parts + 1}{self.first_path.suffix}")
+        meta = dict(self._metadata, continues=self.path.name)
+        try:
+            self._open(nxt, meta)
+            self._file.fail_errno = fail
+            self._w.flush()
+        except OSError:
+            return
+        self.parts += 1
+        self.path = nxt
+        self.error = None
 
     @property
     def ok(self) -> bool:
@@ -119,6 +196,10 @@ class FlightLogWriter:
         return ch
 
     def _add(self, ch: int, log_time_ns: int, payload: dict[str, Any]) -> None:
+        if self.error is not None and not self._closed:
+            self._retry(log_time_ns)
+            if self.error is None:
+                return  # channels are registered anew in the continuation file
         if not self.ok:
             return
         data = json.dumps(payload, separators=(",", ":"), allow_nan=True).encode()
@@ -131,7 +212,7 @@ class FlightLogWriter:
                 self._w.flush()
                 self._last_flush_ns = log_time_ns
         except OSError as e:  # disk full, I/O error: degrade to no logging, never crash
-            self.error = f"flight log write failed: {e.strerror or e}"
+            self._fail("write", e, log_time_ns)
 
     def write(self, topic: str, record: Any, log_time_ns: int | None = None) -> None:
         """Log a record dataclass as JSON on `topic` (log time defaults to record.t_ns)."""
@@ -171,7 +252,7 @@ class FlightLogWriter:
             try:
                 self._w.flush()
             except OSError as e:
-                self.error = f"flight log write failed: {e.strerror or e}"
+                self._fail("write", e, None)
 
     def close(self) -> None:
         if self._closed:

@@ -2,7 +2,11 @@
 
 Faults act in the emulated devices, where they happen in reality: a silent chip NACKs,
 a reset chip goes quiet for 650 ms and comes back in CONFIG mode, a bad cable corrupts
-CRCs. The firmware's responses are issue 7's; this module only makes the faults happen.
+CRCs, a drop of water blurs part of the lens. Three happen inside the firmware process and
+are injected there, as PX4's `failure` command does: the segmenter raising (an ONNX Runtime
+error), the disk filling (the log file's writes fail with ENOSPC) and the MAVLink link
+going silent (the transport drops everything both ways). The firmware's responses are in
+docs/faults.md; sim/fault_suite.py runs each fault and measures the recovery.
 """
 
 from __future__ import annotations
@@ -34,6 +38,18 @@ FAULT_KINDS: dict[str, FaultKind] = {
     "baro_spike": FaultKind("pressure offset (pa, default 500 Pa)", ("pa",)),
     "camera_blackout": FaultKind("frames are black"),
     "camera_frozen": FaultKind("the same frame repeats"),
+    "camera_overexposed": FaultKind(
+        "the sun blinds the sensor (exposure x gain, default 8)", ("gain",)
+    ),
+    "camera_occlusion": FaultKind(
+        "a water drop on the lens (u, v, r in frame units)", ("u", "v", "r")
+    ),
+    "imu_accel_saturation": FaultKind(
+        "vibration saturates the accelerometer (rms_m_s2, default 60; range is 4 g)", ("rms_m_s2",)
+    ),
+    "segmenter_error": FaultKind("the segmenter raises on every frame (ONNX Runtime error)"),
+    "disk_full": FaultKind("every flight-log write fails with ENOSPC"),
+    "mavlink_loss": FaultKind("the MAVLink link drops everything, both ways"),
     "servo_unplugged": FaultKind("servo (axis 0 roll, 1 pitch) disappears from the bus", ("axis",)),
     "servo_overload": FaultKind("servo raises Overload; Shutdown turns its torque off", ("axis",)),
     "servo_crc": FaultKind("servo status packets arrive with bad CRCs", ("axis",)),
@@ -63,6 +79,11 @@ class FaultInjector:
         self._active = [False] * len(faults)
         self._done = [False] * len(faults)
         self.log: list[tuple[int, str, str]] = []  # (t_ns, kind, "start"|"end")
+        self.app: Any = None  # the firmware, for the in-process faults (attach_app)
+        self._saved: dict[str, Any] = {}
+
+    def attach_app(self, app: Any) -> None:
+        self.app = app
 
     def update(self, t_ns: int) -> None:
         t = t_ns * 1e-9
@@ -114,3 +135,42 @@ class FaultInjector:
             w.servos[axis].corrupt_next = 10**9 if on else 0
         elif k == "servo_timeout":
             w.servos[axis].drop_next = 10**9 if on else 0
+        elif k == "camera_overexposed" and w.camera is not None:
+            w.camera.overexpose = float(p.get("gain", 8.0)) if on else 1.0
+        elif k == "camera_occlusion" and w.camera is not None:
+            drop = (float(p.get("u", 0.35)), float(p.get("v", 0.45)), float(p.get("r", 0.3)))
+            w.camera.drop = drop if on else None
+        elif k == "imu_accel_saturation":
+            w.bno.shake_m_s2 = float(p.get("rms_m_s2", 60.0)) if on else 0.0
+        elif k in ("segmenter_error", "disk_full", "mavlink_loss"):
+            self._in_process(k, on)
+
+    def _in_process(self, k: str, on: bool) -> None:
+        app = self.app
+        if app is None:
+            raise ScenarioError(f"fault {k!r} needs the firmware attached (attach_app)")
+        if k == "segmenter_error" and app.vision is not None:
+            seg = app.vision.pipeline.seg
+            if on:
+                self._saved[k] = seg.segment
+
+                def _raise(frame: Any) -> Any:
+                    raise RuntimeError(
+                        "[ONNXRuntimeError] : 6 : RUNTIME_EXCEPTION : injected fault"
+                    )
+
+                seg.segment = _raise
+            elif k in self._saved:
+                seg.segment = self._saved.pop(k)
+        elif k == "disk_full" and app.log is not None:
+            import errno
+
+            app.log._file.fail_errno = errno.ENOSPC if on else None
+        elif k == "mavlink_loss" and app.mavlink is not None:
+            tr = app.mavlink.link
+            if on:
+                self._saved[k] = (tr.read, tr.write)
+                tr.read = lambda max_bytes: b""
+                tr.write = lambda data: None
+            elif k in self._saved:
+                tr.read, tr.write = self._saved.pop(k)

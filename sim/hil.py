@@ -286,6 +286,7 @@ def run_scenario(
 
             mavlink = open_link(mavlink)
         app.attach_mavlink(mavlink, signing_key)
+    faults.attach_app(app)
     pacer = None
     if realtime:
         from firmware_app.clock import MonotonicClock

@@ -22,6 +22,8 @@ from firmware_app.records import ImuSample
 _DEG = math.pi / 180.0
 _BLOCK = R.LIA_DATA_X_LSB - R.ACC_DATA_X_LSB  # 32 bytes: accel, mag, gyro, euler, quat
 _STATUS_EVERY = 50  # read TEMP + CALIB_STAT every N data reads (0.5 s at 100 Hz)
+_ACC_MAX_LSB = int(4 * 9.80665 * R.ACC_LSB_PER_M_S2 * 1.02)  # ±4 g in fusion modes
+_STUCK_READS = 5  # identical data blocks in a row: the registers are frozen
 
 
 class Bno055Error(RuntimeError):
@@ -87,6 +89,7 @@ class Bno055Stats:
     io_errors: int = 0
     garbage: int = 0
     reinits: int = 0
+    stuck: int = 0  # reads rejected because the data registers stopped changing
     consecutive_failures: int = 0
 
 
@@ -107,6 +110,8 @@ class Bno055:
         self.io, self.clock, self.mode = io, clock, mode
         self.calib_offsets = calib_offsets
         self.stats = Bno055Stats()
+        self._last_raw = b""
+        self._same_raw = 0
         self.calib_status = 0
         self.temperature_c: float | None = None
         self._ready_at_ns: int | None = None  # set while a non-blocking re-init settles
@@ -173,6 +178,15 @@ class Bno055:
                 self._check_mode(now)
             return self._fail(io=False)
         if raw == b"\xff" * _BLOCK:
+            return self._fail(io=False)
+        if self.mode in R.FUSION_MODES and max(abs(ax), abs(ay), abs(az)) > _ACC_MAX_LSB:
+            return self._fail(io=False)  # beyond the 4 g range fusion modes fix: not data
+        # Frozen data registers: sensor noise never repeats all 32 bytes for long (a read
+        # faster than the 100 Hz output rate may repeat one sample, not STUCK_READS).
+        self._same_raw = self._same_raw + 1 if raw == self._last_raw else 0
+        self._last_raw = raw
+        if self._same_raw >= _STUCK_READS:
+            self.stats.stuck += 1
             return self._fail(io=False)
         self.stats.ok += 1
         self.stats.consecutive_failures = 0

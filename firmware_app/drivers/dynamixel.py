@@ -85,6 +85,8 @@ class DynamixelBus:
         self.ph = sdk.PacketHandler(2.0)
         self.stats = DynamixelStats()
         self.hw_error = 0
+        self.hw_error_axes = [0, 0]  # Hardware Error Status per axis (roll, pitch)
+        self.reboots = 0
         self.voltage_v = 0.0
         self.torque_on = False
         self.hw_error_every = hw_error_every
@@ -202,14 +204,36 @@ class DynamixelBus:
 
     def _poll_hw_error(self) -> None:
         err_all = 0
-        for i in self.ids:
+        for axis, i in enumerate(self.ids):
             value, res, _err = self.ph.read1ByteTxRx(self.port, i, ADDR_HARDWARE_ERROR)
             if self._count(res):
+                self.hw_error_axes[axis] = value
                 err_all |= value
         v, res, _ = self.ph.read2ByteTxRx(self.port, self.ids[0], ADDR_PRESENT_VOLTAGE)
         if self._count(res):
             self.voltage_v = v * VOLT_PER_UNIT
         self.hw_error = err_all
+
+    def reboot(self, axis: int) -> bool:
+        """Protocol 2.0 REBOOT of one servo: the only way to clear its Hardware Error Status
+        (e-Manual). The servo restarts with RAM at defaults (torque off): call `restore`
+        once it is back (the app waits SRV_REBOOT_S)."""
+        res, _err = self.ph.reboot(self.port, self.ids[axis])
+        ok = self._count(res)
+        if ok:
+            self.reboots += 1
+        return ok
+
+    def restore(self, axis: int) -> bool:
+        """After a reboot: profile velocity and torque as before; re-read the error status."""
+        dxl_id = self.ids[axis]
+        try:
+            self._write4(dxl_id, ADDR_PROFILE_VELOCITY, self.profile_velocity)
+            self._write1(dxl_id, ADDR_TORQUE_ENABLE, 1 if self.torque_on else 0)
+        except DynamixelError:
+            return False
+        self._poll_hw_error()
+        return self.hw_error_axes[axis] == 0
 
     def _count(self, res: int, proves_link: bool = True) -> bool:
         sdk = self._sdk

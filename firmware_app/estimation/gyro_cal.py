@@ -13,6 +13,14 @@ test: the calibration assumes a rotation-free start (on the ground before take-o
 the thesis protocol's static start), as ArduPilot's boot-time gyro calibration does.
 Motion restarts the window; after GCAL_MAX_S without a still window the offset stays zero
 and the app says so.
+
+The IMU sits on the camera, so a stabilising gimbal's own servo dither (1-2 °/s of gyro
+noise from backlash and position steps) would keep any window from looking still. As a
+STorM32 does before it powers its motors, the app holds the servos at neutral while the
+calibration runs, for at most GCAL_HOLD_S after boot (a restart in flight thus costs at
+most that long without stabilisation), then stabilises whatever the calibration's state.
+Motion seen while held (after 0.3 s of boot settling) means the base itself moves: the
+hold ends at once, since no still window can come from a moving vehicle.
 """
 
 from __future__ import annotations
@@ -69,6 +77,15 @@ PARAMS = ParamGroup(
             doc="give up (offset 0) if no still window within this",
             reboot=True,
         ),
+        Param(
+            "HOLD_S",
+            float,
+            5.0,
+            range=(0.0, 60.0),
+            units="s",
+            doc="servos hold neutral while calibrating, at most this long after boot (0: no)",
+            reboot=True,
+        ),
     ],
     name="GyroCalParams",
 )
@@ -86,6 +103,7 @@ class GyroCalibrator:
     _start: int | None = None
     _g: list | None = None
     _a: list | None = None
+    last_restart_ns: int | None = None  # when motion last restarted the window
 
     def __post_init__(self) -> None:
         self.bias = np.zeros(3)
@@ -109,8 +127,10 @@ class GyroCalibrator:
         p = self.params
         if len(self._g) >= 10:
             gs, as_ = np.std(self._g, axis=0), np.std(self._a, axis=0)
-            if np.any(gs > p.std) or np.any(as_ > p.acc_std):
+            steady = np.any(np.abs(np.mean(self._g, axis=0)) > p.max_ofs)  # no offset is
+            if np.any(gs > p.std) or np.any(as_ > p.acc_std) or steady:  # that large: motion
                 self._g, self._a, self._t0 = [], [], None  # moved: start again
+                self.last_restart_ns = t_ns
                 if (t_ns - self._start) * 1e-9 > p.max_s:
                     self.failed = True
                 return False

@@ -123,6 +123,14 @@ PARAMS = ParamGroup(
             units="s",
             doc="a rate command older than this stops the motion",
         ),
+        Param(
+            "LOSS_S",
+            float,
+            3.0,
+            range=(0.5, 60.0),
+            units="s",
+            doc="nothing heard this long after a peer was: link lost (hold the setpoint)",
+        ),
     ],
     name="MavParams",
 )
@@ -263,6 +271,8 @@ class MavlinkGimbal:
         self._msg_index = 0
         self._param_version = app.params.version
         self._statustext_id = 0
+        self._last_rx_ns: int | None = None  # last valid message from a peer
+        self.link_lost_since: int | None = None
         self.signing = signing_key is not None
         if signing_key is not None:
             if len(signing_key) != 32:
@@ -292,8 +302,28 @@ class MavlinkGimbal:
             self._send_param(name)
         self._param_echo.clear()
         self._receive()
+        self._check_link()
         self._apply_rates()
         self._send_periodic()
+
+    def _check_link(self) -> None:
+        """Link loss: the gimbal keeps stabilising on its last setpoint (rate commands stop
+        after MAV_CMD_TIMEOUT anyway) and says so; when a peer is heard again, for how long
+        it was gone. Both notes go to the log and, once the link is back, to the GCS."""
+        last = self._last_rx_ns
+        if last is None:
+            return
+        gap = self._t_ns - last
+        if self.link_lost_since is None and gap > self.params.loss_s * 1e9:
+            self.link_lost_since = last
+            self.app.note(
+                f"mavlink: link lost (nothing heard for {self.params.loss_s:.1f} s); "
+                "holding the last setpoint"
+            )
+        elif self.link_lost_since is not None and gap == 0:
+            lost = (self._t_ns - self.link_lost_since) * 1e-9
+            self.link_lost_since = None
+            self.app.note(f"mavlink: link back after {lost:.1f} s")
 
     def close(self) -> None:
         self.link.close()
@@ -355,6 +385,7 @@ class MavlinkGimbal:
         src = (m.get_srcSystem(), m.get_srcComponent())
         if src == (self.sysid, COMP_ID):
             return  # our own echo (a broadcast link)
+        self._last_rx_ns = self._t_ns
         handler = _HANDLERS.get(m.get_msgId())
         if handler is None:
             return

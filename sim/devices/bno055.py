@@ -60,6 +60,7 @@ class Bno055Emulator:
         self.stuck = False
         self.garbage = False
         self.gyro_bias_step = np.zeros(3)
+        self.shake_m_s2 = 0.0  # extra vibration RMS (fault: the accelerometer saturates)
 
     def _power_on(self, t_ns: int) -> None:
         r = self.regs
@@ -141,6 +142,8 @@ class Bno055Emulator:
         )
         if n.vibration_m_s2 > 0:
             accel = accel + self.rng.normal(0, n.vibration_m_s2 / math.sqrt(3), 3)
+        if self.shake_m_s2 > 0:
+            accel = accel + self.rng.normal(0, self.shake_m_s2 / math.sqrt(3), 3)
         gmax = n.gyro_range_dps * _DEG
         amax = n.accel_range_g * G
         gyro = np.clip(gyro, -gmax, gmax)

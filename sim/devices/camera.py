@@ -51,6 +51,9 @@ class CameraEmulator:
         # fault state (issue 7)
         self.blackout = False
         self.frozen = False
+        self._last_img: np.ndarray | None = None
+        self.overexpose = 1.0  # exposure multiplier (fault: the sun blinds the sensor)
+        self.drop: tuple[float, float, float] | None = None  # water drop (u, v, r) in frame units
         self._seg = None
         # --oracle-masks: the ground-truth mask of every captured frame, by capture time.
         self.keep_masks = False
@@ -58,8 +61,8 @@ class CameraEmulator:
 
     def capture(self, t_ns: int, cam_quat: np.ndarray, gyro_rad_s: np.ndarray) -> None:
         """Render a frame of the current physics state; it becomes readable via read()."""
-        if self.frozen and self._pending is not None:
-            self._pending = (t_ns, self._pending[1])
+        if self.frozen and self._last_img is not None:
+            self._pending = (t_ns, self._last_img)  # a stalled driver: the old buffer again
             return
         self.renderer.update_scene(self.data, camera=self.cam_id)
         rgb = self.renderer.render().astype(np.float32) / 255.0
@@ -69,7 +72,9 @@ class CameraEmulator:
         lum = float(rgb.mean())
         if lum > 1e-3:
             self.gain = float(np.clip(self.gain * (0.45 / (lum * self.gain)) ** 0.2, 0.5, 2.0))
-        rgb = rgb * self.gain
+        rgb = rgb * self.gain * self.overexpose
+        if self.drop is not None:
+            rgb = self._water_drop(rgb)
         sig = np.clip(rgb, 0, 1) * 255.0
         noise = self.rng.standard_normal(sig.shape, dtype=np.float32)
         sig = sig + noise * np.sqrt(4.0 + 0.05 * sig)
@@ -77,11 +82,26 @@ class CameraEmulator:
         if self.blackout:
             img = np.zeros_like(img)
         self._pending = (t_ns, img)
+        self._last_img = img
         self.frames += 1
         if self.keep_masks:
             self._masks[t_ns] = self.sky_mask()
             while len(self._masks) > 64:
                 self._masks.pop(next(iter(self._masks)))
+
+    def _water_drop(self, rgb: np.ndarray) -> np.ndarray:
+        """A drop on the lens: far out of focus, it shows a heavily blurred, slightly
+        brighter patch of what lies behind it, with a soft edge."""
+        import cv2
+
+        h, w = rgb.shape[:2]
+        u, v, r = self.drop
+        k = int(max(h, w) * 0.15) | 1
+        blurred = cv2.GaussianBlur(rgb, (k, k), 0) * 1.15 + 0.05
+        yy, xx = np.mgrid[0:h, 0:w]
+        d = np.hypot(xx - u * w, yy - v * h) / (r * h)
+        alpha = np.clip((1.0 - d) / 0.15, 0.0, 1.0)[..., None].astype(np.float32)
+        return rgb * (1 - alpha) + blurred * alpha
 
     def _sun(self, rgb: np.ndarray, cam_quat: np.ndarray) -> np.ndarray:
         if self.sun_dir is None:

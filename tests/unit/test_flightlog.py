@@ -146,3 +146,31 @@ def test_not_an_mcap_file(tmp_path):
 
     with pytest.raises(FlightLogError, match="not an MCAP file"):
         read_log(p)
+
+
+def test_disk_full_then_freed_resumes_in_a_continuation_file(tmp_path):
+    """ENOSPC mid-run: logging stops (error set, no exception); once writes succeed again the
+    writer opens run.1.mcap, a complete MCAP whose metadata names the file it continues.
+    Only what was written while the disk was full is lost."""
+    import errno
+
+    w = FlightLogWriter(tmp_path / "run.mcap", metadata={"scenario": "x"}, retry_ns=1_000_000_000)
+    for i in range(2000):
+        if i == 400:
+            w._file.fail_errno = errno.ENOSPC
+        if i == 800:
+            w._file.fail_errno = None
+        w.write("/imu", ImuSample(i * 5_000_000, (0.0, 0.0, 0.0), (0.0, 0.0, 9.81)))
+        if i == 500:
+            assert not w.ok and "No space left" in w.error
+    w.close()
+    assert w.parts == 1 and w.path.name == "run.1.mcap"
+    first, second = read_log(tmp_path / "run.mcap"), read_log(tmp_path / "run.1.mcap")
+    assert not first.complete and second.complete
+    t1 = [m.log_time_ns for m in first.topic("/imu")]
+    t2 = [m.log_time_ns for m in second.topic("/imu")]
+    assert t1 and t1[-1] <= 400 * 5_000_000
+    assert t1[-1] >= 400 * 5_000_000 - 200_000_000  # at most one flush interval lost before
+    assert t2[0] <= 805 * 5_000_000 + 1_000_000_000 and t2[-1] == 1999 * 5_000_000
+    assert second.metadata["run"]["continues"] == "run.mcap"
+    assert second.metadata["run"]["scenario"] == "x"
