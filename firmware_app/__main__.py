@@ -93,23 +93,8 @@ def cmd_run(a: argparse.Namespace) -> int:
     for p in (a.log, a.report, a.plot):
         if p:
             Path(p).parent.mkdir(parents=True, exist_ok=True)
-    if a.board == "hw":
-        from firmware_app.board import BoardConfig
-        from firmware_app.runner import run_hw
-        from firmware_app.telemetry.links import DEFAULT_URL
-
-        link = _open_mavlink(url if a.mavlink is not None or url else DEFAULT_URL)
-        res = run_hw(
-            table,
-            BoardConfig(seed=a.seed or 0),
-            a.log,
-            a.duration,
-            mavlink=link,
-            signing_key=key,
-            config_path=a.params,
-        )
-        print(json.dumps(res))
-        return 0
+    if a.board in ("hw", "hwsim"):
+        return _run_realtime(a, table, url, key)
     if a.board != "sim":
         raise CliError(f"unknown board {a.board!r}", EXIT_CONFIG)
     if not a.scenario:
@@ -139,13 +124,15 @@ def cmd_run(a: argparse.Namespace) -> int:
     def _stop(signum, frame) -> None:
         stop["flag"] = True
 
-    old = signal.signal(signal.SIGTERM, _stop)
+    # SIGTERM and Ctrl-C end the run cleanly: log finalised, torque off, exit 0.
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         summ = _run_sim(sc, table, log, a, progress, url, key, lambda: stop["flag"])
     finally:
-        signal.signal(signal.SIGTERM, old)
+        for s, h in old.items():
+            signal.signal(s, h)
     if stop["flag"]:
-        print(f"{sc.name}: stopped by SIGTERM", file=sys.stderr)
+        print(f"{sc.name}: stopped by a signal", file=sys.stderr)
     if progress:
         sys.stderr.write("\n")
     print(
@@ -165,6 +152,114 @@ def cmd_run(a: argparse.Namespace) -> int:
             plot_log(log, a.plot)
             print(f"plot {a.plot}", file=sys.stderr)
     return 0
+
+
+def _run_realtime(a: argparse.Namespace, table, url, key) -> int:
+    """`--board hw` (the gimbal) or `--board hwsim` (the same loop on emulated devices)."""
+    from firmware_app.board import BoardConfig
+    from firmware_app.runner import run_hw
+    from firmware_app.telemetry.links import DEFAULT_URL
+
+    cfg = BoardConfig(seed=a.seed or 0)
+    if a.board == "hw":
+        _apply_board_settings(cfg, a.params)
+    srv = table.snapshot("SRV_")
+    cfg.servo_ids = (srv.roll_id, srv.pit_id)
+    cfg.servo_center = (srv.roll_ctr, srv.pit_ctr)
+    cfg.servo_direction = (srv.roll_dir, srv.pit_dir)
+    cfg.servo_profile_velocity = srv.prof_vel
+    if a.board == "hwsim":
+        import os
+
+        if not a.scenario:
+            raise CliError("--board hwsim needs --scenario", EXIT_CONFIG)
+        if not os.environ.get("DISPLAY"):
+            os.environ.setdefault("MUJOCO_GL", "egl")
+        from sim.hwsim import scenario_file
+        from sim.scenario import load_scenario
+
+        sc = load_scenario(a.scenario)  # refuse a bad scenario before any process starts
+        cfg.scenario_path = scenario_file(a.scenario)
+        cfg.camera = False if a.no_camera else sc.camera.enabled
+        if a.duration is None:
+            a.duration = sc.duration_s
+        link_url = url
+    else:
+        link_url = url if a.mavlink is not None or url else DEFAULT_URL
+    log = _log_path(a, a.board)
+    res = run_hw(
+        table,
+        cfg,
+        log,
+        a.duration,
+        mavlink=_open_mavlink(link_url),
+        signing_key=key,
+        config_path=a.params,
+        kind=a.board,
+        cpu=a.cpu,
+        rt_priority=a.rt_priority,
+    )
+    st = res["stats"]
+    loop = next((t for t in st.tasks if t.name == "control"), None)
+    out = {
+        "board": a.board,
+        "ticks": st.ticks,
+        "tick_overruns": st.overruns,
+        "overruns": {t.name: t.overruns for t in st.tasks},
+        "jitter_us": (
+            {"p50": loop.jitter_us_p50, "p99": loop.jitter_us_p99, "max": loop.jitter_us_max}
+            if loop
+            else None
+        ),
+        "log": log,
+        "stopped_by_signal": res["stopped_by_signal"],
+    }
+    print(json.dumps(out))
+    return 0
+
+
+BOARD_SETTINGS = {  # [board] table of the config file: where the hardware is
+    "i2c_bus": int,  # /dev/i2c-N (Jetson Nano pins 3/5: 1; Orin Nano pins 3/5: 7)
+    "imu_address": int,  # 0x28 (0x29 with COM3 high)
+    "baro_address": int,  # 0x76 (0x77 with SDO high)
+    "imu_uart": str,  # e.g. "/dev/ttyTHS1": the BNO055 in UART mode (PS1 high)
+    "dxl_port": str,  # "/dev/opencr" (udev rule) or "/dev/ttyACM0"
+    "dxl_baudrate": int,
+    "camera": (int, str),  # a V4L2 index, or a GStreamer pipeline (CSI: docs/jetson.md)
+}
+
+
+def _apply_board_settings(cfg, path: str | None) -> None:
+    from firmware_app.params import ConfigError, read_settings
+
+    if not path:
+        return
+    tbl = read_settings(path).get("board", {})
+    problems = []
+    for k, v in tbl.items():
+        want = BOARD_SETTINGS.get(k)
+        if want is None:
+            problems.append(f"[board]: unknown setting {k!r} (known: {', '.join(BOARD_SETTINGS)})")
+        elif not isinstance(v, want) or isinstance(v, bool):
+            problems.append(f"[board]: {k} has the wrong type ({type(v).__name__})")
+    if problems:
+        raise ConfigError(path, problems)
+    for k, v in tbl.items():
+        setattr(cfg, "camera_source" if k == "camera" else k, v)
+
+
+def _log_path(a: argparse.Namespace, board: str) -> str | None:
+    """--log FILE, or --log-dir DIR: DIR/gimbal-YYYYmmdd-HHMMSS.mcap (the systemd unit)."""
+    if a.log:
+        return a.log
+    if getattr(a, "log_dir", None):
+        import datetime
+
+        d = Path(a.log_dir)
+        d.mkdir(parents=True, exist_ok=True)
+        stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+        return str(d / f"{board}-{stamp}.mcap")
+    return None
 
 
 def _run_sim(sc, table, log, a, progress, url, key, should_stop):
@@ -286,7 +381,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", required=True)
 
     r = sub.add_parser("run", help="run the loop on a board (sim: a HIL scenario)")
-    r.add_argument("--board", choices=("sim", "hw"), default="sim")
+    r.add_argument("--board", choices=("sim", "hw", "hwsim"), default="sim")
     r.add_argument("--scenario", help="scenario TOML path or name in sim/scenarios")
     r.add_argument("--log", help="flight log (MCAP) to write")
     r.add_argument("--seed", type=int, help="override the scenario seed")
@@ -299,8 +394,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="inproc",
         help="Dynamixel transport in sim: in-process or a real pty",
     )
-    r.add_argument("--imu-bus", choices=("i2c", "uart"), default="i2c")
+    r.add_argument("--imu-bus", choices=("i2c", "uart", "pty"), default="i2c")
     r.add_argument("--report", help="write the evaluate JSON here")
+    r.add_argument("--log-dir", help="hw/hwsim: log to DIR/<board>-<date>-<time>.mcap")
+    r.add_argument("--cpu", type=int, help="hw/hwsim: pin the loop's process to this CPU")
+    r.add_argument(
+        "--rt-priority", type=int, help="hw/hwsim: SCHED_FIFO priority (needs CAP_SYS_NICE)"
+    )
     r.add_argument("--plot", help="write the evaluate plot (PNG) here")
     r.add_argument("--quiet", action="store_true")
     r.add_argument(

@@ -292,6 +292,7 @@ class GimbalApp:
         self._hold_over = False
         self._imu_lost_since: int | None = None
         self._last_frame_ns: int | None = None
+        self._last_seq: int | None = None
         self._frame_digest: int | None = None
         self._same_frames = 0
         self._seg_reason = ""
@@ -321,6 +322,11 @@ class GimbalApp:
                 self._message("vision on ORACLE masks (simulator ground truth)")
             else:
                 seg = seg_mod.Segmenter(params=self.params.snapshot("SEG_"))
+                short = [p.replace("ExecutionProvider", "") for p in seg.missing]
+                self._message(
+                    f"vision on {seg.providers[0].replace('ExecutionProvider', '')}"
+                    + (f" ({', '.join(short)} not usable here)" if short else "")
+                )
         except Exception as e:
             self._message(f"vision disabled: {e}")
             return
@@ -331,7 +337,7 @@ class GimbalApp:
             self.params.snapshot("GND_"),
         )
         self.vision = VisionScheduler(
-            pipe, threaded=self.board.kind == "hw", latency_ticks=self.params.get("FUS_LAT_TICKS")
+            pipe, threaded=self.board.realtime, latency_ticks=self.params.get("FUS_LAT_TICKS")
         )
         self._vision_rng = self.rng.spawn(1)[0]  # the worker never shares the loop's generator
 
@@ -534,9 +540,10 @@ class GimbalApp:
         cam = self.board.camera
         if cam is None:
             return
-        f = cam.poll() if hasattr(cam, "poll") and self.board.kind != "hw" else cam.latest()
-        if f is None:
-            return
+        f = cam.poll() if hasattr(cam, "poll") and not self.board.realtime else cam.latest()
+        if f is None or f.seq == self._last_seq:
+            return  # no frame, or the threaded driver's latest one was seen already
+        self._last_seq = f.seq
         self._frames += 1
         self._last_frame_ns = self._tick_t_ns
         # A stalled driver hands out the same buffer again: real sensor noise never repeats
@@ -789,6 +796,21 @@ class GimbalApp:
         self._record = rec
         if self.log is not None:
             self.log.write("/loop", rec)
+
+    def shutdown_servos(self) -> None:
+        """End of run (SIGTERM, Ctrl-C, duration): torque off, said in the log."""
+        servos = self.board.servos
+        if servos is None:
+            return
+        try:
+            ok = servos.set_torque(False)
+        except Exception as e:  # the log must still be finalised
+            ok = False
+            self._message(f"servos: torque-off failed: {e}")
+        if ok is not False:
+            self._message("servos: torque off (shutdown)")
+        else:
+            self._message("servos: torque-off write failed; servos may still hold torque")
 
     def close(self) -> None:
         if self.vision is not None:

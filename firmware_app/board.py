@@ -26,6 +26,8 @@ class BoardConfig:
     seed: int = 0
     # sim
     scenario: Any = None  # sim.scenario.Scenario
+    scenario_path: str | None = None  # hwsim: the physics process loads it
+    sim_rt_priority: int = 0  # hwsim: SCHED_FIFO for the physics process (its pty threads)
     sim_bus: str = "inproc"  # inproc | pty (Dynamixel transport)
     imu_bus: str = "i2c"  # i2c | uart
     camera: bool | None = None  # override the scenario's camera switch
@@ -63,6 +65,12 @@ class Board:
     replay: Any | None = None
     boot_ns: int = 0
     notes: list[str] = field(default_factory=list)
+    physics: Any | None = None  # hwsim: the physics process (sim.hwsim.PhysicsHandle)
+
+    @property
+    def realtime(self) -> bool:
+        """Wall-clock boards: threaded camera and vision, results when they are ready."""
+        return self.kind in ("hw", "hwsim")
 
     def close(self) -> None:
         for dev in (self.servos, self.camera):
@@ -73,6 +81,8 @@ class Board:
                     self.notes.append(f"close {type(dev).__name__}: {e}")
         if self.sim is not None:
             self.sim.close()
+        if self.physics is not None:
+            self.physics.stop()
 
 
 def make_board(kind: str, config: BoardConfig | None = None) -> Board:
@@ -86,7 +96,9 @@ def make_board(kind: str, config: BoardConfig | None = None) -> Board:
         return _hw_board(cfg, app_rng)
     if kind == "replay":
         return _replay_board(cfg, app_rng)
-    raise BoardError(f"unknown board kind {kind!r} (hw, sim, replay)")
+    if kind == "hwsim":
+        return _hwsim_board(cfg, np.random.default_rng(world_seq), app_rng)
+    raise BoardError(f"unknown board kind {kind!r} (hw, hwsim, sim, replay)")
 
 
 def _servo_bus(port: Any, cfg: BoardConfig, center: tuple[int, int], direction: tuple[int, int]):
@@ -123,6 +135,10 @@ def _sim_board(
     try:
         if cfg.imu_bus == "uart":
             imu = Bno055Uart(buses.imu_uart, clock=clock)
+        elif cfg.imu_bus == "pty":
+            import serial
+
+            imu = Bno055Uart(serial.Serial(buses.imu_uart, 115200, timeout=0.02), clock=clock)
         else:
             imu = Bno055I2C(buses.i2c, cfg.imu_address, clock=clock)
         imu.init()
@@ -188,6 +204,58 @@ def _hw_board(cfg: BoardConfig, app_rng: np.random.Generator) -> Board:
     )
     camera = OpenCvCamera(cfg.camera_source, clock=clock, threaded=True)
     return Board("hw", clock, imu, baro, camera, servos, None, app_rng)
+
+
+def _hwsim_board(
+    cfg: BoardConfig, world_rng: np.random.Generator, app_rng: np.random.Generator
+) -> Board:
+    """The hardware board's drivers and wall clock on emulated devices: a physics process
+    in wall-clock time, the Dynamixel bus and the BNO055 UART on real ptys (sim/hwsim.py)."""
+    if cfg.scenario_path is None:
+        raise BoardError("a hwsim board needs a scenario")
+    try:
+        import dynamixel_sdk
+        import serial
+
+        from sim.devices.bmp280 import Bmp280Emulator
+        from sim.devices.i2c import SimI2cBus
+        from sim.hwsim import LiveBaro, ShmCapture, start_physics
+    except ImportError as e:
+        raise BoardError(f"hwsim needs the sim and hw extras ({e}); pip install -e .[all]") from e
+    from firmware_app.drivers.bmp280 import Bmp280
+    from firmware_app.drivers.bno055 import Bno055Uart
+    from firmware_app.drivers.camera import OpenCvCamera
+
+    clock = MonotonicClock()
+    phys = start_physics(cfg.scenario_path, cfg.seed, cfg.camera is not False, cfg.sim_rt_priority)
+    try:
+        imu = Bno055Uart(serial.Serial(phys.imu_pty, 115200, timeout=0.02), clock=clock)
+        imu.init()
+        i2c = SimI2cBus()
+        i2c.attach(cfg.baro_address, LiveBaro(Bmp280Emulator(world_rng), phys.alt, clock))
+        baro = Bmp280(i2c, cfg.baro_address, clock=clock)
+        baro.init()
+        servos = _servo_bus(
+            dynamixel_sdk.PortHandler(phys.dxl_pty), cfg, cfg.servo_center, cfg.servo_direction
+        )
+        camera = None
+        if phys.ring is not None:
+            camera = OpenCvCamera(ShmCapture(phys.ring), clock=clock, threaded=True)
+    except Exception:
+        phys.stop()
+        raise
+    return Board(
+        "hwsim",
+        clock,
+        imu,
+        baro,
+        camera,
+        servos,
+        None,
+        app_rng,
+        boot_ns=clock.now_ns(),
+        physics=phys,
+    )
 
 
 def _replay_board(cfg: BoardConfig, app_rng: np.random.Generator) -> Board:

@@ -21,7 +21,10 @@ from dataclasses import dataclass, field, make_dataclass
 from pathlib import Path
 from typing import Any
 
-import tomllib
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10 (JetPack 6): the same parser, as a package
+    import tomli as tomllib
 
 from firmware_app.records import ParamEvent
 
@@ -30,7 +33,7 @@ MAV_PARAM_TYPE_INT32 = 6
 MAV_PARAM_TYPE_REAL32 = 9
 # Config-file tables that are settings, not parameters: kept verbatim, never served over
 # MAVLink (a signing key must not be readable by PARAM_REQUEST_LIST).
-SETTINGS_TABLES = ("mavlink",)
+SETTINGS_TABLES = ("mavlink", "board")
 
 
 class ParamError(ValueError):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import gc
 import signal
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +17,28 @@ from firmware_app.params import ParamTable
 from firmware_app.scheduler import BASE_RATE_HZ
 
 TICK_NS = 1_000_000_000 // BASE_RATE_HZ
+SWITCH_INTERVAL_S = 5e-4
+
+
+def apply_realtime(cpu: int | None, priority: int | None) -> list[str]:
+    """Optional CPU affinity and SCHED_FIFO for the loop's process; what could not be set
+    is said, not raised (SCHED_FIFO needs CAP_SYS_NICE or an rtprio limit)."""
+    import os
+
+    notes = []
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {cpu})
+            notes.append(f"pinned to CPU {cpu}")
+        except (OSError, ValueError) as e:
+            notes.append(f"CPU affinity {cpu} refused: {e}")
+    if priority:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            notes.append(f"SCHED_FIFO priority {priority}")
+        except (OSError, PermissionError) as e:
+            notes.append(f"SCHED_FIFO {priority} refused ({e}); running SCHED_OTHER")
+    return notes
 
 
 def run_hw(
@@ -26,13 +49,24 @@ def run_hw(
     mavlink=None,
     signing_key: bytes | None = None,
     config_path: str | None = None,
+    kind: str = "hw",
+    cpu: int | None = None,
+    rt_priority: int | None = None,
+    on_stats=None,
 ) -> dict:
-    """Real-time loop on MonotonicClock. SIGTERM/SIGINT end it cleanly: the log is finalised
-    and the servos' torque turned off. `mavlink` is an open telemetry transport."""
-    board = make_board("hw", cfg)
-    log = FlightLogWriter(log_path, metadata={"board": "hw"}) if log_path else None
+    """Real-time loop on MonotonicClock (`kind` hw, or hwsim: the same loop on emulated
+    devices in wall-clock time). SIGTERM/SIGINT end it cleanly: the log is finalised and
+    the servos' torque turned off. `mavlink` is an open telemetry transport.
+    `on_stats(tick, app)` is called once a second (the soak samples memory with it)."""
+    board = make_board(kind, cfg)
+    meta = {"board": kind}
+    if cfg.scenario_path:
+        meta["scenario"] = cfg.scenario_path
+    log = FlightLogWriter(log_path, metadata=meta) if log_path else None
     app = GimbalApp(board, params, log, timer=perf_ns)
     app.config_path = config_path
+    for note in apply_realtime(cpu, rt_priority):
+        app.note(note)
     if mavlink is not None:
         app.attach_mavlink(mavlink, signing_key)
     stop = {"flag": False}
@@ -41,6 +75,11 @@ def run_hw(
         stop["flag"] = True
 
     old = {s: signal.signal(s, _stop) for s in (signal.SIGTERM, signal.SIGINT)}
+    # The vision thread holds the GIL between its numpy calls: with CPython's default 5 ms
+    # switch interval the loop thread would wake up to 5 ms late. 0.5 ms bounds that wait.
+    old_switch = sys.getswitchinterval()
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    gc.collect()
     gc.freeze()  # start-up garbage is never collected again: fewer GC pauses in the loop
     clock = board.clock
     t0 = clock.now_ns()
@@ -50,18 +89,33 @@ def run_hw(
         while not stop["flag"] and (n is None or tick < n):
             due = t0 + tick * TICK_NS
             clock.sleep_until_ns(due)
-            app.scheduler.record_jitter(clock.now_ns() - due)
+            late = clock.now_ns() - due
+            if late > 50 * TICK_NS:  # a stall (suspend, debugger): re-anchor, do not burst
+                t0 += (late // TICK_NS) * TICK_NS
+                due = t0 + tick * TICK_NS
+                late = clock.now_ns() - due
+            app.scheduler.record_jitter(late)
             app.step(tick)
+            if on_stats is not None and tick % BASE_RATE_HZ == 0:
+                on_stats(tick, app)
             tick += 1
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-        if board.servos is not None:
-            board.servos.set_torque(False)
+        sys.setswitchinterval(old_switch)
+        app.shutdown_servos()
         app.close()
         board.close()
     st = app.scheduler.stats()
-    return {"ticks": st.ticks, "overruns": st.overruns}
+    return {
+        "ticks": st.ticks,
+        "overruns": st.overruns,
+        "stats": st,
+        "stopped_by_signal": stop["flag"],
+        "jitter_p50_us": app.scheduler.jitter_percentile_us(50),
+        "jitter_p99_us": app.scheduler.jitter_percentile_us(99),
+        "messages": list(app.status.messages or []),
+    }
 
 
 def run_replay(params: ParamTable, in_log: str | Path, out_log: str | Path) -> dict:

@@ -16,6 +16,8 @@ from firmware_app.records import LoopStats, TaskStats
 
 BASE_RATE_HZ = 200
 _WINDOW = 8192  # samples kept per task for medians and percentiles
+_HIST_BIN_US = 10.0
+_HIST_BINS = 10_000
 
 
 class SchedulerError(ValueError):
@@ -80,6 +82,9 @@ class Scheduler:
         self._overruns = [0] * len(tasks)
         self._run = [_Ring() for _ in tasks]
         self._jitter = _Ring()
+        # Whole-run jitter histogram (10 µs bins to 100 ms, then one overflow bin): the
+        # ring above keeps only the last _WINDOW ticks, a soak wants every tick.
+        self._jitter_hist = [0] * (_HIST_BINS + 1)
         self.ticks = 0
         self.tick_overruns = 0
 
@@ -110,7 +115,21 @@ class Scheduler:
 
     def record_jitter(self, late_ns: int) -> None:
         """Tick start lateness against its schedule (hardware loop only)."""
-        self._jitter.add(abs(late_ns) / 1000.0)
+        us = abs(late_ns) / 1000.0
+        self._jitter.add(us)
+        self._jitter_hist[min(int(us // _HIST_BIN_US), _HIST_BINS)] += 1
+
+    def jitter_percentile_us(self, q: float) -> float:
+        """Whole-run jitter percentile (upper edge of its 10 µs bin)."""
+        n = sum(self._jitter_hist)
+        if n == 0:
+            return 0.0
+        k, acc = q / 100.0 * n, 0
+        for i, c in enumerate(self._jitter_hist):
+            acc += c
+            if acc >= k:
+                return (i + 1) * _HIST_BIN_US
+        return _HIST_BINS * _HIST_BIN_US
 
     def calls(self) -> dict[str, int]:
         return {t.name: c for t, c in zip(self.tasks, self._calls)}

@@ -674,18 +674,21 @@ def run_suite(
 
 def markdown_table(results: list[CaseResult]) -> str:
     lines = [
-        "| fault | response | flags | recovery (s) | max error during fault (°) | crashed | "
-        "checks |",
-        "|---|---|---|---|---|---|---|",
+        "| fault | response | flags | STATUSTEXT | recovery (s) | max error during fault (°) "
+        "| crashed | checks |",
+        "|---|---|---|---|---|---|---|---|",
     ]
+    texts = {c.name: c for c in CASES}
     for r in results:
         rec = "—" if r.recovery_s is None else f"{r.recovery_s:.2f}"
         if r.recovery_s is None and r.kind not in ("model_missing", "config_corrupt"):
             rec = "not recovered"
         err = "—" if r.max_err_deg is None else f"{r.max_err_deg:.2f}"
         chk = "pass" if r.passed else "FAIL: " + "; ".join(r.problems)
+        c = texts.get(r.name)
+        txt = " / ".join(f"`{t}`" for t in (c.text, c.recovers_with) if t) if c else ""
         lines.append(
-            f"| {r.name} | {r.response} | {r.flags_seen} | {rec} | {err} | "
+            f"| {r.name} | {r.response} | {r.flags_seen} | {txt or '—'} | {rec} | {err} | "
             f"{'yes' if r.crashed else 'no'} | {chk} |"
         )
     return "\n".join(lines) + "\n"

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,7 +20,7 @@ import numpy as np
 from firmware_app.estimation.geometry import quat_to_euler_zyx
 from firmware_app.records import TruthSample
 from sim.devices.bmp280 import Bmp280Emulator
-from sim.devices.bno055 import Bno055Emulator, Bno055Noise, Bno055UartPort
+from sim.devices.bno055 import Bno055Emulator, Bno055Noise, Bno055UartPort, Bno055UartStream
 from sim.devices.dynamixel import DynamixelBusEmulator, PtyBridge, SimPortHandler, Xm430
 from sim.devices.i2c import SimI2cBus
 from sim.physics import PHYSICS_HZ, STEP_NS, GimbalSim
@@ -75,9 +76,11 @@ class SimWorld:
         self.servo_direction = (1, 1)
         self.dxl = DynamixelBusEmulator(self.servos)
         self.pty: PtyBridge | None = None
+        self.imu_pty: PtyBridge | None = None
         self._inproc_port: SimPortHandler | None = None
+        self.lock = threading.Lock()  # held by pty threads while they touch emulators
         if sim_bus == "pty":
-            self.pty = PtyBridge(self.dxl)
+            self.pty = PtyBridge(self.dxl, self.lock, "dxl-pty")
         elif sim_bus != "inproc":
             raise ValueError(f"sim_bus must be inproc or pty, not {sim_bus!r}")
         use_cam = scenario.camera.enabled if camera is None else camera
@@ -96,7 +99,12 @@ class SimWorld:
                 sun_dir_world=sun_direction(scenario.world),
                 haze=scenario.world.haze,
             )
-        self.imu_uart = Bno055UartPort(self.bno) if imu_bus == "uart" else None
+        if imu_bus not in ("i2c", "uart", "pty"):
+            raise ValueError(f"imu_bus must be i2c, uart or pty, not {imu_bus!r}")
+        self.imu_uart: Any = Bno055UartPort(self.bno) if imu_bus == "uart" else None
+        if imu_bus == "pty":  # the BNO055's UART on a real pseudo-terminal (pyserial)
+            self.imu_pty = PtyBridge(Bno055UartStream(self.bno), self.lock, "bno-pty")
+            self.imu_uart = self.imu_pty.slave_name
         self._torque = [None, None]
         self.cam_div = TICK_NS * (BASE_RATE_HZ // scenario.camera.rate_hz)
 
@@ -121,7 +129,8 @@ class SimWorld:
         tr = None
         if t % (1_000_000_000 // Bno055Emulator.ODR_HZ) == 0:
             tr = self.physics.truth()
-            self.bno.update(t, tr.gyro_rad_s, tr.accel_m_s2, tr.cam_quat)
+            with self.lock:
+                self.bno.update(t, tr.gyro_rad_s, tr.accel_m_s2, tr.cam_quat)
         if t % (1_000_000_000 // Bmp280Emulator.ODR_HZ) == 0:
             tr = tr or self.physics.truth()
             self.bmp.update(t, tr.alt_m)
@@ -132,7 +141,7 @@ class SimWorld:
     def advance(self, steps: int = STEPS_PER_TICK) -> None:
         """Step physics; the servo emulators track their goals every physics step."""
         dt = 1.0 / PHYSICS_HZ
-        lock = self.pty.locked() if self.pty else None
+        lock = self.lock if self.pty else None
         for _ in range(steps):
             pos, vel = self.physics.joints()
             targets = []
@@ -177,8 +186,9 @@ class SimWorld:
         )
 
     def close(self) -> None:
-        if self.pty:
-            self.pty.stop()
+        for bridge in (self.pty, self.imu_pty):
+            if bridge is not None:
+                bridge.stop()
         if self.camera is not None:
             self.camera.release()
 
@@ -313,6 +323,10 @@ def run_scenario(
                     log.write_json("/sim/faults", "FaultEvent", ev, t_ns)
             world.sample_devices()
             board.clock.set_ns(world.t_ns)
+            if pacer is not None and log is not None and tick % 200 == 0:
+                # log time ↔ the system's CLOCK_MONOTONIC, once a second (paced runs only)
+                mono = {"t_ns": world.t_ns, "monotonic_ns": pacer.now_ns()}
+                log.write_json("/loop/clock", "LoopClock", mono, world.t_ns)
             app.step(tick)
             if log is not None and tick % truth_every == 0:
                 log.write("/sim/truth", world.truth_sample())
@@ -323,6 +337,7 @@ def run_scenario(
                 progress(tick, total)
     finally:
         wall = (perf_ns() - t0) * 1e-9
+        app.shutdown_servos()
         app.close()
         board.close()
     sim_s = (total - first_tick) / BASE_RATE_HZ

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -137,7 +138,11 @@ class Segmenter:
         opts = []
         for p in providers:
             if p == "TensorrtExecutionProvider":
-                cache = str(self.model_path.parent / "trt_cache")
+                # The FP16 engine is built once (minutes on a Jetson) and cached; the
+                # systemd unit points SKYLINE_TRT_CACHE at a writable state directory.
+                cache = os.environ.get("SKYLINE_TRT_CACHE") or str(
+                    self.model_path.parent / "trt_cache"
+                )
                 opts.append(
                     {
                         "trt_fp16_enable": True,
@@ -154,6 +159,10 @@ class Segmenter:
             str(self.model_path), so, providers=providers, provider_options=opts
         )
         self.providers = self.session.get_providers()
+        # A provider onnxruntime lists but cannot start (no GPU, no TensorRT libraries)
+        # is dropped by onnxruntime itself: say which ones we asked for and did not get.
+        self.requested = providers
+        self.missing = [p for p in providers if p not in self.providers]
         m = self.manifest
         self.input_hw = tuple(int(v) for v in m["input_size"])
         self._mean = np.array(m["mean"], np.float32).reshape(1, 3, 1, 1)

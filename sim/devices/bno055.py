@@ -200,6 +200,33 @@ class Bno055UartPort:
         self.is_open = False
 
 
+class Bno055UartStream:
+    """The BNO055's UART side as a byte stream (for a pty): frames commands out of the
+    bytes as they arrive (read: AA 01 reg len; write: AA 00 reg len data) and answers each.
+    A byte that cannot start a frame gets the chip's WRONG_START_BYTE status."""
+
+    def __init__(self, chip: Bno055Emulator) -> None:
+        self.chip = chip
+        self._buf = bytearray()
+
+    def feed(self, data: bytes) -> bytes:
+        self._buf += data
+        out = bytearray()
+        while self._buf:
+            if self._buf[0] != R.UART_START:
+                out += bytes([R.UART_STATUS, R.UART_WRONG_START_BYTE])
+                del self._buf[0]
+                continue
+            if len(self._buf) < 4:
+                break
+            n = 4 + (self._buf[3] if self._buf[1] == R.UART_WRITE else 0)
+            if len(self._buf) < n:
+                break
+            out += handle_uart_command(self.chip, bytes(self._buf[:n]))
+            del self._buf[:n]
+        return bytes(out)
+
+
 def handle_uart_command(chip: Bno055Emulator, cmd: bytes) -> bytes:
     """One UART command frame → the chip's response bytes (datasheet 4.7)."""
     if len(cmd) < 4:

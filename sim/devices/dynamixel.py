@@ -17,6 +17,7 @@ import math
 import os
 import struct
 import threading
+from typing import Any
 
 from firmware_app.drivers.dynamixel import (
     ADDR_GOAL_POSITION,
@@ -400,10 +401,12 @@ class SimPortHandler:
 
 
 class PtyBridge:
-    """Serves the emulator on a real pseudo-terminal: open `slave_name` with the real
-    dynamixel-sdk PortHandler. A thread moves bytes; stop() ends it."""
+    """Serves an emulator on a real pseudo-terminal: open `slave_name` with the real driver
+    (dynamixel-sdk's PortHandler, pyserial for the BNO055's UART). `bus.feed(bytes)`
+    returns the reply bytes; a thread moves them; stop() ends it. Bridges of one world can
+    share a lock, held also while the world touches the emulators."""
 
-    def __init__(self, bus: DynamixelBusEmulator) -> None:
+    def __init__(self, bus: Any, lock: threading.Lock | None = None, name: str = "pty") -> None:
         import tty
 
         self.bus = bus
@@ -411,9 +414,9 @@ class PtyBridge:
         tty.setraw(slave_fd)
         self.slave_name = os.ttyname(slave_fd)
         self._slave_fd = slave_fd  # kept open so the pty stays up
-        self._lock = threading.Lock()
+        self._lock = lock or threading.Lock()
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="dxl-pty", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
     def _run(self) -> None:

@@ -197,3 +197,34 @@ def test_shipped_model_on_held_out_synthetic_images(held_out):
 def test_shipped_model_reaches_098_on_every_held_out_frame(held_out):
     res, _ = held_out
     assert res["iou_dataset"] >= 0.98
+
+
+def test_shipped_model_falls_back_when_providers_are_restricted():
+    """Issue 7: a Jetson's provider list on a machine without its GPU runs on the CPU, says
+    which providers it could not use, and still segments; a forced provider that is not
+    offered is refused with the reason."""
+    import warnings
+
+    from firmware_app.estimation.segmenter import SegmenterParams
+
+    if not DEFAULT_MODEL.exists():
+        pytest.skip("no shipped model")
+    jetson = ["TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"]
+    import onnxruntime as ort
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # onnxruntime warns per missing provider
+        seg = Segmenter(available_providers=jetson)
+    real = set(ort.get_available_providers())
+    assert seg.providers[-1] == "CPUExecutionProvider"
+    assert set(seg.missing) == {p for p in jetson[:2] if p not in real} or "CUDA" in str(real)
+    img = np.zeros((96, 128, 3), np.uint8)
+    img[:40] = (150, 190, 235)
+    img[40:] = (70, 90, 50)
+    img = (img + np.random.default_rng(0).integers(0, 12, img.shape)).astype(np.uint8)
+    m = seg(img)
+    assert m.valid and m.prob[:20].mean() > 0.5 > m.prob[-20:].mean()
+    cpu_only = Segmenter(available_providers=["CPUExecutionProvider"])
+    assert cpu_only.providers == ["CPUExecutionProvider"] and not cpu_only.missing
+    with pytest.raises(SegmenterError, match="TensorrtExecutionProvider is not available"):
+        Segmenter(params=SegmenterParams(provider=1), available_providers=["CPUExecutionProvider"])

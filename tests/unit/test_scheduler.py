@@ -77,3 +77,12 @@ def test_sim_clock_is_monotonic_and_sleep_jumps():
     assert c.now_ns() == 50
     with pytest.raises(ValueError):
         c.set_ns(40)
+
+
+def test_whole_run_jitter_percentiles_count_every_tick():
+    s = Scheduler([Task("control", 200, 800)])
+    for i in range(20_000):  # more than the ring keeps: the histogram sees all of them
+        s.record_jitter(5_000_000 if i < 300 else 20_000)  # 1.5 % late by 5 ms
+    assert s.jitter_percentile_us(50) == 30.0  # 20 µs falls in the [20, 30) bin
+    assert s.jitter_percentile_us(99) == 5010.0
+    assert Scheduler([Task("control", 200, 800)]).jitter_percentile_us(99) == 0.0

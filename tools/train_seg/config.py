@@ -8,7 +8,10 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-import tomllib
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10 (JetPack 6): the same parser, as a package
+    import tomli as tomllib
 
 DEFAULT_REAL_ROOT = "../shared/data/horizon_uav"
 

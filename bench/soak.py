@@ -1,0 +1,144 @@
+"""Soak of the real-time loop: `--board hwsim` (the hardware board's loop, drivers and wall
+clock on emulated devices behind real ptys; sim/hwsim.py) for N minutes.
+
+    python bench/soak.py --minutes 10            # vision on (the issue-7 target run)
+    python bench/soak.py --minutes 0.5 --variants  # attribution: what costs the jitter
+
+Prints, for the 200 Hz tick: jitter p50 / p99 / max, overruns per task, the firmware
+process's RSS at the start and the end, and the ratio of each figure to its target
+(p99 jitter <= 1 ms, 0 control overruns, RSS growth <= 2 %). `--variants` runs short soaks
+with the camera off, with the camera on but vision off, and with both on, so the note can
+say where the time goes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+TARGET_P99_US = 1000.0
+TARGET_RSS_GROWTH = 0.02
+
+
+def rss_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def soak(
+    minutes: float,
+    camera: bool,
+    vision: bool,
+    seg_threads: int,
+    cpu: int | None,
+    sim_rt: int = 0,
+    rt: int = 0,
+) -> dict:
+    from firmware_app.app import build_param_table
+    from firmware_app.board import BoardConfig
+    from firmware_app.runner import run_hw
+    from sim.hwsim import scenario_file
+
+    table = build_param_table()
+    table.apply_mapping({"FUS_VISION": int(vision), "SEG_THREADS": seg_threads}, "soak", "soak")
+    cfg = BoardConfig(
+        seed=0, scenario_path=scenario_file("soak"), camera=camera, sim_rt_priority=sim_rt
+    )
+    samples: list[tuple[int, float]] = []
+
+    def on_stats(tick: int, app) -> None:
+        samples.append((tick, rss_mb()))
+
+    res = run_hw(
+        table,
+        cfg,
+        None,
+        minutes * 60.0,
+        kind="hwsim",
+        cpu=cpu,
+        rt_priority=rt or None,
+        on_stats=on_stats,
+    )
+    st = res["stats"]
+    ctl = next(t for t in st.tasks if t.name == "control")
+    # RSS after the first 30 s (start-up allocations, first frames) against the end
+    ref = next((r for t, r in samples if t >= 30 * 200), samples[0][1] if samples else 0.0)
+    end = samples[-1][1] if samples else float("nan")
+    return {
+        "minutes": minutes,
+        "camera": camera,
+        "vision": vision,
+        "seg_threads": seg_threads,
+        "sim_rt": sim_rt,
+        "rt": rt,
+        "ticks": st.ticks,
+        # whole-run percentiles (10 µs resolution), not the scheduler's last-8192 window
+        "jitter_us": {
+            "p50": res["jitter_p50_us"],
+            "p99": res["jitter_p99_us"],
+            "max": ctl.jitter_us_max,
+        },
+        "overruns": {t.name: t.overruns for t in st.tasks},
+        "run_us_median": {t.name: round(t.run_us_median, 1) for t in st.tasks},
+        "tick_overruns": st.overruns,
+        "rss_mb": {"start": samples[0][1] if samples else None, "after_30s": ref, "end": end},
+        "rss_growth": (end - ref) / ref if ref else None,
+        "messages": res["messages"][-8:],
+    }
+
+
+def report(r: dict) -> None:
+    j = r["jitter_us"]
+    print(
+        f"camera={r['camera']} vision={r['vision']} seg_threads={r['seg_threads']} "
+        f"sim_rt={r['sim_rt']} rt={r['rt']} "
+        f"{r['minutes']} min, {r['ticks']} ticks"
+    )
+    print(
+        f"  tick jitter p50 {j['p50']:.1f} us, p99 {j['p99']:.1f} us, max {j['max']:.1f} us; "
+        f"p99 / target (1000 us) = {j['p99'] / TARGET_P99_US:.2f}"
+    )
+    print(f"  overruns per task {r['overruns']} (target: control 0)")
+    print(f"  median run per task (us) {r['run_us_median']}")
+    g = r["rss_growth"]
+    rs = r["rss_mb"]
+    print(
+        f"  RSS start {rs['start']:.1f} MB, after 30 s {rs['after_30s']:.1f} MB, end "
+        f"{rs['end']:.1f} MB; growth {100 * g:.2f} % / target 2 % = {g / TARGET_RSS_GROWTH:.2f}"
+    )
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument("--variants", action="store_true", help="camera off / vision off / both")
+    ap.add_argument("--seg-threads", type=int, default=1)
+    ap.add_argument("--cpu", type=int)
+    ap.add_argument("--sim-rt", type=int, default=0, help="SCHED_FIFO for the physics process")
+    ap.add_argument("--rt", type=int, default=0, help="SCHED_FIFO for the loop")
+    ap.add_argument("--json", help="write the results here")
+    a = ap.parse_args()
+    runs = []
+    plan = [(True, True)]
+    if a.variants:
+        plan = [(False, False), (True, False), (True, True)]
+    for cam, vis in plan:
+        r = soak(a.minutes, cam, vis, a.seg_threads, a.cpu, a.sim_rt, a.rt)
+        report(r)
+        runs.append(r)
+    if a.json:
+        Path(a.json).write_text(json.dumps(runs, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

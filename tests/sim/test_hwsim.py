@@ -1,0 +1,81 @@
+"""`--board hwsim`: the hardware board's wall-clock loop and real drivers on emulated
+devices behind real ptys, driven by a physics process (sim/hwsim.py)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from firmware_app.drivers import bno055_registers as R
+from firmware_app.flightlog import read_log
+from sim.devices.bno055 import Bno055Emulator, Bno055UartStream
+from sim.hwsim import FrameRing, ShmCapture
+
+
+def test_uart_stream_frames_commands_split_anywhere():
+    chip = Bno055Emulator(np.random.default_rng(0))
+    s = Bno055UartStream(chip)
+    read_id = bytes([R.UART_START, R.UART_READ, R.CHIP_ID, 1])
+    out = b"".join(s.feed(read_id[i : i + 1]) for i in range(4))  # one byte at a time
+    assert out == bytes([R.UART_READ_OK, 1, R.CHIP_ID_VALUE])
+    out = s.feed(b"\x55" + read_id + read_id)  # junk, then two commands in one chunk
+    assert out[:2] == bytes([R.UART_STATUS, R.UART_WRONG_START_BYTE])
+    assert out[2:] == bytes([R.UART_READ_OK, 1, R.CHIP_ID_VALUE]) * 2
+
+
+def test_frame_ring_hands_over_each_frame_once():
+    ring = FrameRing(4, 6)
+    try:
+        cap = ShmCapture(FrameRing(4, 6, ring.name))
+        assert cap.read() == (False, None)
+        img = np.arange(72, dtype=np.uint8).reshape(4, 6, 3)
+        ring.write(img, 123)
+        ok, got = cap.read()
+        assert ok and np.array_equal(got, img) and cap.capture_time_ns() == 123
+        assert cap.read() == (False, None)  # nothing new
+        ring.write(img + 1, 456)
+        ring.write(img + 2, 789)  # the reader missed one: it gets the newest
+        ok, got = cap.read()
+        assert ok and np.array_equal(got, img + 2) and cap.capture_time_ns() == 789
+        cap.release()
+    finally:
+        ring.close(unlink=True)
+
+
+def test_hwsim_board_runs_the_realtime_loop_on_ptys(tmp_path):
+    log = tmp_path / "hw.mcap"
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "firmware_app",
+            "run",
+            "--board",
+            "hwsim",
+            "--scenario",
+            "soak",
+            "--no-camera",
+            "--duration",
+            "6",
+            "--log",
+            str(log),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    assert out["board"] == "hwsim" and out["ticks"] == 1200
+    res = read_log(log)
+    assert res.complete, res.summary()
+    imu = res.topic("/imu")
+    assert len(imu) > 0.8 * 100 * 5  # the BNO055 over its UART pty, in wall-clock time
+    loops = [m.data for m in res.topic("/loop")]
+    assert sum(lr["servo"] is not None for lr in loops) > 0.8 * len(loops)  # Dynamixel pty
+    texts = [m.data["text"] for m in res.topic("/status/text")]
+    assert "servos: torque off (shutdown)" in texts
+    assert any(t.startswith("gyro offset") for t in texts)  # held still, calibrated
