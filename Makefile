@@ -11,6 +11,8 @@ APT_PKGS := libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libglx-mesa0 libgles2
 
 PEERS := mavproxy==1.8.75 mavsdk==4.1.0
 
+SOAK_MINUTES ?= 1
+
 .PHONY: run test bench deps install lint format protocol clean
 
 $(STAMP): pyproject.toml Makefile
@@ -44,7 +46,7 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
-	$(PY) bench/run_all.py
+	SOAK_MINUTES=$(SOAK_MINUTES) $(PY) bench/run_all.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -1,5 +1,7 @@
-"""`make bench`: every benchmark, each printing its numbers and its ratio to its peer."""
+"""`make bench`: every benchmark, each printing its numbers and its ratio to its peer
+(`make bench SOAK_MINUTES=10` for the full real-time soak; 1 minute by default)."""
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -13,11 +15,13 @@ BENCHES = [
     "skyline_bias.py",
     "broad_inclination.py",
     "mavlink_flood.py",
+    f"soak.py --minutes {os.environ.get('SOAK_MINUTES') or 1}",
 ]
 
 if __name__ == "__main__":
     rc = 0
     for b in BENCHES:
         print(f"== {b}", flush=True)
-        rc |= subprocess.call([sys.executable, str(HERE / b)])
+        script, *args = b.split()
+        rc |= subprocess.call([sys.executable, str(HERE / script), *args])
     sys.exit(rc)

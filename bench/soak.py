@@ -42,6 +42,7 @@ def soak(
     cpu: int | None,
     sim_rt: int = 0,
     rt: int = 0,
+    sim_cpus: tuple[int, ...] = (),
 ) -> dict:
     from firmware_app.app import build_param_table
     from firmware_app.board import BoardConfig
@@ -51,7 +52,11 @@ def soak(
     table = build_param_table()
     table.apply_mapping({"FUS_VISION": int(vision), "SEG_THREADS": seg_threads}, "soak", "soak")
     cfg = BoardConfig(
-        seed=0, scenario_path=scenario_file("soak"), camera=camera, sim_rt_priority=sim_rt
+        seed=0,
+        scenario_path=scenario_file("soak"),
+        camera=camera,
+        sim_rt_priority=sim_rt,
+        sim_cpus=sim_cpus,
     )
     samples: list[tuple[int, float]] = []
 
@@ -80,6 +85,8 @@ def soak(
         "seg_threads": seg_threads,
         "sim_rt": sim_rt,
         "rt": rt,
+        "cpu": cpu,
+        "sim_cpus": list(sim_cpus),
         "ticks": st.ticks,
         # whole-run percentiles (10 µs resolution), not the scheduler's last-8192 window
         "jitter_us": {
@@ -100,7 +107,7 @@ def report(r: dict) -> None:
     j = r["jitter_us"]
     print(
         f"camera={r['camera']} vision={r['vision']} seg_threads={r['seg_threads']} "
-        f"sim_rt={r['sim_rt']} rt={r['rt']} "
+        f"sim_rt={r['sim_rt']} rt={r['rt']} cpu={r['cpu']} sim_cpus={r['sim_cpus']} "
         f"{r['minutes']} min, {r['ticks']} ticks"
     )
     print(
@@ -125,6 +132,9 @@ def main() -> int:
     ap.add_argument("--cpu", type=int)
     ap.add_argument("--sim-rt", type=int, default=0, help="SCHED_FIFO for the physics process")
     ap.add_argument("--rt", type=int, default=0, help="SCHED_FIFO for the loop")
+    ap.add_argument(
+        "--sim-cpus", type=int, nargs="+", default=[], help="CPUs for the emulator processes"
+    )
     ap.add_argument("--json", help="write the results here")
     a = ap.parse_args()
     runs = []
@@ -132,7 +142,7 @@ def main() -> int:
     if a.variants:
         plan = [(False, False), (True, False), (True, True)]
     for cam, vis in plan:
-        r = soak(a.minutes, cam, vis, a.seg_threads, a.cpu, a.sim_rt, a.rt)
+        r = soak(a.minutes, cam, vis, a.seg_threads, a.cpu, a.sim_rt, a.rt, tuple(a.sim_cpus))
         report(r)
         runs.append(r)
     if a.json:

@@ -28,6 +28,7 @@ class BoardConfig:
     scenario: Any = None  # sim.scenario.Scenario
     scenario_path: str | None = None  # hwsim: the physics process loads it
     sim_rt_priority: int = 0  # hwsim: SCHED_FIFO for the physics process (its pty threads)
+    sim_cpus: tuple[int, ...] = ()  # hwsim: CPUs for the physics and render processes
     sim_bus: str = "inproc"  # inproc | pty (Dynamixel transport)
     imu_bus: str = "i2c"  # i2c | uart
     camera: bool | None = None  # override the scenario's camera switch

@@ -198,8 +198,8 @@ CASES: tuple[FaultCase, ...] = (
     FaultCase(
         "imu_garbage",
         "imu_garbage",
-        "random bytes fail the quaternion-norm check and are dropped: estimator invalid "
-        "after SYS_IMU_TIMEOUT, servos hold",
+        "random bytes fail the quaternion-norm or the 4 g range check and are dropped: "
+        "estimator invalid after SYS_IMU_TIMEOUT, servos hold",
         HEALTH_IMU | HEALTH_ESTIMATOR,
         "IMU: no valid sample",
         "IMU: back after",

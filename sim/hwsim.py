@@ -198,7 +198,14 @@ def _render_main(conn, scenario_path: str, seed: int, ring_name: str, t0: int) -
 
 
 def _physics_main(
-    conn, scenario_path: str, seed: int, camera: bool, alt, stats, rt_priority: int = 0
+    conn,
+    scenario_path: str,
+    seed: int,
+    camera: bool,
+    alt,
+    stats,
+    rt_priority: int = 0,
+    cpus: tuple[int, ...] = (),
 ) -> None:
     """The physics process: world and ptys, paced to CLOCK_MONOTONIC; it hands the state
     of each camera capture to the render process."""
@@ -213,6 +220,8 @@ def _physics_main(
     from sim.scenario import load_scenario
 
     sc = load_scenario(scenario_path)
+    if cpus:  # keep the emulators (and the renderer, which inherits it) off the loop's CPU
+        os.sched_setaffinity(0, set(cpus))
     if rt_priority:  # the devices answer like hardware: before anything else runs
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
     world = SimWorld(sc, np.random.default_rng(seed), None, "pty", "pty", camera=False)
@@ -274,7 +283,11 @@ def _physics_main(
 
 
 def start_physics(
-    scenario_path: str, seed: int, camera: bool, rt_priority: int = 0
+    scenario_path: str,
+    seed: int,
+    camera: bool,
+    rt_priority: int = 0,
+    cpus: tuple[int, ...] = (),
 ) -> PhysicsHandle:
     ctx = mp.get_context("spawn")  # no fork of a threaded parent
     parent, child = ctx.Pipe()
@@ -282,7 +295,7 @@ def start_physics(
     stats = ctx.Array("d", 3, lock=False)
     proc = ctx.Process(
         target=_physics_main,
-        args=(child, str(scenario_path), seed, camera, alt, stats, rt_priority),
+        args=(child, str(scenario_path), seed, camera, alt, stats, rt_priority, tuple(cpus)),
         name="skyline-physics",
         daemon=False,  # it starts the render process; it exits when its parent goes
     )
