@@ -1,0 +1,1 @@
+"""Helpers shared by registration, focal-stack depth and reconstruction."""

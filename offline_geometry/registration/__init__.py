@@ -1,0 +1,1 @@
+"""Point-cloud registration (thesis Chapter 4; issue 8)."""

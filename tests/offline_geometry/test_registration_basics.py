@@ -1,0 +1,202 @@
+"""Issue 8 foundations: input checks, SE(3) helpers and metrics, the icosahedral group,
+surfels, point-to-plane ICP and the `register` CLI. The learned model is not built yet."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from offline_geometry.common import se3
+from offline_geometry.common.io import (
+    Cloud,
+    GeometryInputError,
+    check_cloud,
+    read_3dmatch_info,
+    read_3dmatch_log,
+    read_bun_conf,
+    read_cloud,
+    read_rgbd,
+)
+from offline_geometry.registration import icosahedral as ico
+from offline_geometry.registration.icp import estimate_normals, icp_point_to_plane
+from offline_geometry.registration.surfels import (
+    downsample,
+    surfels_from_points,
+    uncertainty_radius,
+)
+
+SHARED = Path(__file__).resolve().parents[3] / "shared" / "data"
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _box(rng, n=3000):
+    """Points on three faces of a box corner: a shape ICP can lock onto in every axis."""
+    a = rng.uniform(0, 1, (n, 2))
+    f = rng.integers(0, 3, n)
+    p = np.zeros((n, 3))
+    for k in range(3):
+        m = f == k
+        idx = [i for i in range(3) if i != k]
+        p[m, idx[0]], p[m, idx[1]] = a[m, 0], a[m, 1]
+    return p + rng.normal(0, 1e-4, p.shape)
+
+
+def test_quaternion_round_trip_and_metrics():
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        R = se3.random_rotation(rng)
+        assert np.allclose(se3.quat_to_rotmat(se3.rotmat_to_quat(R)), R, atol=1e-9)
+    R = se3.axis_angle_to_rotmat([0, 0, 1], math.radians(30))
+    assert se3.rotation_error_deg(np.eye(3), R) == pytest.approx(30.0)
+    T = se3.make_T(R, [0.1, 0, 0])
+    assert se3.success_3dmatch_style(T, T) and not se3.success_3dmatch_style(np.eye(4), T)
+    info = np.diag([1.0, 1, 1, 1, 1, 1]) * 10
+    assert se3.rmse_under_info(T, T, info) == pytest.approx(0.0, abs=1e-12)
+    off = se3.make_T(R, [0.25, 0, 0])  # 15 cm off along x, rotation exact
+    assert se3.rmse_under_info(T, off, info) == pytest.approx(0.15)
+
+
+def test_the_icosahedral_group_is_a_group_acting_on_12_vertices():
+    R, P, C = ico.ROTATIONS, ico.VERTEX_PERM, ico.CAYLEY
+    assert R.shape == (60, 3, 3) and np.allclose(R[0], np.eye(3))
+    assert np.allclose(np.einsum("gij,gkj->gik", R, R), np.eye(3), atol=1e-9)  # orthonormal
+    assert np.allclose(np.linalg.det(R), 1.0)
+    assert len({tuple(np.round(r, 6).ravel()) for r in R}) == 60  # distinct
+    for a in range(60):  # closure, and the vertex action is a homomorphism
+        assert sorted(P[a]) == list(range(12))
+        for b in range(0, 60, 7):
+            assert np.allclose(R[a] @ R[b], R[C[a, b]], atol=1e-9)
+            assert np.array_equal(P[C[a, b]], P[a][P[b]])
+    assert np.allclose(R @ ico.VERTICES[0], ico.VERTICES[P[:, 0]], atol=1e-9)
+    # every vertex is reached, each by 5 rotations (the stabiliser is C5)
+    assert np.bincount(P[:, 0], minlength=12).tolist() == [5] * 12
+    assert ico.nearest_rotation(R[17] @ se3.axis_angle_to_rotmat([1, 0, 0], 0.05)) == 17
+
+
+def test_icp_point_to_plane_recovers_a_small_motion():
+    rng = np.random.default_rng(1)
+    tgt = _box(rng)
+    T_gt = se3.make_T(se3.axis_angle_to_rotmat([1, 2, 3], math.radians(8)), [0.03, -0.02, 0.04])
+    src = se3.transform(np.linalg.inv(T_gt), tgt)[rng.permutation(len(tgt))]
+    res = icp_point_to_plane(
+        src, tgt, estimate_normals(tgt, viewpoint=[3, 3, 3]), max_dist=0.2, max_iter=80
+    )
+    assert se3.rotation_error_deg(T_gt[:3, :3], res.T[:3, :3]) < 0.1
+    assert se3.translation_error(T_gt[:3, 3], res.T[:3, 3]) < 1e-3
+    assert res.fitness > 0.99 and res.inlier_rmse < 1e-3
+
+
+def test_bad_clouds_are_refused_with_the_reason(tmp_path):
+    with pytest.raises(GeometryInputError, match="empty"):
+        check_cloud(Cloud(np.zeros((0, 3))))
+    with pytest.raises(GeometryInputError, match="1 point"):
+        check_cloud(Cloud(np.zeros((1, 3))))
+    bad = np.random.default_rng(0).normal(size=(10, 3))
+    bad[3, 1] = np.nan
+    with pytest.raises(GeometryInputError, match="NaN or inf"):
+        check_cloud(Cloud(bad))
+    line = np.outer(np.arange(10.0), [1, 2, 3])
+    with pytest.raises(GeometryInputError, match="collinear"):
+        check_cloud(Cloud(line))
+    (tmp_path / "x.ply").write_bytes(b"not a ply")
+    with pytest.raises(GeometryInputError, match="not a PLY"):
+        read_cloud(tmp_path / "x.ply")
+    (tmp_path / "t.ply").write_bytes(
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 100\nproperty float x\n"
+        b"property float y\nproperty float z\nend_header\n" + b"\0" * 40
+    )
+    with pytest.raises(GeometryInputError, match="truncated"):
+        read_cloud(tmp_path / "t.ply")
+    with pytest.raises(GeometryInputError, match="unknown point-cloud format"):
+        read_cloud(tmp_path / "x.xyz") if (tmp_path / "x.xyz").write_text("1 2 3") else None
+
+
+def test_ply_pcd_npy_readers_agree(tmp_path):
+    rng = np.random.default_rng(2)
+    p = rng.normal(size=(50, 3)).astype(np.float32)
+    np.save(tmp_path / "c.npy", p)
+    hdr = "ply\nformat ascii 1.0\nelement vertex 50\nproperty float x\nproperty float y\n"
+    hdr += "property float z\nend_header\n"
+    (tmp_path / "c.ply").write_text(hdr + "\n".join(" ".join(map(str, r)) for r in p) + "\n")
+    pcd = "VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 50\nHEIGHT 1\n"
+    pcd += "POINTS 50\nDATA binary\n"
+    (tmp_path / "c.pcd").write_bytes(pcd.encode() + p.astype("<f4").tobytes())
+    a, b, c = (read_cloud(tmp_path / f"c.{e}").points for e in ("npy", "ply", "pcd"))
+    assert np.allclose(a, b, atol=1e-6) and np.allclose(a, c)
+
+
+def test_surfels_uncertainty_and_downsampling():
+    pts = np.array([[0, 0, 1.0], [0, 0, 4.0], [3.0, 0, 1.0]])
+    e = uncertainty_radius(pts, 1 / 8.0, 1 / 0.2)
+    assert np.all((e > 0) & (e <= 1))
+    assert e[0] < e[1]  # nearer is more certain
+    assert e[0] < e[2]  # on the axis is more certain than at a wide angle
+    rng = np.random.default_rng(3)
+    s = surfels_from_points(_box(rng, 6000), viewpoint=[3, 3, 3])
+    d = downsample(s, 1024)
+    assert len(d) == 1024 and np.allclose(np.linalg.norm(d.normal, axis=1), 1)
+    assert len(downsample(s.subset(np.arange(100)), 1024)) == 1024
+
+
+@pytest.mark.skipif(not (SHARED / "rgbd_7scenes").exists(), reason="no ../shared/data")
+def test_surfels_from_a_real_rgbd_frame():
+    from offline_geometry.registration.surfels import surfels_from_rgbd
+
+    f = read_rgbd(SHARED / "rgbd_7scenes" / "frame-000000")
+    s = surfels_from_rgbd(f, n_segments=600)
+    assert 300 < len(s) <= 700
+    assert np.all(s.pos[:, 2] > 0.2) and np.all((s.eps > 0) & (s.eps <= 1))
+    facing = np.einsum("ni,ni->n", s.normal, s.pos) < 0  # normals face the camera
+    assert facing.mean() > 0.95
+
+
+@pytest.mark.skipif(not (SHARED / "registration").exists(), reason="no ../shared/data")
+def test_ground_truth_readers_on_the_real_data():
+    conf = read_bun_conf(SHARED / "registration" / "bunny" / "bun.conf")
+    from scipy.spatial import cKDTree
+
+    a = read_cloud(SHARED / "registration" / "bunny" / "bun000.ply").points
+    b = read_cloud(SHARED / "registration" / "bunny" / "bun045.ply").points
+    wa = se3.transform(conf["bun000.ply"], a)
+    wb = se3.transform(conf["bun045.ply"], b)
+    assert np.median(cKDTree(wa).query(wb)[0]) < 1e-3  # 0.3 mm: the convention is right
+    d = SHARED / "registration" / "3dmatch_redkitchen"
+    log, info = read_3dmatch_log(d / "gt.log"), read_3dmatch_info(d / "gt.info")
+    assert (0, 4) in log and (0, 4) in info
+    assert se3.rmse_under_info(log[(0, 4)], log[(0, 4)], info[(0, 4)]) < 1e-9
+
+
+def _cli(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "offline_geometry", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+
+
+def test_register_cli_icp_and_bad_inputs(tmp_path):
+    rng = np.random.default_rng(4)
+    tgt = _box(rng)
+    T_gt = se3.make_T(se3.axis_angle_to_rotmat([0, 1, 1], math.radians(5)), [0.02, 0, 0.01])
+    np.save(tmp_path / "t.npy", tgt)
+    np.save(tmp_path / "s.npy", se3.transform(np.linalg.inv(T_gt), tgt))
+    p = _cli("register", str(tmp_path / "s.npy"), str(tmp_path / "t.npy"), "--json")
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert se3.rotation_error_deg(T_gt[:3, :3], np.array(out["T"])[:3, :3]) < 0.5
+    assert set(out) >= {"T", "time_s", "fitness", "inlier_rmse"}
+    np.save(tmp_path / "one.npy", np.zeros((1, 3)))
+    np.save(tmp_path / "big.npy", tgt * 1000.0)  # millimetres against metres
+    for bad, msg in (("one.npy", "1 point"), ("big.npy", "mismatched units")):
+        p = _cli("register", str(tmp_path / bad), str(tmp_path / "t.npy"))
+        assert p.returncode == 2 and msg in p.stderr and "Traceback" not in p.stderr
+    p = _cli("register", str(tmp_path / "s.npy"), str(tmp_path / "t.npy"), "--method", "surfel")
+    assert p.returncode == 2 and "not trained yet" in p.stderr
