@@ -102,7 +102,23 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--max-dist", type=float, help="ICP correspondence distance (2 voxels)")
     r.add_argument("--json", action="store_true", help="one JSON line")
     r.set_defaults(func=cmd_register)
+    b = sub.add_parser("bench-registration", help="the issue-8 benchmarks (ours vs Open3D)")
+    b.add_argument("--pairs", type=int, default=100)
+    b.add_argument("--weights", help="learned model weights (.pt beside its .json)")
+    b.add_argument("--json", help="also write the results to this file")
+    b.set_defaults(func=cmd_bench)
     return p
+
+
+def cmd_bench(a: argparse.Namespace) -> int:
+    from offline_geometry.registration.bench import main as bench_main
+
+    argv = ["--pairs", str(a.pairs)]
+    if a.weights:
+        argv += ["--weights", a.weights]
+    if a.json:
+        argv += ["--json", a.json]
+    return bench_main(argv)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,199 @@
+"""Train the surfel registration model on 7-Scenes frames 0–139 (CPU by default).
+
+    python -m offline_geometry.registration.train --out runs/reg_v1 [--config C.toml]
+        [--minutes M] [--no-resume]
+
+Seeded; tqdm progress; a checkpoint (model, optimiser, RNG state, step) every
+`ckpt_every` steps, resumed unless --no-resume; the resolved config saved beside it.
+Pairs are drawn with overlap in [0.3, 0.7]; every sample gets a fresh random rotation of
+the source up to `max_angle_deg` (180°) and a shift up to `max_shift_m`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from firmware_app.clock import perf_ns
+from offline_geometry.registration import data as D
+from offline_geometry.registration.model import SurfelRegNet, huber_registration_loss
+
+DEFAULT_ROOT = Path(__file__).resolve().parents[3] / "shared" / "data" / "rgbd_7scenes"
+
+
+@dataclass
+class RegTrainConfig:
+    data_root: str = str(DEFAULT_ROOT)
+    cache_dir: str = "runs/surfel_cache"
+    n_surfels: int = 512
+    channels: tuple[int, ...] = (32, 64, 128)
+    hidden: int = 256
+    k: int = 16
+    radius_m: float = 0.3
+    batch: int = 4
+    lr: float = 1e-3
+    steps: int = 2000
+    minutes: float = 0.0  # stop after this long (0: steps only)
+    delta_m: float = 0.1  # Huber δ: the thesis's 0.5 m is at outdoor scale; rooms are ~10× smaller
+    max_angle_deg: float = 180.0
+    max_shift_m: float = 0.5
+    corr_radius_m: float = 0.05
+    overlap: tuple[float, float] = (0.3, 0.7)
+    seed: int = 0
+    ckpt_every: int = 50
+    device: str = "auto"
+    extra: dict = field(default_factory=dict)
+
+
+def _batch(samples: list[D.Sample], device) -> tuple[dict, dict, torch.Tensor, torch.Tensor]:
+    def t(x):
+        return torch.tensor(np.stack(x), dtype=torch.float32, device=device)
+
+    src = {
+        "pos": t([s.src.pos for s in samples]),
+        "normal": t([s.src.normal for s in samples]),
+        "eps": t([s.src.eps for s in samples]),
+    }
+    tgt = {
+        "pos": t([s.tgt.pos for s in samples]),
+        "normal": t([s.tgt.normal for s in samples]),
+        "eps": t([s.tgt.eps for s in samples]),
+    }
+    return src, tgt, t([s.corr for s in samples]), t([s.valid.astype(np.float32) for s in samples])
+
+
+def load_frames(cfg: RegTrainConfig, indices, progress: bool = True) -> list[D.Frame]:
+    from tqdm import tqdm
+
+    root, cache = Path(cfg.data_root), Path(cfg.cache_dir)
+    it = tqdm(list(indices), desc="surfels", disable=not progress)
+    return [D.frame_surfels(root, i, cfg.n_surfels, cache) for i in it]
+
+
+def build_model(cfg: RegTrainConfig) -> SurfelRegNet:
+    return SurfelRegNet(tuple(cfg.channels), cfg.k, cfg.radius_m, cfg.hidden)
+
+
+def train(cfg: RegTrainConfig, out: Path, resume: bool = True, progress: bool = True) -> dict:
+    from tqdm import tqdm
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+    dev = torch.device(
+        "cuda"
+        if cfg.device == "auto" and torch.cuda.is_available()
+        else ("cpu" if cfg.device == "auto" else cfg.device)
+    )
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    frames = load_frames(cfg, D.TRAIN_FRAMES, progress)
+    pairs = D.pairs_in_overlap(frames, *cfg.overlap, radius=cfg.corr_radius_m)
+    if not pairs:
+        raise RuntimeError("no training pair in the overlap range")
+    model = build_model(cfg).to(dev)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
+    step, history = 0, []
+    ck = out / "ckpt_last.pt"
+    if resume and ck.exists():
+        s = torch.load(ck, map_location=dev, weights_only=False)
+        model.load_state_dict(s["model"])
+        opt.load_state_dict(s["opt"])
+        step, history = s["step"], s["history"]
+        rng.bit_generator.state = s["rng"]
+        torch.set_rng_state(s["torch_rng"])
+    t0 = perf_ns()
+    bar = tqdm(total=cfg.steps, initial=step, desc="train", disable=not progress)
+    model.train()
+    while step < cfg.steps:
+        if cfg.minutes and (perf_ns() - t0) * 1e-9 > cfg.minutes * 60:
+            break
+        pick = rng.integers(0, len(pairs), cfg.batch)
+        samples = [
+            D.make_sample(
+                frames[pairs[p][0]],
+                frames[pairs[p][1]],
+                rng,
+                math.radians(cfg.max_angle_deg),
+                cfg.max_shift_m,
+                cfg.corr_radius_m,
+            )
+            for p in pick
+        ]
+        src, tgt, corr, valid = _batch(samples, dev)
+        for g in opt.param_groups:  # cosine schedule
+            g["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / max(cfg.steps, 1)))
+        R, t, _ = model(src, tgt)
+        loss = huber_registration_loss(R, t, src["pos"], corr, valid, cfg.delta_m)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+        opt.step()
+        step += 1
+        history.append(float(loss))
+        bar.update(1)
+        bar.set_postfix(loss=f"{np.mean(history[-20:]):.4f}")
+        if step % cfg.ckpt_every == 0 or step == cfg.steps:
+            torch.save(
+                {
+                    "model": model.state_dict(),
+                    "opt": opt.state_dict(),
+                    "step": step,
+                    "history": history,
+                    "rng": rng.bit_generator.state,
+                    "torch_rng": torch.get_rng_state(),
+                    "config": asdict(cfg),
+                },
+                ck,
+            )
+    bar.close()
+    torch.save(model.state_dict(), out / "final.pt")
+    summary = {
+        "steps": step,
+        "pairs": len(pairs),
+        "loss_first_50": float(np.mean(history[:50])),
+        "loss_last_50": float(np.mean(history[-50:])),
+        "train_s": (perf_ns() - t0) * 1e-9,
+        "device": str(dev),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m offline_geometry.registration.train")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--config", help="TOML overriding RegTrainConfig fields")
+    ap.add_argument("--minutes", type=float)
+    ap.add_argument("--steps", type=int)
+    ap.add_argument("--no-resume", action="store_true")
+    a = ap.parse_args(argv)
+    cfg = RegTrainConfig()
+    if a.config:
+        try:
+            import tomllib
+        except ModuleNotFoundError:  # Python 3.10
+            import tomli as tomllib
+        over = tomllib.loads(Path(a.config).read_text())
+        unknown = set(over) - set(asdict(cfg))
+        if unknown:
+            print(f"error: {a.config}: unknown keys {sorted(unknown)}", file=sys.stderr)
+            return 2
+        for k, v in over.items():
+            setattr(cfg, k, v)
+    if a.minutes is not None:
+        cfg.minutes = a.minutes
+    if a.steps is not None:
+        cfg.steps = a.steps
+    print(json.dumps(train(cfg, Path(a.out), resume=not a.no_resume)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
