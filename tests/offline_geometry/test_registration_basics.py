@@ -200,3 +200,30 @@ def test_register_cli_icp_and_bad_inputs(tmp_path):
         assert p.returncode == 2 and msg in p.stderr and "Traceback" not in p.stderr
     p = _cli("register", str(tmp_path / "s.npy"), str(tmp_path / "t.npy"), "--method", "surfel")
     assert p.returncode == 2 and "not trained yet" in p.stderr
+
+
+def test_training_samples_carry_the_true_transform():
+    from offline_geometry.registration import data as D
+    from offline_geometry.registration.surfels import Surfels
+
+    rng = np.random.default_rng(5)
+    world = _box(rng, 2000)
+    pose_a = se3.make_T(se3.random_rotation(rng, 0.3), [0.1, 0.2, -0.3])
+    pose_b = se3.make_T(se3.random_rotation(rng, 0.3), [0.3, 0.1, -0.2])
+    keep_a, keep_b = world[:, 0] < 0.7, world[:, 0] > 0.3  # partial overlap
+
+    def frame(i, pose, keep):
+        cam = se3.transform(np.linalg.inv(pose), world[keep])
+        n = len(cam)
+        return D.Frame(
+            i, Surfels(cam, np.tile([0, 0, 1.0], (n, 1)), np.zeros((n, 3)), np.full(n, 0.2)), pose
+        )
+
+    a, b = frame(0, pose_a, keep_a), frame(1, pose_b, keep_b)
+    assert 0.3 < D.overlap(a, b, 0.02) < 0.9
+    s = D.make_sample(a, b, rng)
+    moved = se3.transform(s.T, s.src.pos)
+    assert s.valid.mean() > 0.3
+    assert np.abs(moved[s.valid] - s.corr[s.valid]).max() < 0.05
+    # the perturbation really rotated the source away from its own camera frame
+    assert se3.rotation_error_deg(np.linalg.inv(pose_b)[:3, :3] @ pose_a[:3, :3], s.T[:3, :3]) > 1.0
