@@ -190,6 +190,12 @@ def bench_7scenes(
         if progress:
             progress(n + 1, len(pick))
     out = {m: _summarise(r) for m, r in res.items() if r}
+    peer = out.get("open3d")
+    if peer and peer.get("time_s_per_pair_median"):  # ratios to the peer, same run
+        for m, r in out.items():
+            if m != "open3d" and "RR" in r:
+                r["RR_vs_open3d"] = r["RR"] / peer["RR"] if peer["RR"] else None
+                r["time_vs_open3d"] = r["time_s_per_pair_median"] / peer["time_s_per_pair_median"]
     if ours.model is None:
         out["ours"] = out["ours+icp"] = {"unavailable": ours.why}
     if not have_o3d:
