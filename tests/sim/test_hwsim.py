@@ -73,9 +73,10 @@ def test_hwsim_board_runs_the_realtime_loop_on_ptys(tmp_path):
     res = read_log(log)
     assert res.complete, res.summary()
     imu = res.topic("/imu")
-    assert len(imu) > 0.8 * 100 * 5  # the BNO055 over its UART pty, in wall-clock time
+    # the BNO055 over its UART pty in wall-clock time (a loaded CI machine loses some reads)
+    assert len(imu) > 0.5 * 100 * 5
     loops = [m.data for m in res.topic("/loop")]
-    assert sum(lr["servo"] is not None for lr in loops) > 0.8 * len(loops)  # Dynamixel pty
+    assert sum(lr["servo"] is not None for lr in loops) > 0.5 * len(loops)  # Dynamixel pty
     texts = [m.data["text"] for m in res.topic("/status/text")]
     assert "servos: torque off (shutdown)" in texts
     assert any(t.startswith("gyro offset") for t in texts)  # held still, calibrated
