@@ -43,6 +43,7 @@ def soak(
     sim_rt: int = 0,
     rt: int = 0,
     sim_cpus: tuple[int, ...] = (),
+    spin_us: int | None = None,
 ) -> dict:
     from firmware_app.app import build_param_table
     from firmware_app.board import BoardConfig
@@ -50,7 +51,10 @@ def soak(
     from sim.hwsim import scenario_file
 
     table = build_param_table()
-    table.apply_mapping({"FUS_VISION": int(vision), "SEG_THREADS": seg_threads}, "soak", "soak")
+    over = {"FUS_VISION": int(vision), "SEG_THREADS": seg_threads}
+    if spin_us is not None:
+        over["SYS_SPIN_US"] = spin_us
+    table.apply_mapping(over, "soak", "soak")
     cfg = BoardConfig(
         seed=0,
         scenario_path=scenario_file("soak"),
@@ -86,6 +90,7 @@ def soak(
         "sim_rt": sim_rt,
         "rt": rt,
         "cpu": cpu,
+        "spin_us": table.get("SYS_SPIN_US"),
         "sim_cpus": list(sim_cpus),
         "ticks": st.ticks,
         # whole-run percentiles (10 µs resolution), not the scheduler's last-8192 window
@@ -108,6 +113,7 @@ def report(r: dict) -> None:
     print(
         f"camera={r['camera']} vision={r['vision']} seg_threads={r['seg_threads']} "
         f"sim_rt={r['sim_rt']} rt={r['rt']} cpu={r['cpu']} sim_cpus={r['sim_cpus']} "
+        f"spin_us={r['spin_us']} "
         f"{r['minutes']} min, {r['ticks']} ticks"
     )
     print(
@@ -130,6 +136,7 @@ def main() -> int:
     ap.add_argument("--variants", action="store_true", help="camera off / vision off / both")
     ap.add_argument("--seg-threads", type=int, default=1)
     ap.add_argument("--cpu", type=int)
+    ap.add_argument("--spin-us", type=int, help="SYS_SPIN_US (the loop's busy-wait)")
     ap.add_argument("--sim-rt", type=int, default=0, help="SCHED_FIFO for the physics process")
     ap.add_argument("--rt", type=int, default=0, help="SCHED_FIFO for the loop")
     ap.add_argument(
@@ -142,7 +149,17 @@ def main() -> int:
     if a.variants:
         plan = [(False, False), (True, False), (True, True)]
     for cam, vis in plan:
-        r = soak(a.minutes, cam, vis, a.seg_threads, a.cpu, a.sim_rt, a.rt, tuple(a.sim_cpus))
+        r = soak(
+            a.minutes,
+            cam,
+            vis,
+            a.seg_threads,
+            a.cpu,
+            a.sim_rt,
+            a.rt,
+            tuple(a.sim_cpus),
+            a.spin_us,
+        )
         report(r)
         runs.append(r)
     if a.json:

@@ -95,6 +95,15 @@ SYS_PARAMS = ParamGroup(
             doc="this many identical frames in a row: camera frozen, frames not used",
         ),
         Param(
+            "SPIN_US",
+            int,
+            1000,
+            range=(0, 2000),
+            units="us",
+            doc="hw loop: busy-wait the last this-much of each tick's sleep (CPU vs precision)",
+            reboot=True,
+        ),
+        Param(
             "SYSID",
             int,
             1,

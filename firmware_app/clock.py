@@ -26,6 +26,15 @@ class MonotonicClock:
     def __init__(self, spin_ns: int = _SPIN_NS) -> None:
         self._spin_ns = int(spin_ns)
 
+    @property
+    def spin_ns(self) -> int:
+        """The last part of each sleep that is busy-waited (precision against CPU)."""
+        return self._spin_ns
+
+    @spin_ns.setter
+    def spin_ns(self, v: int) -> None:
+        self._spin_ns = max(0, int(v))
+
     def now_ns(self) -> int:
         return time.monotonic_ns()
 
