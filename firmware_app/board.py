@@ -102,6 +102,15 @@ def make_board(kind: str, config: BoardConfig | None = None) -> Board:
     raise BoardError(f"unknown board kind {kind!r} (hw, hwsim, sim, replay)")
 
 
+def _bno055_on_uart(device: str, clock: Clock):
+    """The BNO055 in UART mode (PS1 high) on a serial device: 115200 8N1, as the chip fixes."""
+    import serial
+
+    from firmware_app.drivers.bno055 import Bno055Uart
+
+    return Bno055Uart(serial.Serial(device, 115200, timeout=0.02), clock=clock)
+
+
 def _servo_bus(port: Any, cfg: BoardConfig, center: tuple[int, int], direction: tuple[int, int]):
     from firmware_app.drivers.dynamixel import DynamixelBus
 
@@ -137,9 +146,7 @@ def _sim_board(
         if cfg.imu_bus == "uart":
             imu = Bno055Uart(buses.imu_uart, clock=clock)
         elif cfg.imu_bus == "pty":
-            import serial
-
-            imu = Bno055Uart(serial.Serial(buses.imu_uart, 115200, timeout=0.02), clock=clock)
+            imu = _bno055_on_uart(buses.imu_uart, clock)
         else:
             imu = Bno055I2C(buses.i2c, cfg.imu_address, clock=clock)
         imu.init()
@@ -178,7 +185,7 @@ def _sim_board(
 
 def _hw_board(cfg: BoardConfig, app_rng: np.random.Generator) -> Board:
     from firmware_app.drivers.bmp280 import Bmp280
-    from firmware_app.drivers.bno055 import Bno055I2C, Bno055Uart
+    from firmware_app.drivers.bno055 import Bno055I2C
     from firmware_app.drivers.camera import OpenCvCamera
 
     clock = MonotonicClock()
@@ -192,9 +199,7 @@ def _hw_board(cfg: BoardConfig, app_rng: np.random.Generator) -> Board:
     except OSError as e:
         raise BoardError(f"cannot open /dev/i2c-{cfg.i2c_bus}: {e}") from e
     if cfg.imu_uart:
-        import serial
-
-        imu = Bno055Uart(serial.Serial(cfg.imu_uart, 115200, timeout=0.02), clock=clock)
+        imu = _bno055_on_uart(cfg.imu_uart, clock)
     else:
         imu = Bno055I2C(bus, cfg.imu_address, clock=clock)
     imu.init()
@@ -216,7 +221,7 @@ def _hwsim_board(
         raise BoardError("a hwsim board needs a scenario")
     try:
         import dynamixel_sdk
-        import serial
+        import serial  # noqa: F401 (the hw extra must be there before a process starts)
 
         from sim.devices.bmp280 import Bmp280Emulator
         from sim.devices.i2c import SimI2cBus
@@ -224,13 +229,12 @@ def _hwsim_board(
     except ImportError as e:
         raise BoardError(f"hwsim needs the sim and hw extras ({e}); pip install -e .[all]") from e
     from firmware_app.drivers.bmp280 import Bmp280
-    from firmware_app.drivers.bno055 import Bno055Uart
     from firmware_app.drivers.camera import OpenCvCamera
 
     clock = MonotonicClock()
     phys = start_physics(cfg.scenario_path, cfg.seed, cfg.camera is not False, cfg.sim_rt_priority)
     try:
-        imu = Bno055Uart(serial.Serial(phys.imu_pty, 115200, timeout=0.02), clock=clock)
+        imu = _bno055_on_uart(phys.imu_pty, clock)
         imu.init()
         i2c = SimI2cBus()
         i2c.attach(cfg.baro_address, LiveBaro(Bmp280Emulator(world_rng), phys.alt, clock))
