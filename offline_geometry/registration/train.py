@@ -163,7 +163,26 @@ def train(cfg: RegTrainConfig, out: Path, resume: bool = True, progress: bool = 
         "device": str(dev),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    write_manifest(out / "final.pt", cfg, summary)
     return summary
+
+
+def write_manifest(weights: Path, cfg: RegTrainConfig, summary: dict, metrics=None) -> Path:
+    """weights.json beside the weights: sha256, config, data, training summary, metrics
+    (what `bench-registration --weights` and a shipped model need)."""
+    import hashlib
+
+    man = {
+        "sha256": hashlib.sha256(weights.read_bytes()).hexdigest(),
+        "file_bytes": weights.stat().st_size,
+        "config": asdict(cfg),
+        "data": "rgbd_7scenes frames 0-139 (train); 140-199 held out, never trained on",
+        "training": summary,
+        "metrics": metrics or {},
+    }
+    path = weights.with_suffix(".json")
+    path.write_text(json.dumps(man, indent=1))
+    return path
 
 
 def main(argv: list[str] | None = None) -> int:

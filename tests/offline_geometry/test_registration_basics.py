@@ -227,3 +227,15 @@ def test_training_samples_carry_the_true_transform():
     assert np.abs(moved[s.valid] - s.corr[s.valid]).max() < 0.05
     # the perturbation really rotated the source away from its own camera frame
     assert se3.rotation_error_deg(np.linalg.inv(pose_b)[:3, :3] @ pose_a[:3, :3], s.T[:3, :3]) > 1.0
+
+
+def test_manifest_beside_the_weights(tmp_path):
+    import hashlib
+
+    from offline_geometry.registration.train import RegTrainConfig, write_manifest
+
+    w = tmp_path / "final.pt"
+    w.write_bytes(b"weights")
+    m = json.loads(write_manifest(w, RegTrainConfig(), {"steps": 1}).read_text())
+    assert m["sha256"] == hashlib.sha256(b"weights").hexdigest()
+    assert m["config"]["n_surfels"] == 512 and "140-199 held out" in m["data"]
