@@ -34,17 +34,10 @@ def _load_points(arg: str) -> np.ndarray:
     return check_cloud(Cloud(pts, source=str(p))).points
 
 
-def _voxel_down(pts: np.ndarray, voxel: float) -> np.ndarray:
-    key = np.floor(pts / voxel).astype(np.int64)
-    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    out = np.zeros((len(cnt), 3))
-    np.add.at(out, inv.ravel(), pts)
-    return out / cnt[:, None]
-
-
 def cmd_register(a: argparse.Namespace) -> int:
     from firmware_app.clock import perf_ns
     from offline_geometry.common.io import GeometryInputError
+    from offline_geometry.common.points import voxel_down
     from offline_geometry.registration.icp import estimate_normals, icp_point_to_plane
 
     if a.method != "icp":
@@ -74,7 +67,7 @@ def cmd_register(a: argparse.Namespace) -> int:
         return EXIT_INPUT
     t0 = perf_ns()
     voxel = a.voxel or float(max(ext_s, ext_t)) / 100.0
-    s, t = _voxel_down(src, voxel), _voxel_down(tgt, voxel)
+    s, t = voxel_down(src, voxel), voxel_down(tgt, voxel)
     res = icp_point_to_plane(
         s, t, estimate_normals(t), init, max_dist=a.max_dist or 2.0 * voxel, max_iter=60
     )

@@ -28,17 +28,10 @@ import numpy as np
 from firmware_app.clock import perf_ns
 from offline_geometry.common import se3
 from offline_geometry.common.io import backproject, read_cloud, read_rgbd
+from offline_geometry.common.points import voxel_down
 from offline_geometry.registration.icp import estimate_normals, icp_point_to_plane
 
 SHARED = Path(__file__).resolve().parents[3] / "shared" / "data"
-
-
-def voxel_down(pts: np.ndarray, voxel: float) -> np.ndarray:
-    key = np.floor(pts / voxel).astype(np.int64)
-    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    out = np.zeros((len(cnt), 3))
-    np.add.at(out, inv.ravel(), pts)
-    return out / cnt[:, None]
 
 
 def open3d_pipeline(src: np.ndarray, tgt: np.ndarray, voxel: float, seed: int = 0):

@@ -146,19 +146,14 @@ def surfels_from_points(
 
 
 def voxel_average(s: Surfels, voxel: float) -> Surfels:
-    key = np.floor(s.pos / voxel).astype(np.int64)
-    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.ravel()
-    m = len(cnt)
+    from offline_geometry.common.points import voxel_groups, voxel_mean
 
-    def avg(a: np.ndarray) -> np.ndarray:
-        out = np.zeros((m, a.shape[1]) if a.ndim == 2 else m)
-        np.add.at(out, inv, a)
-        return out / (cnt[:, None] if a.ndim == 2 else cnt)
-
-    n = avg(s.normal)
+    inv, cnt = voxel_groups(s.pos, voxel)
+    n = voxel_mean(s.normal, inv, cnt)
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-    return Surfels(avg(s.pos), n, avg(s.color), avg(s.eps))
+    return Surfels(
+        voxel_mean(s.pos, inv, cnt), n, voxel_mean(s.color, inv, cnt), voxel_mean(s.eps, inv, cnt)
+    )
 
 
 def downsample(s: Surfels, n: int = 1024, seed: int = 0) -> Surfels:
