@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import math
 import subprocess
-import sys
 import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -593,18 +592,13 @@ def _score(run: CaseRun) -> CaseResult:
 
 
 def _config_corrupt(case: FaultCase, work: Path) -> CaseResult:
+    from sim.hil import cli_run_command
+
     bad = work / "corrupt.toml"
     bad.write_text('[params]\nCTL_SLEW = "fast"\nNO_SUCH = 1\n[params\n')
     t0 = perf_s()
     p = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "firmware_app",
-            "run",
-            "--board",
-            "sim",
-            "--scenario",
+        cli_run_command(
             "hover",
             "--duration",
             "1",
@@ -612,7 +606,7 @@ def _config_corrupt(case: FaultCase, work: Path) -> CaseResult:
             str(bad),
             "--log",
             str(work / "never.mcap"),
-        ],
+        ),
         capture_output=True,
         text=True,
         timeout=120,

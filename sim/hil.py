@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -197,7 +198,31 @@ def n_ticks(duration_s: float) -> int:
     return int(math.floor(duration_s * BASE_RATE_HZ + 1e-9))
 
 
-__all__ = ["SimWorld", "SimBuses", "STEPS_PER_TICK", "TICK_NS", "STEP_NS", "n_ticks"]
+def cli_run_command(scenario: str, *args: str, board: str = "sim") -> list[str]:
+    """The argv of `python -m firmware_app run --board sim --scenario S ARGS...` with this
+    interpreter (tests and the fault suite start the gimbal as a user would)."""
+    return [
+        sys.executable,
+        "-m",
+        "firmware_app",
+        "run",
+        "--board",
+        board,
+        "--scenario",
+        scenario,
+        *args,
+    ]
+
+
+__all__ = [
+    "SimWorld",
+    "SimBuses",
+    "STEPS_PER_TICK",
+    "TICK_NS",
+    "STEP_NS",
+    "n_ticks",
+    "cli_run_command",
+]
 
 
 @dataclass

@@ -7,25 +7,18 @@ import os
 import random
 import signal
 import subprocess
-import sys
 import time
 
 import pytest
 
 from firmware_app.flightlog import read_log
+from sim.hil import cli_run_command
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def _start(log, *extra):
-    cmd = [
-        sys.executable,
-        "-m",
-        "firmware_app",
-        "run",
-        "--board",
-        "sim",
-        "--scenario",
+    cmd = cli_run_command(
         "hover",
         "--no-camera",
         "--realtime",
@@ -35,7 +28,7 @@ def _start(log, *extra):
         "--log",
         str(log),
         *extra,
-    ]
+    )
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     return subprocess.Popen(
         cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True

@@ -7,7 +7,7 @@ import pytest
 
 from firmware_app.evaluate import evaluate_log
 from firmware_app.flightlog import read_log
-from sim.hil import run_scenario
+from sim.hil import cli_run_command, run_scenario
 from sim.scenario import ScenarioError, load_scenario, parse_scenario
 
 
@@ -63,14 +63,7 @@ def test_hold_mode_moves_the_camera_with_the_base(tmp_path):
 def test_cli_run_and_evaluate_json(tmp_path):
     log, rep, png = tmp_path / "d.mcap", tmp_path / "d.json", tmp_path / "d.png"
     r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "firmware_app",
-            "run",
-            "--board",
-            "sim",
-            "--scenario",
+        cli_run_command(
             "demo",
             "--duration",
             "1.0",
@@ -80,7 +73,7 @@ def test_cli_run_and_evaluate_json(tmp_path):
             str(rep),
             "--plot",
             str(png),
-        ],
+        ),
         capture_output=True,
         text=True,
     )
@@ -102,16 +95,7 @@ def test_cli_run_and_evaluate_json(tmp_path):
 
 def test_cli_errors_are_one_line(tmp_path):
     r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "firmware_app",
-            "run",
-            "--board",
-            "sim",
-            "--scenario",
-            str(tmp_path / "missing.toml"),
-        ],
+        cli_run_command(str(tmp_path / "missing.toml")),
         capture_output=True,
         text=True,
     )

@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 
 import numpy as np
 
 from firmware_app.drivers import bno055_registers as R
 from firmware_app.flightlog import read_log
 from sim.devices.bno055 import Bno055Emulator, Bno055UartStream
+from sim.hil import cli_run_command
 from sim.hwsim import FrameRing, ShmCapture
 
 
@@ -48,21 +48,15 @@ def test_frame_ring_hands_over_each_frame_once():
 def test_hwsim_board_runs_the_realtime_loop_on_ptys(tmp_path):
     log = tmp_path / "hw.mcap"
     p = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "firmware_app",
-            "run",
-            "--board",
-            "hwsim",
-            "--scenario",
+        cli_run_command(
             "soak",
             "--no-camera",
             "--duration",
             "6",
             "--log",
             str(log),
-        ],
+            board="hwsim",
+        ),
         capture_output=True,
         text=True,
         timeout=180,

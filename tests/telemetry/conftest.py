@@ -8,11 +8,12 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
+
+from sim.hil import cli_run_command
 
 REPO = Path(__file__).resolve().parents[2]
 PEERS = Path(__file__).resolve().parent / "peers"
@@ -29,14 +30,7 @@ def gimbal_process(tmp_path: Path, url: str, duration_s: float, *extra: str, sce
     """`python -m firmware_app run --board sim --realtime --mavlink URL`; yields the Popen
     and the log path; SIGTERM on exit (the log is finalised)."""
     log = tmp_path / "gimbal.mcap"
-    cmd = [
-        sys.executable,
-        "-m",
-        "firmware_app",
-        "run",
-        "--board",
-        "sim",
-        "--scenario",
+    cmd = cli_run_command(
         scenario,
         "--no-camera",
         "--realtime",
@@ -48,7 +42,7 @@ def gimbal_process(tmp_path: Path, url: str, duration_s: float, *extra: str, sce
         "--log",
         str(log),
         *extra,
-    ]
+    )
     env = dict(os.environ, MUJOCO_GL="egl", PYOPENGL_PLATFORM="egl")
     errf = open(tmp_path / "gimbal.stderr", "w")
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=errf)
