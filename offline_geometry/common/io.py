@@ -281,24 +281,24 @@ def backproject(depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.stack([x, y, z], -1)
 
 
-def read_3dmatch_log(path: str | Path) -> dict[tuple[int, int], np.ndarray]:
-    """gt.log: blocks of a header line `i j n` and a 4×4 matrix."""
+def _read_3dmatch_blocks(path: str | Path, n: int) -> dict[tuple[int, int], np.ndarray]:
+    """3DMatch's trajectory layout: blocks of a header line `i j total` and an n×n matrix."""
     lines = [ln.split() for ln in Path(path).read_text().splitlines() if ln.strip()]
     out = {}
-    for k in range(0, len(lines) - 4, 5):
+    for k in range(0, len(lines) - n, n + 1):
         i, j = int(lines[k][0]), int(lines[k][1])
-        out[(i, j)] = np.array(lines[k + 1 : k + 5], dtype=np.float64)
+        out[(i, j)] = np.array(lines[k + 1 : k + 1 + n], dtype=np.float64)
     return out
+
+
+def read_3dmatch_log(path: str | Path) -> dict[tuple[int, int], np.ndarray]:
+    """gt.log: the 4×4 ground-truth pose of each fragment pair."""
+    return _read_3dmatch_blocks(path, 4)
 
 
 def read_3dmatch_info(path: str | Path) -> dict[tuple[int, int], np.ndarray]:
-    """gt.info: blocks of a header line `i j n` and a 6×6 information matrix."""
-    lines = [ln.split() for ln in Path(path).read_text().splitlines() if ln.strip()]
-    out = {}
-    for k in range(0, len(lines) - 6, 7):
-        i, j = int(lines[k][0]), int(lines[k][1])
-        out[(i, j)] = np.array(lines[k + 1 : k + 7], dtype=np.float64)
-    return out
+    """gt.info: the 6×6 information matrix of each fragment pair."""
+    return _read_3dmatch_blocks(path, 6)
 
 
 def read_bun_conf(path: str | Path) -> dict[str, np.ndarray]:
