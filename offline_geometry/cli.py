@@ -6,6 +6,23 @@ PREFIX.color.jpg, PREFIX.depth.png, camera-intrinsics.txt beside them). `T` maps
 points into the target frame (p_tgt = T·p_src, as Open3D), in the units of the inputs.
 Bad input (empty, a single point, NaN, collinear, unreadable) exits 2 with the reason.
 
+python -m offline_geometry focal-depth STACK_DIR --focus-distances FILE
+[--method former|classical] --out D.png [--aif aif.png] [--align] [--weights W] --json
+
+STACK_DIR holds the slices as image files in focus order (sorted by name); FILE one focus
+distance in metres per line, in the same order (near to far or far to near). Writes D.png
+(16-bit millimetres) and D.npy (float32 metres) beside it. A stack of one, slices of
+different sizes, a missing, short or unsorted focus file exit 2 with the reason.
+
+python -m offline_geometry bench-focal [--json FILE]: the issue-9 benchmark.
+
+python -m offline_geometry reconstruct VIEWS_DIR --method tsdf --out mesh.ply
+[--voxel V] [--every K] --json: TSDF fusion of the RGB-D frames of VIEWS_DIR (7-Scenes
+layout: frame-*.depth.png, frame-*.pose.txt, camera-intrinsics.txt), marching cubes, a PLY
+or OBJ mesh. The learned methods (wavelet-sdf, sdf) are refused until they exist (issue 10).
+python -m offline_geometry bench-recon [--json FILE]: the parts of the issue-10 benchmark
+that exist (TSDF, ours and Open3D's).
+
 Status (issue 8): `icp` works; the learned surfel model (`surfel`, `surfel+icp`) is not
 trained yet and is refused with that reason.
 """
@@ -83,6 +100,141 @@ def cmd_register(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_focal_depth(a: argparse.Namespace) -> int:
+    from firmware_app.clock import perf_ns
+    from offline_geometry.focal_depth.infer import (
+        align_stack,
+        predict_classical,
+        predict_former,
+        read_focus_distances,
+        read_stack,
+        write_depth,
+    )
+
+    t0 = perf_ns()
+    try:
+        stack, files = read_stack(a.stack_dir)
+        focus = read_focus_distances(a.focus_distances)
+        if len(focus) != len(stack):
+            raise ValueError(
+                f"{a.stack_dir}: {len(stack)} slices but {len(focus)} focus distances "
+                f"in {a.focus_distances}"
+            )
+        if a.align:
+            stack = align_stack(stack)
+        t1 = perf_ns()
+        if a.method == "classical":
+            depth, aif, _ = predict_classical(stack, focus, a.work_px)
+        else:
+            from offline_geometry.focal_depth.bench import SHIPPED
+            from offline_geometry.focal_depth.train import load_model
+
+            model = load_model(a.weights or SHIPPED)
+            t1 = perf_ns()
+            depth = predict_former(model, stack, focus, work_px=a.work_px)
+            aif = None
+            if a.aif:
+                aif = predict_classical(stack, focus, a.work_px)[1]
+        t2 = perf_ns()
+        paths = write_depth(a.out, depth)
+        if a.aif:
+            import cv2
+
+            cv2.imwrite(a.aif, (np.clip(aif, 0, 1)[..., ::-1] * 255).astype(np.uint8))
+            paths["aif"] = a.aif
+    except (ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_INPUT
+    out = {
+        "method": a.method,
+        "slices": len(stack),
+        "size": [int(stack.shape[1]), int(stack.shape[2])],
+        "predict_ms": (t2 - t1) * 1e-6,
+        "total_ms": (perf_ns() - t0) * 1e-6,
+        "depth_range_m": [float(np.nanmin(depth)), float(np.nanmax(depth))],
+        "outputs": paths,
+    }
+    print(json.dumps(out) if a.json else json.dumps(out, indent=1))
+    return 0
+
+
+def cmd_bench_focal(a: argparse.Namespace) -> int:
+    from offline_geometry.focal_depth.bench import main as bench_main
+
+    argv = ["--out", a.out, "--frames", str(a.frames)]
+    if a.weights:
+        argv += ["--weights", a.weights]
+    for item in a.ablation:
+        argv += ["--ablation", item]
+    if a.json:
+        argv += ["--json", a.json]
+    return bench_main(argv)
+
+
+def cmd_reconstruct(a: argparse.Namespace) -> int:
+    from firmware_app.clock import perf_ns
+    from offline_geometry.common.io import GeometryInputError, read_rgbd
+    from offline_geometry.reconstruction.tsdf import (
+        ReconstructionError,
+        TSDFVolume,
+        frustum_bounds,
+        write_mesh,
+    )
+
+    if a.method != "tsdf":
+        print(
+            f"error: --method {a.method}: the learned SDF reconstruction is not built yet "
+            "(issue 10 open); use --method tsdf",
+            file=sys.stderr,
+        )
+        return EXIT_INPUT
+    t0 = perf_ns()
+    try:
+        root = Path(a.views_dir)
+        prefixes = sorted(
+            p.with_name(p.name[: -len(".depth.png")]) for p in root.glob("*.depth.png")
+        )
+        prefixes = prefixes[:: max(1, a.every)]
+        if not prefixes:
+            raise GeometryInputError(f"{root}: no *.depth.png frames")
+        frames = [read_rgbd(p) for p in prefixes]
+        missing = [str(f.source) for f in frames if f.pose is None]
+        if missing:
+            raise GeometryInputError(
+                f"{missing[0]}: no .pose.txt (pose estimation is not built yet)"
+            )
+        K = frames[0].K
+        lo, hi = frustum_bounds([f.depth_m for f in frames], [f.pose for f in frames], K, 0.1)
+        vol = TSDFVolume(lo, hi, a.voxel)
+        for f in frames:
+            vol.integrate(f.depth_m, K, f.pose)
+        mesh = vol.extract()
+        path = write_mesh(mesh, a.out)
+    except (GeometryInputError, ReconstructionError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_INPUT
+    out = {
+        "method": a.method,
+        "frames": len(frames),
+        "voxel_m": a.voxel,
+        "vertices": len(mesh.vertices),
+        "triangles": len(mesh.faces),
+        "mesh": path,
+        "time_s": (perf_ns() - t0) * 1e-9,
+    }
+    print(json.dumps(out) if a.json else json.dumps(out, indent=1))
+    return 0
+
+
+def cmd_bench_recon(a: argparse.Namespace) -> int:
+    from offline_geometry.reconstruction.bench import main as bench_main
+
+    argv = ["--out", a.out, "--views", str(a.views)]
+    if a.json:
+        argv += ["--json", a.json]
+    return bench_main(argv)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m offline_geometry")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -100,6 +252,37 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--weights", help="learned model weights (.pt beside its .json)")
     b.add_argument("--json", help="also write the results to this file")
     b.set_defaults(func=cmd_bench)
+    f = sub.add_parser("focal-depth", help="depth from a focal stack")
+    f.add_argument("stack_dir")
+    f.add_argument("--focus-distances", required=True, help="one distance (m) per line")
+    f.add_argument("--method", choices=("former", "classical"), default="former")
+    f.add_argument("--out", required=True, help="D.png (16-bit mm); D.npy beside it")
+    f.add_argument("--aif", help="also write the all-in-focus composite here")
+    f.add_argument("--align", action="store_true", help="align the slices first (ECC)")
+    f.add_argument("--weights", help="FocDepthFormer weights (default: the shipped ones)")
+    f.add_argument("--work-px", type=int, default=256, help="working size, long side")
+    f.add_argument("--json", action="store_true", help="one JSON line")
+    f.set_defaults(func=cmd_focal_depth)
+    bf = sub.add_parser("bench-focal", help="the issue-9 benchmark (ours vs classical)")
+    bf.add_argument("--weights", help="FocDepthFormer weights (default: the shipped ones)")
+    bf.add_argument("--ablation", action="append", default=[], metavar="NAME=WEIGHTS")
+    bf.add_argument("--out", default="runs/bench_focal")
+    bf.add_argument("--frames", type=int, default=50)
+    bf.add_argument("--json", help="also write the results to this file")
+    bf.set_defaults(func=cmd_bench_focal)
+    rc = sub.add_parser("reconstruct", help="a mesh from posed RGB-D frames")
+    rc.add_argument("views_dir")
+    rc.add_argument("--method", choices=("wavelet-sdf", "sdf", "tsdf"), default="tsdf")
+    rc.add_argument("--out", required=True, help="mesh.ply or mesh.obj")
+    rc.add_argument("--voxel", type=float, default=0.02, help="TSDF voxel (m)")
+    rc.add_argument("--every", type=int, default=1, help="use every K-th frame")
+    rc.add_argument("--json", action="store_true", help="one JSON line")
+    rc.set_defaults(func=cmd_reconstruct)
+    br = sub.add_parser("bench-recon", help="the issue-10 benchmark (the parts built so far)")
+    br.add_argument("--out", default="runs/bench_recon")
+    br.add_argument("--views", type=int, default=24)
+    br.add_argument("--json", help="also write the results to this file")
+    br.set_defaults(func=cmd_bench_recon)
     return p
 
 

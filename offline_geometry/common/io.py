@@ -317,3 +317,32 @@ def read_bun_conf(path: str | Path) -> dict[str, np.ndarray]:
             T[:3, 3] = t
             out[w[1]] = T
     return out
+
+
+def read_obj(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (V×3) and triangles (F×3, 0-based) of a Wavefront OBJ (`v x y z [r g b]`,
+    `f a b c` with optional `/vt/vn`; polygons are fanned into triangles)."""
+    p = Path(path)
+    if not p.exists():
+        raise GeometryInputError(f"{p}: no such mesh file")
+    verts, faces = [], []
+    for ln, line in enumerate(p.read_text(errors="replace").splitlines(), 1):
+        parts = line.split()
+        if not parts:
+            continue
+        try:
+            if parts[0] == "v":
+                verts.append([float(x) for x in parts[1:4]])
+            elif parts[0] == "f":
+                idx = [int(tok.split("/")[0]) for tok in parts[1:]]
+                idx = [i - 1 if i > 0 else len(verts) + i for i in idx]
+                faces.extend([idx[0], idx[k], idx[k + 1]] for k in range(1, len(idx) - 1))
+        except (ValueError, IndexError):
+            raise GeometryInputError(f"{p}:{ln}: malformed OBJ line: {line[:60]!r}") from None
+    v = np.array(verts, dtype=np.float64).reshape(-1, 3)
+    f = np.array(faces, dtype=np.int64).reshape(-1, 3)
+    if len(v) == 0 or len(f) == 0:
+        raise GeometryInputError(f"{p}: no vertices or faces")
+    if f.min() < 0 or f.max() >= len(v):
+        raise GeometryInputError(f"{p}: a face refers to a vertex that does not exist")
+    return v, f

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from firmware_app.clock import perf_ns
+from offline_geometry.common.training import pick_device, resume_checkpoint, save_checkpoint
 from offline_geometry.registration import data as D
 from offline_geometry.registration.model import SurfelRegNet, huber_registration_loss
 
@@ -86,11 +87,7 @@ def train(cfg: RegTrainConfig, out: Path, resume: bool = True, progress: bool = 
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
-    dev = torch.device(
-        "cuda"
-        if cfg.device == "auto" and torch.cuda.is_available()
-        else ("cpu" if cfg.device == "auto" else cfg.device)
-    )
+    dev = pick_device(cfg.device)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     frames = load_frames(cfg, D.TRAIN_FRAMES, progress)
@@ -99,15 +96,8 @@ def train(cfg: RegTrainConfig, out: Path, resume: bool = True, progress: bool = 
         raise RuntimeError("no training pair in the overlap range")
     model = build_model(cfg).to(dev)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
-    step, history = 0, []
     ck = out / "ckpt_last.pt"
-    if resume and ck.exists():
-        s = torch.load(ck, map_location=dev, weights_only=False)
-        model.load_state_dict(s["model"])
-        opt.load_state_dict(s["opt"])
-        step, history = s["step"], s["history"]
-        rng.bit_generator.state = s["rng"]
-        torch.set_rng_state(s["torch_rng"])
+    step, history = resume_checkpoint(ck, model, opt, rng, dev) if resume else (0, [])
     t0 = perf_ns()
     bar = tqdm(total=cfg.steps, initial=step, desc="train", disable=not progress)
     model.train()
@@ -140,18 +130,7 @@ def train(cfg: RegTrainConfig, out: Path, resume: bool = True, progress: bool = 
         bar.update(1)
         bar.set_postfix(loss=f"{np.mean(history[-20:]):.4f}")
         if step % cfg.ckpt_every == 0 or step == cfg.steps:
-            torch.save(
-                {
-                    "model": model.state_dict(),
-                    "opt": opt.state_dict(),
-                    "step": step,
-                    "history": history,
-                    "rng": rng.bit_generator.state,
-                    "torch_rng": torch.get_rng_state(),
-                    "config": asdict(cfg),
-                },
-                ck,
-            )
+            save_checkpoint(ck, model, opt, step, history, rng, asdict(cfg))
     bar.close()
     torch.save(model.state_dict(), out / "final.pt")
     summary = {
@@ -168,21 +147,12 @@ def train(cfg: RegTrainConfig, out: Path, resume: bool = True, progress: bool = 
 
 
 def write_manifest(weights: Path, cfg: RegTrainConfig, summary: dict, metrics=None) -> Path:
-    """weights.json beside the weights: sha256, config, data, training summary, metrics
-    (what `bench-registration --weights` and a shipped model need)."""
-    import hashlib
+    """weights.json beside the weights (common/manifest.py): what `bench-registration
+    --weights` and a shipped model need."""
+    from offline_geometry.common import manifest
 
-    man = {
-        "sha256": hashlib.sha256(weights.read_bytes()).hexdigest(),
-        "file_bytes": weights.stat().st_size,
-        "config": asdict(cfg),
-        "data": "rgbd_7scenes frames 0-139 (train); 140-199 held out, never trained on",
-        "training": summary,
-        "metrics": metrics or {},
-    }
-    path = weights.with_suffix(".json")
-    path.write_text(json.dumps(man, indent=1))
-    return path
+    data = "rgbd_7scenes frames 0-139 (train); 140-199 held out, never trained on"
+    return manifest.write_manifest(weights, asdict(cfg), data, summary, metrics)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -195,14 +165,12 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     cfg = RegTrainConfig()
     if a.config:
+        from offline_geometry.common.config import read_overrides
+
         try:
-            import tomllib
-        except ModuleNotFoundError:  # Python 3.10
-            import tomli as tomllib
-        over = tomllib.loads(Path(a.config).read_text())
-        unknown = set(over) - set(asdict(cfg))
-        if unknown:
-            print(f"error: {a.config}: unknown keys {sorted(unknown)}", file=sys.stderr)
+            over = read_overrides(a.config, set(asdict(cfg)))
+        except (ValueError, OSError) as e:
+            print(f"error: {e}", file=sys.stderr)
             return 2
         for k, v in over.items():
             setattr(cfg, k, v)

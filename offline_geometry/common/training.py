@@ -1,0 +1,47 @@
+"""What the offline_geometry training loops share: the device choice and resumable
+checkpoints (model, optimiser, step, loss history, numpy and torch RNG states, config)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def save_checkpoint(
+    path: Path, model, opt, step: int, history: list, rng: np.random.Generator, config: dict
+) -> None:
+    tmp = Path(path).with_suffix(".tmp")
+    torch.save(
+        {
+            "model": model.state_dict(),
+            "opt": opt.state_dict(),
+            "step": step,
+            "history": history,
+            "rng": rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "config": config,
+        },
+        tmp,
+    )
+    tmp.replace(path)  # a kill mid-save leaves the previous checkpoint intact
+
+
+def resume_checkpoint(path: Path, model, opt, rng: np.random.Generator, device) -> tuple[int, list]:
+    """Restore model, optimiser and RNG states from `path`; (step, history), or (0, []) when
+    there is no checkpoint."""
+    if not Path(path).exists():
+        return 0, []
+    s = torch.load(path, map_location=device, weights_only=False)
+    model.load_state_dict(s["model"])
+    opt.load_state_dict(s["opt"])
+    rng.bit_generator.state = s["rng"]
+    torch.set_rng_state(s["torch_rng"])
+    return s["step"], s["history"]

@@ -1,0 +1,227 @@
+"""Issue-10 benchmark, the parts that exist so far: our TSDF fusion against Open3D's
+`VoxelBlockGrid` (the peer, when `pip install -e .[geometry-bench]` is there) on
+
+- the bunny, rendered views: depth maps rendered from the Stanford bunny mesh with our
+  z-buffer (`render.py`) at `views` poses on a sphere around it, fused, and the mesh scored
+  against the ground-truth mesh (Chamfer, F1 at τ, normal consistency; 200k samples each);
+- real 7-Scenes, 200 frames: fuse 180 (every tenth withheld), render the mesh's depth at the
+  20 withheld poses and compare it with the real Kinect depth (median absolute error over
+  pixels valid in both).
+
+Time and peak memory of each stage are reported. The learned wavelet-SDF / SDF models and
+the point-cloud path are not built yet; the JSON says so instead of inventing numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from firmware_app.clock import perf_ns
+from offline_geometry.common.io import read_obj, read_rgbd
+from offline_geometry.common.metrics import sample_surface, surface_metrics
+from offline_geometry.reconstruction.render import render_depth
+from offline_geometry.reconstruction.tsdf import Mesh, TSDFVolume, frustum_bounds, write_mesh
+
+REPO = Path(__file__).resolve().parents[2]
+SHARED = REPO.parent / "shared" / "data"
+NOT_BUILT = "not built yet (issue 10 open): the learned SDF models do not exist"
+
+
+def _rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 1.0, 0.0)) -> np.ndarray:
+    """Camera-to-world pose (OpenCV axes: x right, y down, z forward) looking at target."""
+    z = target - eye
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, np.asarray(up))
+    if np.linalg.norm(x) < 1e-6:
+        x = np.cross(z, [1.0, 0.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], 1)
+    T[:3, 3] = eye
+    return T
+
+
+def sphere_poses(centre: np.ndarray, radius: float, n: int, seed: int = 0) -> list[np.ndarray]:
+    """`n` cameras on a Fibonacci sphere (upper 80 %) looking at the centre."""
+    i = np.arange(n) + 0.5
+    phi = np.arccos(1 - 1.6 * i / n)  # from the top down to ~−53° elevation
+    th = np.pi * (1 + 5**0.5) * i
+    dirs = np.stack([np.cos(th) * np.sin(phi), np.cos(phi), np.sin(th) * np.sin(phi)], 1)
+    return [look_at(centre + radius * d, centre) for d in dirs]
+
+
+def mesh_scores(mesh: Mesh, gt_v, gt_f, tau: float, n: int = 200_000) -> dict:
+    rng = np.random.default_rng(0)
+    p, pn = sample_surface(mesh.vertices, mesh.faces, n, rng)
+    g, gn = sample_surface(gt_v, gt_f, n, rng)
+    return surface_metrics(p, g, tau, pred_normals=pn, gt_normals=gn)
+
+
+def open3d_tsdf(depths, poses, K, voxel: float, trunc: float, hw) -> Mesh | None:
+    try:
+        import open3d as o3d
+        import open3d.core as o3c
+    except ImportError:
+        return None
+    h, w = hw
+    vbg = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight"),
+        attr_dtypes=(o3c.float32, o3c.float32),
+        attr_channels=((1), (1)),
+        voxel_size=voxel,
+        block_resolution=16,
+        block_count=100_000,
+    )
+    intr = o3c.Tensor(K, o3c.Dtype.Float64)
+    for d, T in zip(depths, poses):
+        ext = o3c.Tensor(np.linalg.inv(T), o3c.Dtype.Float64)
+        dimg = o3d.t.geometry.Image(o3c.Tensor(d.astype(np.float32)))
+        coords = vbg.compute_unique_block_coordinates(dimg, intr, ext, 1.0, float(d.max()) + trunc)
+        vbg.integrate(coords, dimg, intr, ext, 1.0, float(d.max()) + trunc, trunc)
+    m = vbg.extract_triangle_mesh().to_legacy()
+    if len(m.triangles) == 0:
+        return None
+    return Mesh(np.asarray(m.vertices), np.asarray(m.triangles))
+
+
+def bunny_views(out: Path, views: int, hw=(240, 320)) -> dict:
+    gt_v, gt_f = read_obj(SHARED / "meshes" / "stanford_bunny.obj")
+    centre = 0.5 * (gt_v.min(0) + gt_v.max(0))
+    ext = float(np.ptp(gt_v, 0).max())
+    K = np.array([[300.0, 0, hw[1] / 2], [0, 300.0, hw[0] / 2], [0, 0, 1]])
+    poses = sphere_poses(centre, 2.2 * ext, views)
+    t0 = perf_ns()
+    depths = [render_depth(gt_v, gt_f, K, T, hw) for T in poses]
+    t_render = (perf_ns() - t0) * 1e-9
+    voxel = ext / 128.0
+    tau = ext / 100.0  # 1 % of the object's size (≈ 1.5 mm on the 0.156 m bunny)
+    res = {
+        "views": views,
+        "resolution": list(hw),
+        "voxel": voxel,
+        "tau": tau,
+        "units": "metres (the mesh's units)",
+        "render_s": t_render,
+        "wavelet_sdf": NOT_BUILT,
+        "sdf": NOT_BUILT,
+    }
+    t0 = perf_ns()
+    lo, hi = frustum_bounds(depths, poses, K, 4 * voxel)
+    vol = TSDFVolume(lo, hi, voxel)
+    for d, T in zip(depths, poses):
+        vol.integrate(d, K, T)
+    mesh = vol.extract()
+    t_ours = (perf_ns() - t0) * 1e-9
+    m = mesh_scores(mesh, gt_v, gt_f, tau)
+    m.update(mesh=write_mesh(mesh, out / "bunny_tsdf.ply"), time_s=t_ours)
+    res["tsdf"] = m
+    t0 = perf_ns()
+    o3 = open3d_tsdf(depths, poses, K, voxel, 4 * voxel, hw)
+    if o3 is not None:
+        mo = mesh_scores(o3, gt_v, gt_f, tau)
+        mo.update(
+            mesh=write_mesh(o3, out / "bunny_open3d_tsdf.ply"), time_s=(perf_ns() - t0) * 1e-9
+        )
+        res["open3d_tsdf"] = mo
+    return res
+
+
+def seven_scenes(out: Path, voxel: float = 0.02) -> dict:
+    root = SHARED / "rgbd_7scenes"
+    frames = [read_rgbd(root / f"frame-{i:06d}") for i in range(200)]
+    held = [f for i, f in enumerate(frames) if i % 10 == 0]
+    fuse = [f for i, f in enumerate(frames) if i % 10 != 0]
+    K = frames[0].K
+    hw = frames[0].depth_m.shape
+    res = {"frames_fused": len(fuse), "frames_withheld": len(held), "voxel_m": voxel}
+    t0 = perf_ns()
+    lo, hi = frustum_bounds([f.depth_m for f in fuse], [f.pose for f in fuse], K, 0.1)
+    vol = TSDFVolume(lo, hi, voxel)
+    for f in fuse:
+        vol.integrate(f.depth_m, K, f.pose)
+    t_fuse = (perf_ns() - t0) * 1e-9
+    t0 = perf_ns()
+    mesh = vol.extract()
+    t_mc = (perf_ns() - t0) * 1e-9
+    res["tsdf"] = {
+        "depth_err_median_m": withheld_depth_error(mesh, held, K, hw),
+        "mesh": write_mesh(mesh, out / "7scenes_tsdf.ply"),
+        "fuse_s": t_fuse,
+        "fuse_ms_per_frame": 1e3 * t_fuse / len(fuse),
+        "marching_cubes_s": t_mc,
+        "voxels": int(np.prod(vol.dims)),
+        "peak_rss_mb": _rss_mb(),
+    }
+    t0 = perf_ns()
+    o3 = open3d_tsdf([f.depth_m for f in fuse], [f.pose for f in fuse], K, voxel, 4 * voxel, hw)
+    if o3 is not None:
+        res["open3d_tsdf"] = {
+            "depth_err_median_m": withheld_depth_error(o3, held, K, hw),
+            "mesh": write_mesh(o3, out / "7scenes_open3d_tsdf.ply"),
+            "time_s": (perf_ns() - t0) * 1e-9,
+        }
+    res["wavelet_sdf"] = NOT_BUILT
+    res["pipeline_ate_m"] = "not built yet (issue 10 open): no pipeline with estimated poses"
+    return res
+
+
+def withheld_depth_error(mesh: Mesh, frames, K, hw) -> float:
+    errs = []
+    for f in frames:
+        d = render_depth(mesh.vertices, mesh.faces, K, f.pose, hw)
+        both = (d > 0) & (f.depth_m > 0)
+        errs.append(np.abs(d[both] - f.depth_m[both]))
+    return float(np.median(np.concatenate(errs)))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m offline_geometry bench-recon")
+    ap.add_argument("--out", default="runs/bench_recon")
+    ap.add_argument("--views", type=int, default=24, help="rendered bunny views")
+    ap.add_argument("--json", help="also write the results to this file")
+    a = ap.parse_args(argv)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    res = {
+        "bunny_views": bunny_views(out, a.views),
+        "bunny_points": "not built yet (issue 10 open): the point-cloud SDF path",
+        "7scenes": seven_scenes(out),
+    }
+    text = json.dumps(res, indent=1, default=float)
+    if a.json:
+        Path(a.json).write_text(text)
+    b, t = res["bunny_views"], res["bunny_views"]["tsdf"]
+    line = f"bunny ({b['views']} views, {b['resolution']}): ours TSDF chamfer "
+    line += f"{t['chamfer']:.5f} f1 {t['f1']:.3f}"
+    if "open3d_tsdf" in b:
+        o = b["open3d_tsdf"]
+        line += f" | Open3D chamfer {o['chamfer']:.5f} f1 {o['f1']:.3f}"
+        line += f" (ratio ours/Open3D {t['chamfer'] / o['chamfer']:.2f})"
+    print(line)
+    s, t = res["7scenes"], res["7scenes"]["tsdf"]
+    line = (
+        f"7-Scenes withheld depth error (median): ours TSDF {t['depth_err_median_m'] * 100:.2f} cm"
+    )
+    line += f" ({t['fuse_ms_per_frame']:.0f} ms/frame)"
+    if "open3d_tsdf" in s:
+        o = s["open3d_tsdf"]
+        line += f" | Open3D {o['depth_err_median_m'] * 100:.2f} cm"
+        line += f" (ratio {t['depth_err_median_m'] / o['depth_err_median_m']:.2f})"
+    print(line)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

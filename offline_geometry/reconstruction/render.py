@@ -1,0 +1,82 @@
+"""Depth rendering of a triangle mesh with a z-buffer (numpy, vectorised over triangles).
+
+Used to compare a reconstructed mesh with real depth at withheld poses (issue 10). Each
+triangle is projected with the pinhole intrinsics; every pixel centre in its bounding box is
+tested with barycentric coordinates and the interpolated camera depth is kept when nearer
+(`np.minimum.at`). Triangles whose box exceeds `tile` pixels on a side are split into tiles,
+so the cost stays bounded by the covered area. Triangles behind the near plane are dropped
+(no clipping: meshes here are seen from inside their bounds, at ≥ `near` metres).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def render_depth(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    K: np.ndarray,
+    pose: np.ndarray,
+    hw: tuple[int, int],
+    near: float = 0.05,
+    tile: int = 8,
+) -> np.ndarray:
+    """H×W depth in metres (0 where no triangle is seen) of a mesh from a camera with
+    intrinsics K and camera-to-world `pose` (OpenCV axes)."""
+    h, w = hw
+    T = np.asarray(pose, dtype=np.float64)
+    v = (np.asarray(vertices, dtype=np.float64) - T[:3, 3]) @ T[:3, :3]  # world → camera
+    f = np.asarray(faces, dtype=np.int64)
+    z = v[:, 2]
+    keep = (z[f] > near).all(1)
+    f = f[keep]
+    zc = np.maximum(z, near)
+    u = v[:, 0] * K[0, 0] / zc + K[0, 2] - 0.5  # pixel centres at integers
+    vv = v[:, 1] * K[1, 1] / zc + K[1, 2] - 0.5
+    P = np.stack([u[f], vv[f]], -1)  # F×3×2
+    Z = z[f]  # F×3
+    lo = np.floor(P.min(1)).astype(np.int64) + 1
+    hi = np.floor(P.max(1)).astype(np.int64)
+    lo = np.maximum(lo, 0)
+    hi = np.minimum(hi, [w - 1, h - 1])
+    ok = (hi >= lo).all(1)
+    P, Z, lo, hi = P[ok], Z[ok], lo[ok], hi[ok]
+    zbuf = np.full(h * w, np.inf)
+    # split large boxes into tile×tile pieces
+    nx = (hi[:, 0] - lo[:, 0]) // tile + 1
+    ny = (hi[:, 1] - lo[:, 1]) // tile + 1
+    rep = nx * ny
+    tri = np.repeat(np.arange(len(P)), rep)
+    k = np.arange(len(tri)) - np.repeat(np.cumsum(rep) - rep, rep)
+    ox = lo[tri, 0] + (k % np.repeat(nx, rep)) * tile
+    oy = lo[tri, 1] + (k // np.repeat(nx, rep)) * tile
+    off = np.arange(tile)
+    for start in range(0, len(tri), 200_000):
+        sl = slice(start, start + 200_000)
+        t = tri[sl]
+        px = ox[sl, None, None] + off[None, None, :]
+        py = oy[sl, None, None] + off[None, :, None]
+        px, py = np.broadcast_arrays(px, py)
+        inside = (px <= hi[t, 0, None, None]) & (py <= hi[t, 1, None, None])
+        a, b, c = P[t, 0], P[t, 1], P[t, 2]
+        den = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
+        good = np.abs(den) > 1e-12
+        den = np.where(good, den, 1.0)[:, None, None]
+        dx, dy = px - c[:, 0, None, None], py - c[:, 1, None, None]
+        l1 = (
+            (b[:, 1] - c[:, 1])[:, None, None] * dx + (c[:, 0] - b[:, 0])[:, None, None] * dy
+        ) / den
+        l2 = (
+            (c[:, 1] - a[:, 1])[:, None, None] * dx + (a[:, 0] - c[:, 0])[:, None, None] * dy
+        ) / den
+        l3 = 1.0 - l1 - l2
+        eps = -1e-9
+        hit = inside & good[:, None, None] & (l1 >= eps) & (l2 >= eps) & (l3 >= eps)
+        # perspective-correct depth: interpolate 1/z
+        zt = Z[t]
+        inv = l1 / zt[:, 0, None, None] + l2 / zt[:, 1, None, None] + l3 / zt[:, 2, None, None]
+        d = 1.0 / np.where(hit, inv, 1.0)
+        np.minimum.at(zbuf, (py[hit] * w + px[hit]), d[hit])
+    zbuf[~np.isfinite(zbuf)] = 0.0
+    return zbuf.reshape(h, w)

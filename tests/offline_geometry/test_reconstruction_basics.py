@@ -1,0 +1,187 @@
+"""Issue 10 foundations: surface metrics (DTU-style Chamfer, F1, normal consistency),
+surface sampling, our TSDF fusion, marching cubes and the mesh writer, and their errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from offline_geometry.common.metrics import sample_surface, surface_metrics
+from offline_geometry.reconstruction.tsdf import (
+    ReconstructionError,
+    TSDFVolume,
+    check_pose,
+    frustum_bounds,
+    marching_cubes,
+    write_mesh,
+)
+
+SQUARE_V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+SQUARE_F = np.array([[0, 1, 2], [0, 2, 3]])
+
+
+def test_surface_sampling_is_uniform_by_area():
+    rng = np.random.default_rng(0)
+    p, n = sample_surface(SQUARE_V, SQUARE_F, 100_000, rng)
+    assert p.shape == (100_000, 3) and np.allclose(p[:, 2], 0)
+    assert (p[:, :2] >= 0).all() and (p[:, :2] <= 1).all()
+    assert abs(np.mean(p[:, 0] < 0.5) - 0.5) < 0.01 and abs(np.mean(p[:, 1] > p[:, 0]) - 0.5) < 0.01
+    assert np.allclose(np.abs(n[:, 2]), 1)
+    with pytest.raises(ValueError, match="no faces"):
+        sample_surface(SQUARE_V, np.zeros((0, 3), int), 10, rng)
+
+
+def test_surface_metrics_identity_and_offset():
+    rng = np.random.default_rng(1)
+    g, ng = sample_surface(SQUARE_V, SQUARE_F, 100_000, rng)
+    p, npred = sample_surface(SQUARE_V, SQUARE_F, 100_000, rng)
+    m = surface_metrics(p, g, tau=0.01, pred_normals=npred, gt_normals=ng)
+    assert m["chamfer"] < 0.003 and m["f1"] > 0.99 and m["normal_consistency"] > 0.999
+    shifted = surface_metrics(p + [0, 0, 0.05], g, tau=0.01)
+    assert shifted["accuracy"] == pytest.approx(0.05, abs=0.002)
+    assert shifted["f1"] == 0.0
+    far = surface_metrics(np.vstack([p, [[0, 0, 10.0]]]), g, tau=0.01, outlier_cut=0.2)
+    assert far["accuracy"] < 0.003 and far["outliers_pred"] > 0  # the outlier is cut
+    with pytest.raises(ValueError, match="empty"):
+        surface_metrics(np.zeros((0, 3)), g, 0.01)
+
+
+def _sphere_depth(T, K, hw, centre, r):
+    """Exact ray-cast depth of a sphere seen from camera-to-world pose T."""
+    h, w = hw
+    v, u = np.mgrid[0:h, 0:w].astype(float)
+    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    c = T[:3, :3].T @ (centre - T[:3, 3])  # sphere centre in the camera
+    a = (d**2).sum(-1)
+    b = d @ c
+    disc = b * b - a * (c @ c - r * r)
+    t = np.where(disc > 0, (b - np.sqrt(np.maximum(disc, 0))) / a, 0.0)
+    return t  # z = t, since the ray's z component is 1
+
+
+def _look_at(eye, target):
+    from offline_geometry.reconstruction.bench import look_at
+
+    return look_at(eye, target)
+
+
+def test_tsdf_fusion_recovers_a_sphere():
+    K = np.array([[120.0, 0, 80], [0, 120.0, 60], [0, 0, 1]])
+    centre, r = np.array([0.0, 0.0, 0.0]), 0.5
+    poses, depths = [], []
+    for ang in np.linspace(0, 2 * np.pi, 8, endpoint=False):
+        eye = np.array([2.0 * np.cos(ang), 0.3, 2.0 * np.sin(ang)])
+        T = _look_at(eye, centre)
+        poses.append(T)
+        depths.append(_sphere_depth(T, K, (120, 160), centre, r))
+    lo, hi = frustum_bounds(depths, poses, K, margin=0.1)
+    vol = TSDFVolume(lo, hi, voxel=0.02)
+    for d, T in zip(depths, poses):
+        assert vol.integrate(d, K, T) > 0
+    mesh = vol.extract()
+    rad = np.linalg.norm(mesh.vertices - centre, axis=1)
+    assert np.median(np.abs(rad - r)) < 0.01
+    out = (mesh.vertices - centre) / rad[:, None]
+    assert np.mean(np.sum(mesh.normals * out, 1)) > 0.9  # normals point outwards
+
+
+def test_reconstruction_errors_are_clear(tmp_path):
+    K = np.eye(3)
+    with pytest.raises(ReconstructionError, match="no valid depth"):
+        frustum_bounds([np.zeros((4, 4))], [np.eye(4)], K, 0.1)
+    bad = np.eye(4)
+    bad[:3, :3] *= 2.0
+    with pytest.raises(ReconstructionError, match="not a rotation"):
+        check_pose(bad)
+    with pytest.raises(ReconstructionError, match="finite 4×4"):
+        check_pose(np.full((4, 4), np.nan))
+    with pytest.raises(ReconstructionError, match="empty"):
+        marching_cubes(np.ones((5, 5, 5)), None, np.zeros(3), 0.1)
+    with pytest.raises(ReconstructionError, match="no voxel was observed"):
+        TSDFVolume(np.zeros(3), np.ones(3), 0.1).extract()
+    with pytest.raises(ReconstructionError, match="use a larger voxel"):
+        TSDFVolume(np.zeros(3), np.full(3, 100.0), 0.001)
+
+
+def test_mesh_writer_round_trips_through_our_ply_reader(tmp_path):
+    from offline_geometry.common.io import read_cloud
+
+    g = (np.arange(20) + 0.5) * 0.1 - 1.0
+    X, Y, Z = np.meshgrid(g, g, g, indexing="ij")
+    mesh = marching_cubes(np.sqrt(X**2 + Y**2 + Z**2) - 0.6, None, np.full(3, -1.0), 0.1)
+    path = write_mesh(mesh, tmp_path / "m.ply")
+    cloud = read_cloud(path)
+    assert np.allclose(cloud.points, mesh.vertices, atol=1e-6)
+    obj = write_mesh(mesh, tmp_path / "m.obj")
+    lines = open(obj).read().splitlines()
+    assert sum(ln.startswith("f ") for ln in lines) == len(mesh.faces)
+
+
+def test_mesh_depth_rendering_matches_ray_casting():
+    """The z-buffer depth of a marching-cubes sphere agrees with the exact ray-cast depth
+    of the sphere (to the mesh's own accuracy), and is 0 off the object."""
+    from offline_geometry.reconstruction.render import render_depth
+
+    g = (np.arange(60) + 0.5) * (1.4 / 60) - 0.7
+    X, Y, Z = np.meshgrid(g, g, g, indexing="ij")
+    mesh = marching_cubes(np.sqrt(X**2 + Y**2 + Z**2) - 0.5, None, np.full(3, -0.7), 1.4 / 60)
+    K = np.array([[120.0, 0, 80], [0, 120.0, 60], [0, 0, 1]])
+    T = _look_at(np.array([0.3, -0.2, -2.0]), np.zeros(3))
+    d = render_depth(mesh.vertices, mesh.faces, K, T, (120, 160))
+    ref = _sphere_depth(T, K, (120, 160), np.zeros(3), 0.5)
+    both = (d > 0) & (ref > 0)
+    assert both.sum() > 0.95 * (ref > 0).sum()
+    assert np.median(np.abs(d[both] - ref[both])) < 0.005
+    assert (d[ref == 0] == 0).mean() > 0.99
+
+
+def _write_views(folder, n=6, blank=False):
+    import cv2
+
+    folder.mkdir(parents=True, exist_ok=True)
+    K = np.array([[120.0, 0, 80], [0, 120.0, 60], [0, 0, 1]])
+    np.savetxt(folder / "camera-intrinsics.txt", K)
+    for i, ang in enumerate(np.linspace(0, 2 * np.pi, n, endpoint=False)):
+        T = _look_at(np.array([2.0 * np.cos(ang), 0.3, 2.0 * np.sin(ang)]), np.zeros(3))
+        d = np.zeros((120, 160)) if blank else _sphere_depth(T, K, (120, 160), np.zeros(3), 0.5)
+        pre = folder / f"frame-{i:06d}"
+        cv2.imwrite(str(pre) + ".depth.png", np.round(d * 1000).astype(np.uint16))
+        cv2.imwrite(str(pre) + ".color.png", np.full((120, 160, 3), 128, np.uint8))
+        np.savetxt(str(pre) + ".pose.txt", T)
+
+
+def test_cli_reconstruct_tsdf_and_its_errors(tmp_path, capsys):
+    import json
+
+    from offline_geometry.cli import main
+
+    _write_views(tmp_path / "views")
+    out = tmp_path / "mesh.ply"
+    rc = main(["reconstruct", str(tmp_path / "views"), "--method", "tsdf", "--out", str(out),
+               "--voxel", "0.02", "--json"])  # fmt: skip
+    assert rc == 0 and out.exists()
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["frames"] == 6 and rep["triangles"] > 1000
+    _write_views(tmp_path / "blank", blank=True)
+    assert main(["reconstruct", str(tmp_path / "blank"), "--out", str(tmp_path / "b.ply")]) == 2
+    assert "no valid depth" in capsys.readouterr().err
+    assert main(["reconstruct", str(tmp_path), "--out", str(tmp_path / "c.ply")]) == 2
+    assert "no *.depth.png frames" in capsys.readouterr().err
+    args = ["reconstruct", str(tmp_path / "views"), "--method", "wavelet-sdf", "--out", "x.ply"]
+    assert main(args) == 2
+    assert "not built yet" in capsys.readouterr().err
+
+
+def test_obj_reader(tmp_path):
+    from offline_geometry.common.io import GeometryInputError, read_obj
+
+    p = tmp_path / "q.obj"
+    p.write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvn 0 0 1\nf 1//1 2//1 3//1 4//1\n")
+    v, f = read_obj(p)
+    assert v.shape == (4, 3) and f.tolist() == [[0, 1, 2], [0, 2, 3]]
+    p.write_text("v 0 0 0\nf 1 2 3\n")
+    with pytest.raises(GeometryInputError, match="does not exist"):
+        read_obj(p)
+    p.write_text("v 0 zero 0\n")
+    with pytest.raises(GeometryInputError, match="malformed"):
+        read_obj(p)
