@@ -76,19 +76,22 @@ def open3d_tsdf(depths, poses, K, voxel: float, trunc: float, hw) -> Mesh | None
         return None
     h, w = hw
     vbg = o3d.t.geometry.VoxelBlockGrid(
-        attr_names=("tsdf", "weight"),
-        attr_dtypes=(o3c.float32, o3c.float32),
-        attr_channels=((1), (1)),
+        attr_names=("tsdf", "weight", "color"),
+        attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+        attr_channels=((1), (1), (3)),
         voxel_size=voxel,
         block_resolution=16,
         block_count=100_000,
     )
     intr = o3c.Tensor(K, o3c.Dtype.Float64)
+    mult = trunc / voxel  # Open3D takes the truncation in voxels
+    grey = o3d.t.geometry.Image(o3c.Tensor(np.full((h, w, 3), 0.5, np.float32)))
     for d, T in zip(depths, poses):
         ext = o3c.Tensor(np.linalg.inv(T), o3c.Dtype.Float64)
-        dimg = o3d.t.geometry.Image(o3c.Tensor(d.astype(np.float32)))
-        coords = vbg.compute_unique_block_coordinates(dimg, intr, ext, 1.0, float(d.max()) + trunc)
-        vbg.integrate(coords, dimg, intr, ext, 1.0, float(d.max()) + trunc, trunc)
+        dimg = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d, dtype=np.float32)))
+        dmax = float(d.max()) + trunc
+        coords = vbg.compute_unique_block_coordinates(dimg, intr, ext, 1.0, dmax, mult)
+        vbg.integrate(coords, dimg, grey, intr, intr, ext, 1.0, dmax, mult)
     m = vbg.extract_triangle_mesh().to_legacy()
     if len(m.triangles) == 0:
         return None

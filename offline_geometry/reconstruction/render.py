@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+CHUNK = 40_000  # tiles per vectorised batch (~64 candidate pixels each; bounds memory)
+
 
 def render_depth(
     vertices: np.ndarray,
@@ -52,8 +54,8 @@ def render_depth(
     ox = lo[tri, 0] + (k % np.repeat(nx, rep)) * tile
     oy = lo[tri, 1] + (k // np.repeat(nx, rep)) * tile
     off = np.arange(tile)
-    for start in range(0, len(tri), 200_000):
-        sl = slice(start, start + 200_000)
+    for start in range(0, len(tri), CHUNK):
+        sl = slice(start, start + CHUNK)
         t = tri[sl]
         px = ox[sl, None, None] + off[None, None, :]
         py = oy[sl, None, None] + off[None, :, None]
