@@ -45,3 +45,31 @@ def resume_checkpoint(path: Path, model, opt, rng: np.random.Generator, device) 
     rng.bit_generator.state = s["rng"]
     torch.set_rng_state(s["torch_rng"])
     return s["step"], s["history"]
+
+
+def training_main(argv, prog: str, load_config, train) -> int:
+    """The command line both training entry points share:
+    `--out DIR [--config C.toml] [--minutes M] [--steps S] [--no-resume]`; a bad config
+    exits 2 with the reason; the training summary is printed as one JSON line."""
+    import argparse
+    import json
+    import sys
+
+    ap = argparse.ArgumentParser(prog=prog)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--config", help="TOML overriding the config's fields")
+    ap.add_argument("--minutes", type=float)
+    ap.add_argument("--steps", type=int)
+    ap.add_argument("--no-resume", action="store_true")
+    a = ap.parse_args(argv)
+    try:
+        cfg = load_config(a.config)
+    except (ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if a.minutes is not None:
+        cfg.minutes = a.minutes
+    if a.steps is not None:
+        cfg.steps = a.steps
+    print(json.dumps(train(cfg, Path(a.out), resume=not a.no_resume)))
+    return 0

@@ -19,7 +19,6 @@ neighbourhood is valid).
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -222,24 +221,9 @@ def load_config(path: str | None) -> FocalTrainConfig:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m offline_geometry.focal_depth.train")
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--config", help="TOML overriding FocalTrainConfig fields")
-    ap.add_argument("--minutes", type=float)
-    ap.add_argument("--steps", type=int)
-    ap.add_argument("--no-resume", action="store_true")
-    a = ap.parse_args(argv)
-    try:
-        cfg = load_config(a.config)
-    except (ValueError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    if a.minutes is not None:
-        cfg.minutes = a.minutes
-    if a.steps is not None:
-        cfg.steps = a.steps
-    print(json.dumps(train(cfg, Path(a.out), resume=not a.no_resume)))
-    return 0
+    from offline_geometry.common.training import training_main
+
+    return training_main(argv, "python -m offline_geometry.focal_depth.train", load_config, train)
 
 
 if __name__ == "__main__":

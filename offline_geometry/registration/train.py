@@ -11,7 +11,6 @@ the source up to `max_angle_deg` (180°) and a shift up to `max_shift_m`.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -155,31 +154,20 @@ def write_manifest(weights: Path, cfg: RegTrainConfig, summary: dict, metrics=No
     return manifest.write_manifest(weights, asdict(cfg), data, summary, metrics)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m offline_geometry.registration.train")
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--config", help="TOML overriding RegTrainConfig fields")
-    ap.add_argument("--minutes", type=float)
-    ap.add_argument("--steps", type=int)
-    ap.add_argument("--no-resume", action="store_true")
-    a = ap.parse_args(argv)
-    cfg = RegTrainConfig()
-    if a.config:
-        from offline_geometry.common.config import read_overrides
+def load_config(path: str | None) -> RegTrainConfig:
+    from offline_geometry.common.config import read_overrides
 
-        try:
-            over = read_overrides(a.config, set(asdict(cfg)))
-        except (ValueError, OSError) as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-        for k, v in over.items():
+    cfg = RegTrainConfig()
+    if path:
+        for k, v in read_overrides(path, set(asdict(cfg))).items():
             setattr(cfg, k, v)
-    if a.minutes is not None:
-        cfg.minutes = a.minutes
-    if a.steps is not None:
-        cfg.steps = a.steps
-    print(json.dumps(train(cfg, Path(a.out), resume=not a.no_resume)))
-    return 0
+    return cfg
+
+
+def main(argv: list[str] | None = None) -> int:
+    from offline_geometry.common.training import training_main
+
+    return training_main(argv, "python -m offline_geometry.registration.train", load_config, train)
 
 
 if __name__ == "__main__":
