@@ -14,7 +14,8 @@ distance in metres per line, in the same order (near to far or far to near). Wri
 (16-bit millimetres) and D.npy (float32 metres) beside it. A stack of one, slices of
 different sizes, a missing, short or unsorted focus file exit 2 with the reason.
 
-python -m offline_geometry bench-focal [--json FILE]: the issue-9 benchmark.
+python -m offline_geometry bench-focal|bench-recon|bench-registration [OPTIONS]: the benchmarks,
+each parsing its own options (`--help`).
 
 python -m offline_geometry reconstruct VIEWS_DIR --method tsdf --out mesh.ply
 [--voxel V] [--every K] --json: TSDF fusion of the RGB-D frames of VIEWS_DIR (7-Scenes
@@ -158,19 +159,6 @@ def cmd_focal_depth(a: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_bench_focal(a: argparse.Namespace) -> int:
-    from offline_geometry.focal_depth.bench import main as bench_main
-
-    argv = ["--out", a.out, "--frames", str(a.frames)]
-    if a.weights:
-        argv += ["--weights", a.weights]
-    for item in a.ablation:
-        argv += ["--ablation", item]
-    if a.json:
-        argv += ["--json", a.json]
-    return bench_main(argv)
-
-
 def cmd_reconstruct(a: argparse.Namespace) -> int:
     from firmware_app.clock import perf_ns
     from offline_geometry.common.io import GeometryInputError, read_rgbd
@@ -226,15 +214,6 @@ def cmd_reconstruct(a: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_bench_recon(a: argparse.Namespace) -> int:
-    from offline_geometry.reconstruction.bench import main as bench_main
-
-    argv = ["--out", a.out, "--views", str(a.views)]
-    if a.json:
-        argv += ["--json", a.json]
-    return bench_main(argv)
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m offline_geometry")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -247,11 +226,6 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--max-dist", type=float, help="ICP correspondence distance (2 voxels)")
     r.add_argument("--json", action="store_true", help="one JSON line")
     r.set_defaults(func=cmd_register)
-    b = sub.add_parser("bench-registration", help="the issue-8 benchmarks (ours vs Open3D)")
-    b.add_argument("--pairs", type=int, default=100)
-    b.add_argument("--weights", help="learned model weights (.pt beside its .json)")
-    b.add_argument("--json", help="also write the results to this file")
-    b.set_defaults(func=cmd_bench)
     f = sub.add_parser("focal-depth", help="depth from a focal stack")
     f.add_argument("stack_dir")
     f.add_argument("--focus-distances", required=True, help="one distance (m) per line")
@@ -263,13 +237,6 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--work-px", type=int, default=256, help="working size, long side")
     f.add_argument("--json", action="store_true", help="one JSON line")
     f.set_defaults(func=cmd_focal_depth)
-    bf = sub.add_parser("bench-focal", help="the issue-9 benchmark (ours vs classical)")
-    bf.add_argument("--weights", help="FocDepthFormer weights (default: the shipped ones)")
-    bf.add_argument("--ablation", action="append", default=[], metavar="NAME=WEIGHTS")
-    bf.add_argument("--out", default="runs/bench_focal")
-    bf.add_argument("--frames", type=int, default=50)
-    bf.add_argument("--json", help="also write the results to this file")
-    bf.set_defaults(func=cmd_bench_focal)
     rc = sub.add_parser("reconstruct", help="a mesh from posed RGB-D frames")
     rc.add_argument("views_dir")
     rc.add_argument("--method", choices=("wavelet-sdf", "sdf", "tsdf"), default="tsdf")
@@ -278,25 +245,34 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--every", type=int, default=1, help="use every K-th frame")
     rc.add_argument("--json", action="store_true", help="one JSON line")
     rc.set_defaults(func=cmd_reconstruct)
-    br = sub.add_parser("bench-recon", help="the issue-10 benchmark (the parts built so far)")
-    br.add_argument("--out", default="runs/bench_recon")
-    br.add_argument("--views", type=int, default=24)
-    br.add_argument("--json", help="also write the results to this file")
-    br.set_defaults(func=cmd_bench_recon)
+    for name, (_, what) in BENCHES.items():  # options: the benchmark's own parser
+        sub.add_parser(name, help=what, add_help=False)
     return p
 
 
-def cmd_bench(a: argparse.Namespace) -> int:
-    from offline_geometry.registration.bench import main as bench_main
-
-    argv = ["--pairs", str(a.pairs)]
-    if a.weights:
-        argv += ["--weights", a.weights]
-    if a.json:
-        argv += ["--json", a.json]
-    return bench_main(argv)
+# Benchmarks parse their own options; the CLI hands them the rest of the command line.
+BENCHES = {
+    "bench-registration": (
+        "offline_geometry.registration.bench",
+        "the issue-8 benchmarks (ours vs Open3D)",
+    ),
+    "bench-focal": (
+        "offline_geometry.focal_depth.bench",
+        "the issue-9 benchmark (ours vs classical)",
+    ),
+    "bench-recon": (
+        "offline_geometry.reconstruction.bench",
+        "the issue-10 benchmark (the parts built so far)",
+    ),
+}
 
 
 def main(argv: list[str] | None = None) -> int:
-    a = build_parser().parse_args(argv)
+    import importlib
+
+    args = sys.argv[1:] if argv is None else list(argv)
+    if args and args[0] in BENCHES:
+        mod = importlib.import_module(BENCHES[args[0]][0])
+        return mod.main(args[1:])
+    a = build_parser().parse_args(args)
     return a.func(a)

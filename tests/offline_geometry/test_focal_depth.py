@@ -417,3 +417,11 @@ def test_training_config_errors(tmp_path):
     for c in shipped.glob("*.toml"):
         cfg = load_config(str(c))
         cfg.model_config()  # every named config builds (the thesis's included)
+
+
+def test_cli_hands_benchmark_options_to_the_benchmark(tmp_path, capsys):
+    from offline_geometry.cli import main
+
+    rc = main(["bench-focal", "--weights", str(tmp_path / "none.pt"), "--out", str(tmp_path)])
+    assert rc == 2
+    assert "no such weights file" in capsys.readouterr().err
