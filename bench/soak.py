@@ -27,6 +27,17 @@ TARGET_P99_US = 1000.0
 TARGET_RSS_GROWTH = 0.02
 
 
+def cpu_steal_s() -> float:
+    """Time the hypervisor ran something else on this VM's CPUs (/proc/stat, all CPUs).
+    The guest sees it as time its running thread used: a control run stretched by it has
+    its thread CPU time equal to its wall time."""
+    try:
+        f = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+        return int(f[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
 def rss_mb() -> float:
     for line in Path("/proc/self/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -63,9 +74,16 @@ def soak(
         sim_cpus=sim_cpus,
     )
     samples: list[tuple[int, float]] = []
+    seen: dict = {}
 
     def on_stats(tick: int, app) -> None:
         samples.append((tick, rss_mb()))
+        seen["frames"] = app._frames
+        seen["vision_dropped"] = getattr(app.vision, "dropped", 0)
+        seen["vision_errors"] = getattr(app.vision, "errors", 0)
+        seen["control_source"] = app.status.control_source
+
+    steal0 = cpu_steal_s()
 
     res = run_hw(
         table,
@@ -77,6 +95,7 @@ def soak(
         rt_priority=rt or None,
         on_stats=on_stats,
     )
+    steal = cpu_steal_s() - steal0
     st = res["stats"]
     ctl = next(t for t in st.tasks if t.name == "control")
     # RSS after the first 30 s (start-up allocations, first frames) against the end
@@ -100,11 +119,20 @@ def soak(
             "max": ctl.jitter_us_max,
         },
         "overruns": {t.name: t.overruns for t in st.tasks},
+        "overruns_on_cpu": {t.name: t.overruns_on_cpu for t in st.tasks},
         "run_us_median": {t.name: round(t.run_us_median, 1) for t in st.tasks},
         "tick_overruns": st.overruns,
         "rss_mb": {"start": samples[0][1] if samples else None, "after_30s": ref, "end": end},
         "rss_growth": (end - ref) / ref if ref else None,
+        "steal_s": steal,
+        "frames": seen.get("frames"),
+        "vision_dropped": seen.get("vision_dropped"),
+        "vision_errors": seen.get("vision_errors"),
+        "control_source": seen.get("control_source"),
+        "gc_us": res.get("gc_us"),
+        "gc_collected": res.get("gc_collected"),
         "messages": res["messages"][-8:],
+        "notes": [m for m in res["messages"] if "SCHED_FIFO" in m or "vision" in m][:4],
     }
 
 
@@ -121,7 +149,26 @@ def report(r: dict) -> None:
         f"p99 / target (1000 us) = {j['p99'] / TARGET_P99_US:.2f}"
     )
     print(f"  overruns per task {r['overruns']} (target: control 0)")
+    print(
+        f"    of which the thread was on the CPU throughout {r['overruns_on_cpu']} "
+        "(the rest waited: GIL, a lock, preemption)"
+    )
     print(f"  median run per task (us) {r['run_us_median']}")
+    gcu = r.get("gc_us")
+    if gcu:
+        print(
+            f"  loop's own GC passes: {gcu['n']}, p50 {gcu['p50']:.0f} us, max "
+            f"{gcu['max']:.0f} us, {r['gc_collected']} objects freed"
+        )
+    if r.get("frames") is not None:
+        fps = r["frames"] / (r["minutes"] * 60.0)
+        print(
+            f"  camera frames {r['frames']} ({fps:.1f}/s), vision skipped {r['vision_dropped']}"
+            f" (busy), vision errors {r['vision_errors']}, control on {r['control_source']}"
+        )
+    print(f"  hypervisor steal during the run: {r['steal_s']:.2f} s (both CPUs)")
+    for m in r.get("notes", []):
+        print(f"  note: {m}")
     g = r["rss_growth"]
     rs = r["rss_mb"]
     print(
@@ -138,7 +185,13 @@ def main() -> int:
     ap.add_argument("--cpu", type=int)
     ap.add_argument("--spin-us", type=int, help="SYS_SPIN_US (the loop's busy-wait)")
     ap.add_argument("--sim-rt", type=int, default=0, help="SCHED_FIFO for the physics process")
-    ap.add_argument("--rt", type=int, default=0, help="SCHED_FIFO for the loop")
+    ap.add_argument(
+        "--rt",
+        type=int,
+        default=50,
+        help="SCHED_FIFO priority for the loop, as deploy/skyline-gimbal.service runs it "
+        "(0: SCHED_OTHER; refused without CAP_SYS_NICE or an rtprio limit, and said so)",
+    )
     ap.add_argument(
         "--sim-cpus", type=int, nargs="+", default=[], help="CPUs for the emulator processes"
     )

@@ -50,7 +50,10 @@ from firmware_app.scheduler import Scheduler, Task
 
 # Task table (STYLE rule 7): name, rate (Hz), budget (µs). Order within a tick is fixed.
 TASKS = (
-    Task("imu", 100, 600),
+    # imu: the sample (read in the tick on lockstep boards, from the reader thread's queue
+    # on wall-clock ones) through Madgwick, the particle filter's prediction and the vision
+    # updates released at this tick; 0.46-0.63 ms median on the 2-core soak.
+    Task("imu", 100, 1500),
     Task("baro", 25, 400),
     Task("camera", 20, 1500),
     Task("control", 200, 1200),
@@ -101,6 +104,24 @@ SYS_PARAMS = ParamGroup(
             range=(0, 2000),
             units="us",
             doc="hw loop: busy-wait the last this-much of each tick's sleep (CPU vs precision)",
+            reboot=True,
+        ),
+        Param(
+            "VIS_PROC",
+            int,
+            1,
+            range=(0, 1),
+            units="",
+            doc="wall-clock boards: vision in its own process (1) or a thread of the loop's (0)",
+            reboot=True,
+        ),
+        Param(
+            "VIS_NICE",
+            int,
+            5,
+            range=(0, 19),
+            units="",
+            doc="nice level of the vision process (the loop keeps the CPU it needs first)",
             reboot=True,
         ),
         Param(
@@ -339,6 +360,22 @@ class GimbalApp:
         except Exception as e:
             self._message(f"vision disabled: {e}")
             return
+        self._vision_rng = self.rng.spawn(1)[0]  # the worker never shares the loop's generator
+        if self.board.realtime and self.params.get("SYS_VIS_PROC") and oracle is None:
+            from firmware_app.vision_proc import VisionProcess
+
+            del seg  # checked here (model, sha256, providers); the process loads its own
+            try:
+                self.vision = VisionProcess(
+                    self.params.values(),
+                    int(self._vision_rng.integers(2**63)),
+                    nice=self.params.get("SYS_VIS_NICE"),
+                )
+            except Exception as e:
+                self._message(f"vision disabled: {e}")
+                return
+            self._message("vision in its own process")
+            return
         pipe = VisionPipeline(
             seg,
             self.params.snapshot("SKY_"),
@@ -348,7 +385,6 @@ class GimbalApp:
         self.vision = VisionScheduler(
             pipe, threaded=self.board.realtime, latency_ticks=self.params.get("FUS_LAT_TICKS")
         )
-        self._vision_rng = self.rng.spawn(1)[0]  # the worker never shares the loop's generator
 
     # ----- parameters -----------------------------------------------------------------------
     def _refresh_params(self) -> None:
@@ -362,10 +398,13 @@ class GimbalApp:
             )
         )
         self.sys = self.params.snapshot("SYS_")
+        self.srv = self.params.snapshot("SRV_")
         # The filter and vision tunables apply live too.
         self.fusion.pf.params = self.params.snapshot("PF_")
         self.fusion.params = self.params.snapshot("FUS_")
-        if self.vision is not None:
+        if self.vision is not None and hasattr(self.vision, "set_params"):
+            self.vision.set_params(self.params.values())  # the vision process applies them
+        elif self.vision is not None:
             pipe = self.vision.pipeline
             pipe.tracker_params = self.params.snapshot("SKY_")
             if pipe.tracker is not None:
@@ -469,14 +508,28 @@ class GimbalApp:
 
     def _task_imu(self) -> None:
         imu = self.board.imu
-        s = imu.read() if imu is not None else None
-        if s is None:
+        if imu is None:
             return
+        # Wall-clock boards read the IMU in its own thread and queue the samples
+        # (drivers/io_threads.py); the lockstep boards read it here, one sample a call.
+        # The estimator itself stays in the tick: run in the reader thread it contended
+        # for the GIL with the loop (bench/soak.py: control overruns 3-6 vs 1 in 2 min).
+        samples = imu.drain() if hasattr(imu, "drain") else [imu.read()]
+        fresh = False
+        for s in samples:
+            if s is not None:
+                fresh |= self._on_imu_sample(s)
+        if fresh and self.vision is not None:
+            self._vision_update(self._tick_t_ns)
+
+    def _on_imu_sample(self, s) -> bool:
+        """One IMU sample through the gyro calibration, Madgwick and the particle filter's
+        prediction; False when it was rejected."""
         if not all(math.isfinite(v) for v in (*s.gyro_rad_s, *s.accel_m_s2)):
             self._imu_rejected += 1  # never from the registers (int16); a bad driver or log
             if self._imu_rejected in (1, 10, 100) or self._imu_rejected % 1000 == 0:
                 self._message(f"IMU: non-finite sample rejected (#{self._imu_rejected})")
-            return
+            return False
         dt = 0.01 if self._last_imu_t is None else (s.t_ns - self._last_imu_t) * 1e-9
         self._last_imu_t = s.t_ns
         if dt <= 0.0 or dt > 0.5:
@@ -499,9 +552,12 @@ class GimbalApp:
         if self.log is not None:
             self.log.write("/imu", s)
             self.log.write("/estimate/imu", self.status.imu_estimate)
-        if self.vision is None:
-            return
-        self.fusion.on_imu(s.t_ns, self._last_gyro, dt, roll, pitch, yaw, self.rng)
+        if self.vision is not None:
+            self.fusion.on_imu(s.t_ns, self._last_gyro, dt, roll, pitch, yaw, self.rng)
+        return True
+
+    def _vision_update(self, now_ns: int) -> None:
+        """The vision results released by now into the filter, then its estimate."""
         if self.vision.errors != self._vision_errors_seen:
             self._vision_errors_seen = self.vision.errors
             if self.vision.errors in (1, 10, 100) or self.vision.errors % 1000 == 0:
@@ -525,14 +581,14 @@ class GimbalApp:
                         "ground_valid": bool(res.ground is not None and res.ground.valid),
                         "seg_reason": res.seg_reason,
                     },
-                    self._tick_t_ns,
+                    now_ns,
                 )
             for ob in cues:
                 if self.log is not None and ob.valid:
                     est = AttitudeEstimate(
                         ob.t_ns, ob.cue, ob.roll_rad, ob.pitch_rad, 0.0, ob.var_rad2
                     )
-                    self.log.write(f"/estimate/{ob.cue}", est, log_time_ns=self._tick_t_ns)
+                    self.log.write(f"/estimate/{ob.cue}", est, log_time_ns=now_ns)
         fused = self.fusion.estimate()
         self.status.fused = fused
         if self.log is not None and fused.valid:
@@ -748,7 +804,7 @@ class GimbalApp:
         if axes is None:
             return
         t = self._tick_t_ns
-        srv = self.params.snapshot("SRV_")
+        srv = self.srv
         for axis, err in enumerate(axes):
             name = ("roll", "pitch")[axis]
             seen = self._servo_fault[axis]

@@ -74,7 +74,7 @@ class Board:
         return self.kind in ("hw", "hwsim")
 
     def close(self) -> None:
-        for dev in (self.servos, self.camera):
+        for dev in (self.servos, self.camera, self.imu):
             if dev is not None and hasattr(dev, "close"):
                 try:
                     dev.close()
@@ -209,7 +209,16 @@ def _hw_board(cfg: BoardConfig, app_rng: np.random.Generator) -> Board:
         dynamixel_sdk.PortHandler(cfg.dxl_port), cfg, cfg.servo_center, cfg.servo_direction
     )
     camera = OpenCvCamera(cfg.camera_source, clock=clock, threaded=True)
+    imu, servos = _off_tick(imu, servos)
     return Board("hw", clock, imu, baro, camera, servos, None, app_rng)
+
+
+def _off_tick(imu: Any, servos: Any) -> tuple[Any, Any]:
+    """Wall-clock boards: the IMU and servo bus transactions in their own threads
+    (drivers/io_threads.py), so bus latency is not tick jitter."""
+    from firmware_app.drivers.io_threads import ImuReader, ServoWorker
+
+    return ImuReader(imu), ServoWorker(servos)
 
 
 def _hwsim_board(
@@ -249,6 +258,7 @@ def _hwsim_board(
     except Exception:
         phys.stop()
         raise
+    imu, servos = _off_tick(imu, servos)
     return Board(
         "hwsim",
         clock,

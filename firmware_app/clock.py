@@ -72,6 +72,11 @@ def perf_ns() -> int:
     return time.perf_counter_ns()
 
 
+def thread_cpu_ns() -> int:
+    """CPU time of the calling thread (CLOCK_THREAD_CPUTIME_ID), for attributing overruns."""
+    return time.thread_time_ns()
+
+
 def wall_time_s() -> float:
     """Unix time in seconds, for file metadata only."""
     return time.time()

@@ -146,6 +146,10 @@ class TaskStats:
     jitter_us_p50: float = 0.0
     jitter_us_p99: float = 0.0
     jitter_us_max: float = 0.0
+    # of the overruns, those whose thread CPU time was >= 80 % of their wall time (the
+    # thread "ran" throughout: more work, or time taken from it unseen, e.g. hypervisor
+    # steal); the rest waited (GIL, a lock, preemption). Wall-clock loop only.
+    overruns_on_cpu: int = 0
 
 
 @dataclass(frozen=True, slots=True)

@@ -11,13 +11,17 @@ from typing import Any
 
 from firmware_app.app import GimbalApp
 from firmware_app.board import BoardConfig, make_board
-from firmware_app.clock import perf_ns
+from firmware_app.clock import perf_ns, thread_cpu_ns
 from firmware_app.flightlog import FlightLogWriter
 from firmware_app.params import ParamTable
 from firmware_app.scheduler import BASE_RATE_HZ
 
 TICK_NS = 1_000_000_000 // BASE_RATE_HZ
-SWITCH_INTERVAL_S = 5e-4
+SWITCH_INTERVAL_S = 5e-4  # 2e-4 and 1e-4 measured no better on the soak (more switching)
+# Garbage collection on the loop's terms (see run_hw): the young generations once a
+# second, everything once a minute, each right after a tick's tasks (in its slack).
+GC_YOUNG_TICKS = BASE_RATE_HZ
+GC_FULL_TICKS = 60 * BASE_RATE_HZ
 
 
 def apply_realtime(cpu: int | None, priority: int | None) -> list[str]:
@@ -64,6 +68,7 @@ def run_hw(
         meta["scenario"] = cfg.scenario_path
     log = FlightLogWriter(log_path, metadata=meta) if log_path else None
     app = GimbalApp(board, params, log, timer=perf_ns)
+    app.scheduler.cpu_timer = thread_cpu_ns
     app.config_path = config_path
     for note in apply_realtime(cpu, rt_priority):
         app.note(note)
@@ -80,7 +85,15 @@ def run_hw(
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     gc.collect()
-    gc.freeze()  # start-up garbage is never collected again: fewer GC pauses in the loop
+    gc.freeze()  # start-up objects are never scanned again
+    # CPython's automatic collector runs in whichever thread allocates past the
+    # threshold, holding the GIL, at any moment of the tick. Off; the loop collects
+    # itself below, between ticks (bench/soak.py: median 40 µs a pass, and 0 objects
+    # ever freed: the firmware makes no reference cycles).
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    gc_ns: list[int] = []
+    gc_found = 0
     clock = board.clock
     if hasattr(clock, "spin_ns"):
         # The busy-wait buys precision with CPU (1 ms of every 5 ms tick at the default).
@@ -101,6 +114,10 @@ def run_hw(
                 late = clock.now_ns() - due
             app.scheduler.record_jitter(late)
             app.step(tick)
+            if tick % GC_YOUNG_TICKS == GC_YOUNG_TICKS // 2:
+                g0 = perf_ns()
+                gc_found += gc.collect(2 if tick % GC_FULL_TICKS == GC_YOUNG_TICKS // 2 else 1)
+                gc_ns.append(perf_ns() - g0)
             if on_stats is not None and tick % BASE_RATE_HZ == 0:
                 on_stats(tick, app)
             tick += 1
@@ -108,11 +125,15 @@ def run_hw(
         for s, h in old.items():
             signal.signal(s, h)
         sys.setswitchinterval(old_switch)
+        if gc_was_enabled:
+            gc.enable()
         app.shutdown_servos()
         app.close()
         board.close()
     st = app.scheduler.stats()
     return {
+        "gc_us": _percentiles_us(gc_ns),
+        "gc_collected": gc_found,
         "ticks": st.ticks,
         "overruns": st.overruns,
         "stats": st,
@@ -121,6 +142,14 @@ def run_hw(
         "jitter_p99_us": app.scheduler.jitter_percentile_us(99),
         "messages": list(app.status.messages or []),
     }
+
+
+def _percentiles_us(ns: list[int]) -> dict[str, float] | None:
+    if not ns:
+        return None
+    v = sorted(ns)
+    at = lambda q: v[min(len(v) - 1, int(q * len(v)))] / 1000.0  # noqa: E731
+    return {"n": len(v), "p50": at(0.5), "p99": at(0.99), "max": v[-1] / 1000.0}
 
 
 def run_replay(params: ParamTable, in_log: str | Path, out_log: str | Path) -> dict:

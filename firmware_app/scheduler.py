@@ -78,6 +78,9 @@ class Scheduler:
         self.period_ns = 1_000_000_000 // base_hz
         self._div = [base_hz // t.rate_hz for t in tasks]
         self._timer = timer
+        # optional thread CPU clock: with it, each overrun is classed on-CPU or waiting
+        self.cpu_timer: Callable[[], int] | None = None
+        self._on_cpu = [0] * len(tasks)
         self._calls = [0] * len(tasks)
         self._overruns = [0] * len(tasks)
         self._run = [_Ring() for _ in tasks]
@@ -95,10 +98,11 @@ class Scheduler:
         """Run the tasks due at `tick`, in table order; returns their names."""
         ran = []
         total_ns = 0
-        timer = self._timer
+        timer, cpu = self._timer, self.cpu_timer
         for i, (task, div) in enumerate(zip(self.tasks, self._div)):
             if tick % div:
                 continue
+            c0 = cpu() if cpu else 0
             t0 = timer() if timer else 0
             handlers[task.name]()
             dt_ns = (timer() - t0) if timer else 0
@@ -107,6 +111,8 @@ class Scheduler:
             self._run[i].add(dt_ns / 1000.0)
             if dt_ns > task.budget_us * 1000:
                 self._overruns[i] += 1
+                if cpu and cpu() - c0 >= 0.8 * dt_ns:
+                    self._on_cpu[i] += 1
             ran.append(task.name)
         self.ticks += 1
         if total_ns > self.period_ns:
@@ -151,6 +157,7 @@ class Scheduler:
                     budget_us=t.budget_us,
                     calls=self._calls[i],
                     overruns=self._overruns[i],
+                    overruns_on_cpu=self._on_cpu[i],
                     run_us_median=float(np.median(run)) if len(run) else 0.0,
                     run_us_max=float(self._run[i].max),
                     jitter_us_p50=j50,

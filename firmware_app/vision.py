@@ -1,7 +1,8 @@
 """The vision pipeline of one frame (segmenter → skyline cue) and how it is scheduled.
 
-On hardware it runs in a worker thread (ONNX Runtime releases the GIL) and its result is
-taken at the first tick after it completes. In sim and replay it runs synchronously and its
+On the wall-clock boards it runs in its own process by default (vision_proc.py, SYS_VIS_PROC:
+its numpy phases held the GIL against the loop in a thread) or in a worker thread here; its
+result is taken at the first tick after it completes. In sim and replay it runs synchronously and its
 result is released FUS_LAT_TICKS ticks later, so a run stays a pure function of
 (scenario, seed, params). Either way each result keeps its frame's capture time.
 """
@@ -147,8 +148,11 @@ class VisionScheduler:
         yaw_rad: float | None = None,
     ) -> None:
         if self._pool is not None:
-            if self._future is not None and not self._future.done():
-                self.dropped += 1  # still busy with the previous frame: skip this one
+            # Busy, or finished with its result not taken yet (it completed between this
+            # tick's IMU task and this camera task): skip this frame. Replacing the future
+            # here would lose that result.
+            if self._future is not None:
+                self.dropped += 1
                 return
             self._future = self._pool.submit(self.pipeline.process, frame, rng, alt_m, yaw_rad)
             return
@@ -163,13 +167,14 @@ class VisionScheduler:
     def released(self, tick: int) -> list[VisionResult]:
         if self._pool is not None:
             f = self._future
-            if f is not None and f.done():
-                self._future = None
-                try:
-                    return [f.result()]
-                except Exception as e:
-                    self.errors += 1
-                    self.last_error = f"{type(e).__name__}: {e}"
+            if f is None or not f.done():
+                return []
+            self._future = None
+            try:
+                return [f.result()]
+            except Exception as e:
+                self.errors += 1
+                self.last_error = f"{type(e).__name__}: {e}"
             return []
         out = [r for t, r in self._pending if t <= tick]
         self._pending = [(t, r) for t, r in self._pending if t > tick]

@@ -151,10 +151,22 @@ class PhysicsHandle:
             self.ring.close()
 
 
+RENDER_NICE = 19
+
+
 def _render_main(conn, scenario_path: str, seed: int, ring_name: str, t0: int) -> None:
     """The camera process: its own model and renderer; one frame per physics state."""
     if not os.environ.get("DISPLAY"):
         os.environ.setdefault("MUJOCO_GL", "egl")
+    # The renderer stands in for a camera, which on the real board costs the computer
+    # nothing: it must not take CPU from the firmware under test. Lowest priority, and
+    # llvmpipe on one thread (by default it starts one per core and they all spin up
+    # for each frame). 320x240 still renders in ~15 ms, well inside the 50 ms frame period.
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    try:
+        os.nice(RENDER_NICE)
+    except OSError:
+        pass
     import mujoco
 
     from sim.devices.camera import CameraEmulator

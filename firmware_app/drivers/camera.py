@@ -52,7 +52,6 @@ class OpenCvCamera:
         self._latest: Frame | None = None
         self._seq = 0
         self.errors = 0
-        self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         if threaded:
@@ -83,8 +82,7 @@ class OpenCvCamera:
             if f is None:
                 self._stop.wait(0.005)
                 continue
-            with self._lock:
-                self._latest = f
+            self._latest = f  # one reference assignment: atomic, no lock for the loop to wait on
 
     def poll(self) -> Frame | None:
         """Synchronous read (lockstep). Returns the new frame, or None if none is ready."""
@@ -94,8 +92,7 @@ class OpenCvCamera:
         return f
 
     def latest(self) -> Frame | None:
-        with self._lock:
-            return self._latest
+        return self._latest
 
     def close(self) -> None:
         self._stop.set()

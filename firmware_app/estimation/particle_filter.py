@@ -141,6 +141,7 @@ class ParticleFilter:
     def __init__(self, params: PfParams | None = None) -> None:
         self.params = params or PfParams()
         self.state = PfState()
+        self._est: tuple | None = None  # (state, roll, pitch, cov) until the state changes
 
     def reset(
         self, roll: float, pitch: float, rng: np.random.Generator, spread: float = 0.05
@@ -153,6 +154,7 @@ class ParticleFilter:
             born_s=np.zeros(p.n),
             w=np.full(p.n, 1.0 / p.n),
         )
+        self._est = None
 
     def _snap(self, x: np.ndarray, level: np.ndarray) -> np.ndarray:
         om = omegas(self.params)[level][:, None]
@@ -180,6 +182,7 @@ class ParticleFilter:
         noise = rng.normal(0.0, sigma, st.x.shape)
         st.x = np.clip(st.x + drift + noise, -p.lim, p.lim)
         self._age()
+        self._est = None
 
     def _age(self) -> None:
         st, p = self.state, self.params
@@ -224,6 +227,7 @@ class ParticleFilter:
         ess = 1.0 / np.sum(st.w**2)
         if ess < p.ess * len(st.w):
             self._resample(rng)
+        self._est = None
 
     def _spawn(self, mu: np.ndarray, var: float, level: int, rng: np.random.Generator) -> None:
         st, p = self.state, self.params
@@ -253,10 +257,14 @@ class ParticleFilter:
         st.resamples += 1
 
     def estimate(self) -> tuple[float, float, np.ndarray]:
-        """Weighted manifold mean (roll, pitch) and the 2×2 covariance (rad²)."""
+        """Weighted manifold mean (roll, pitch) and the 2×2 covariance (rad²). Kept until
+        the next predict/update/reset: the loop asks for it several times a sample."""
         st = self.state
         if not self.initialised:
             return math.nan, math.nan, np.full((2, 2), math.nan)
+        memo = self._est
+        if memo is not None and memo[0] is st:
+            return memo[1], memo[2], memo[3].copy()
         u = (up_vectors(st.x) * st.w[:, None]).sum(axis=0)
         u /= np.linalg.norm(u)
         pitch = math.asin(float(np.clip(-u[0], -1, 1)))
@@ -265,4 +273,5 @@ class ParticleFilter:
         dx[:, 0] = (dx[:, 0] + math.pi) % (2 * math.pi) - math.pi
         cov = (dx * st.w[:, None]).T @ dx
         cov = 0.5 * (cov + cov.T) + np.eye(2) * 1e-12
-        return roll, pitch, cov
+        self._est = (st, roll, pitch, cov)
+        return roll, pitch, cov.copy()

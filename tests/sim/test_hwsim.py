@@ -74,3 +74,26 @@ def test_hwsim_board_runs_the_realtime_loop_on_ptys(tmp_path):
     texts = [m.data["text"] for m in res.topic("/status/text")]
     assert "servos: torque off (shutdown)" in texts
     assert any(t.startswith("gyro offset") for t in texts)  # held still, calibrated
+
+
+def test_hwsim_with_camera_runs_vision_in_its_own_process(tmp_path):
+    """The wall-clock boards' default (SYS_VIS_PROC 1): frames go to the vision process
+    through shared memory, its cues come back into the filter, control runs on them."""
+    log = tmp_path / "cam.mcap"
+    p = subprocess.run(
+        cli_run_command("soak", "--duration", "12", "--log", str(log), board="hwsim"),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert p.returncode == 0, p.stderr
+    res = read_log(log)
+    assert res.complete, res.summary()
+    texts = [m.data["text"] for m in res.topic("/status/text")]
+    assert "vision in its own process" in texts, texts
+    assert "skyline reference captured" in texts, texts
+    assert not any(t.startswith("vision error") for t in texts), texts
+    lines = [m.data for m in res.topic("/vision/line")]
+    assert len(lines) > 20 and sum(x["skyline_valid"] for x in lines) > 10
+    assert len(res.topic("/estimate/fusion")) > 100
+    assert "control estimate: fusion" in texts

@@ -86,3 +86,23 @@ def test_whole_run_jitter_percentiles_count_every_tick():
     assert s.jitter_percentile_us(50) == 30.0  # 20 µs falls in the [20, 30) bin
     assert s.jitter_percentile_us(99) == 5010.0
     assert Scheduler([Task("control", 200, 800)]).jitter_percentile_us(99) == 0.0
+
+
+def test_overruns_are_classed_on_cpu_or_waiting_with_a_thread_cpu_clock():
+    wall, cpu = SimClock(), SimClock()
+
+    def worked():  # 2 ms of wall time, all of it on the CPU
+        wall.set_ns(wall.now_ns() + 2_000_000)
+        cpu.set_ns(cpu.now_ns() + 2_000_000)
+
+    def waited():  # 2 ms of wall time, 0.1 ms on the CPU (GIL, a lock, preempted)
+        wall.set_ns(wall.now_ns() + 2_000_000)
+        cpu.set_ns(cpu.now_ns() + 100_000)
+
+    sched = Scheduler([Task("w", 200, 500), Task("z", 200, 500)], timer=wall.now_ns)
+    sched.cpu_timer = cpu.now_ns
+    for k in range(4):
+        sched.run_tick(k, {"w": worked, "z": waited})
+    st = {t.name: t for t in sched.stats().tasks}
+    assert st["w"].overruns == 4 and st["w"].overruns_on_cpu == 4
+    assert st["z"].overruns == 4 and st["z"].overruns_on_cpu == 0

@@ -1,0 +1,248 @@
+"""The vision pipeline in its own process (wall-clock boards, SYS_VIS_PROC 1).
+
+Why a process and not the worker thread of vision.py: ONNX Runtime releases the GIL, but
+the rest of a frame (mask clean-up, boundary sampling, the robust fit and the curve
+registration: ~8 ms of numpy calls at 320×240) holds it in 0.1-0.5 ms slices, and every
+slice the loop thread has to wait out is tick jitter. Measured on the 2-core soak
+(bench/soak.py, 30 s, SCHED_FIFO loop): vision off p99 0.28 ms, vision in the thread
+p99 1.6-2.8 ms. In a process the pipeline shares no GIL with the loop.
+
+Protocol: one frame in flight. `submit` copies the frame into a shared-memory slot and
+sends its header with the commands queued since the last frame (a new skyline reference,
+new parameter values); the child applies them, runs `VisionPipeline.process` and sends the
+`VisionResult` back with a mirror of the tracker's state (reference set, last fit, this
+frame's fit, reference heading), which is what the app reads between frames. `released`
+takes a finished result at the first call after it arrived. The tracker lives only in
+the child, so the app's `set_reference` is applied before the next frame, never during
+one (the thread version had that race). A dead child is reported through `errors` and
+vision stays off (the app falls back to IMU-only and says so).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from dataclasses import dataclass
+from multiprocessing import shared_memory
+from typing import Any
+
+import numpy as np
+
+from firmware_app.records import Frame
+
+
+@dataclass
+class TrackerMirror:
+    """The child's tracker state as of its last result (SkylineState's fields the app reads)."""
+
+    ref: Any = None
+    last_fit: Any = None
+    frame_fit: Any = None
+    ref_yaw: float | None = None
+
+
+class _TrackerProxy:
+    def __init__(self, owner: VisionProcess) -> None:
+        self._owner = owner
+        self.state = TrackerMirror()
+        self.params = None
+
+    def set_reference(self, fit, roll_rad, pitch_rad, alt_m, yaw_rad=None) -> None:
+        self._owner._cmds.append(("ref", fit, roll_rad, pitch_rad, alt_m, yaw_rad))
+        # until the child confirms it, the app must not capture it again
+        self.state.ref = ("pending",)
+        self.state.ref_yaw = yaw_rad
+
+
+class _PipelineProxy:
+    """What the app touches of `VisionPipeline` (vision.py), as the process sees it."""
+
+    def __init__(self, owner: VisionProcess) -> None:
+        self.tracker = _TrackerProxy(owner)
+
+
+def _vision_main(cmd_conn, res_conn, values: dict, seed: int, nice: int) -> None:
+    """The child: its own segmenter session and tracker; frames from shared memory."""
+    if nice:
+        try:
+            os.nice(nice)
+        except OSError:
+            pass
+    from firmware_app.app import build_param_table
+    from firmware_app.estimation import segmenter as seg_mod
+    from firmware_app.vision import VisionPipeline
+
+    table = build_param_table()
+
+    def apply(vals: dict) -> None:
+        table.apply_mapping(vals, "vision process", "loop")
+
+    try:
+        apply(values)
+        seg = seg_mod.Segmenter(params=table.snapshot("SEG_"))
+        pipe = VisionPipeline(
+            seg, table.snapshot("SKY_"), table.get("CAM_FOVY"), table.snapshot("GND_")
+        )
+    except Exception as e:
+        res_conn.send(("fatal", f"{type(e).__name__}: {e}"))
+        return
+    rng = np.random.default_rng(seed)
+    res_conn.send(("ready", None))
+    shm = None
+    try:
+        while True:
+            try:
+                msg = cmd_conn.recv()
+            except EOFError:
+                return
+            if msg[0] == "stop":
+                return
+            _, shm_name, shape, t_ns, seq, exposure, alt, yaw, cmds = msg
+            for c in cmds:
+                if c[0] == "params":
+                    apply(c[1])
+                    pipe.tracker_params = table.snapshot("SKY_")
+                    if pipe.tracker is not None:
+                        pipe.tracker.params = pipe.tracker_params
+                    pipe.seg.params = table.snapshot("SEG_")
+                    pipe.ground_params = table.snapshot("GND_")
+                elif c[0] == "ref" and pipe.tracker is not None:
+                    pipe.tracker.set_reference(*c[1:])
+            if shm is None or shm.name != shm_name:
+                if shm is not None:
+                    shm.close()
+                shm = shared_memory.SharedMemory(name=shm_name)
+            img = np.ndarray(shape, np.uint8, buffer=shm.buf).copy()
+            try:
+                res = pipe.process(Frame(t_ns, img, seq, exposure), rng, alt, yaw)
+            except Exception as e:
+                res_conn.send(("error", f"{type(e).__name__}: {e}", _mirror(pipe)))
+                continue
+            res_conn.send(("result", res, _mirror(pipe)))
+    finally:
+        if shm is not None:
+            shm.close()
+
+
+def _mirror(pipe) -> TrackerMirror:
+    t = pipe.tracker
+    if t is None:
+        return TrackerMirror()
+    s = t.state
+    return TrackerMirror(s.ref, s.last_fit, s.frame_fit, s.ref_yaw)
+
+
+class VisionProcess:
+    """VisionScheduler's interface (submit / released / errors / close) over a process."""
+
+    threaded = True
+
+    def __init__(
+        self, values: dict, seed: int, nice: int = 0, start_timeout_s: float = 60.0
+    ) -> None:
+        ctx = mp.get_context("spawn")  # never fork a threaded parent
+        self._cmd_r, self._cmd_w = ctx.Pipe(duplex=False)
+        self._res_r, self._res_w = ctx.Pipe(duplex=False)
+        self.proc = ctx.Process(
+            target=_vision_main,
+            args=(self._cmd_r, self._res_w, values, seed, nice),
+            name="skyline-vision",
+            daemon=True,
+        )
+        self.proc.start()
+        self.pipeline = _PipelineProxy(self)
+        self._cmds: list[tuple] = []
+        self._shm: shared_memory.SharedMemory | None = None
+        self._busy = False
+        self._dead = False
+        self.dropped = 0
+        self.errors = 0
+        self.last_error = ""
+        if not self._res_r.poll(start_timeout_s):
+            self.close()
+            raise RuntimeError("the vision process did not start")
+        kind, why = self._res_r.recv()
+        if kind != "ready":
+            self.close()
+            raise RuntimeError(f"the vision process failed: {why}")
+
+    def set_params(self, values: dict) -> None:
+        self._cmds.append(("params", values))
+
+    def submit(self, tick: int, frame: Frame, rng, alt_m, yaw_rad=None) -> None:
+        if self._busy or self._dead:
+            self.dropped += 1
+            return
+        img = np.ascontiguousarray(frame.image, np.uint8)
+        if self._shm is None or self._shm.size < img.nbytes:
+            self._release_shm()
+            self._shm = shared_memory.SharedMemory(create=True, size=img.nbytes)
+        np.ndarray(img.shape, np.uint8, buffer=self._shm.buf)[...] = img
+        cmds, self._cmds = self._cmds, []
+        try:
+            self._cmd_w.send(
+                (
+                    "frame",
+                    self._shm.name,
+                    img.shape,
+                    frame.t_ns,
+                    frame.seq,
+                    frame.exposure_s,
+                    alt_m,
+                    yaw_rad,
+                    cmds,
+                )
+            )
+        except OSError as e:
+            self._died(f"send failed ({e})")
+            return
+        self._busy = True
+
+    def released(self, tick: int) -> list:
+        out = []
+        try:
+            while self._res_r.poll():
+                msg = self._res_r.recv()
+                self._busy = False
+                mirror = msg[2]
+                queued = [c for c in self._cmds if c[0] == "ref"]
+                if queued:  # a reference the child gets with the next frame
+                    mirror.ref, mirror.ref_yaw = ("pending",), queued[-1][5]
+                self.pipeline.tracker.state = mirror
+                if msg[0] == "result":
+                    out.append(msg[1])
+                else:
+                    self.errors += 1
+                    self.last_error = msg[1]
+        except (EOFError, OSError) as e:
+            self._died(f"result pipe closed ({e})")
+        if self._busy and not self.proc.is_alive():
+            self._died(f"exited with code {self.proc.exitcode}")
+        return out
+
+    def _died(self, why: str) -> None:
+        if not self._dead:
+            self._dead = True
+            self._busy = False
+            self.errors += 1
+            self.last_error = f"vision process {why}: vision off"
+
+    def _release_shm(self) -> None:
+        if self._shm is not None:
+            self._shm.close()
+            try:
+                self._shm.unlink()
+            except FileNotFoundError:
+                pass
+            self._shm = None
+
+    def close(self) -> None:
+        try:
+            self._cmd_w.send(("stop",))
+        except (OSError, ValueError):
+            pass
+        self.proc.join(timeout=2.0)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join(timeout=2.0)
+        self._release_shm()
