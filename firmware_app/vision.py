@@ -1,9 +1,10 @@
 """The vision pipeline of one frame (segmenter → skyline cue) and how it is scheduled.
 
-On the wall-clock boards it runs in its own process by default (vision_proc.py, SYS_VIS_PROC:
-its numpy phases held the GIL against the loop in a thread) or in a worker thread here; its
-result is taken at the first tick after it completes. In sim and replay it runs synchronously and its
-result is released FUS_LAT_TICKS ticks later, so a run stays a pure function of
+On the wall-clock boards it runs in its own process by default (vision_proc.py,
+SYS_VIS_PROC: in a thread its numpy phases held the GIL against the loop) or in a worker
+thread here; its result is taken at the first tick after it completes. In sim and replay it
+runs synchronously and its result is released FUS_LAT_TICKS ticks later, so a run stays a
+pure function of
 (scenario, seed, params). Either way each result keeps its frame's capture time.
 """
 
