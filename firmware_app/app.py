@@ -405,12 +405,7 @@ class GimbalApp:
         if self.vision is not None and hasattr(self.vision, "set_params"):
             self.vision.set_params(self.params.values())  # the vision process applies them
         elif self.vision is not None:
-            pipe = self.vision.pipeline
-            pipe.tracker_params = self.params.snapshot("SKY_")
-            if pipe.tracker is not None:
-                pipe.tracker.params = pipe.tracker_params
-            pipe.seg.params = self.params.snapshot("SEG_")
-            pipe.ground_params = self.params.snapshot("GND_")
+            self.vision.pipeline.apply_params(self.params)
         self._param_version = self.params.version
 
     def set_mode(self, mode: str) -> None:

@@ -89,6 +89,14 @@ class VisionPipeline:
         self.keep_mask = keep_mask
         self.tracker: SkylineTracker | None = None
 
+    def apply_params(self, table) -> None:
+        """Live tunables from a ParamTable (SKY_, SEG_, GND_), at a frame boundary."""
+        self.tracker_params = table.snapshot("SKY_")
+        if self.tracker is not None:
+            self.tracker.params = self.tracker_params
+        self.seg.params = table.snapshot("SEG_")
+        self.ground_params = table.snapshot("GND_")
+
     def _tracker(self, frame: Frame) -> SkylineTracker:
         h, w = frame.image.shape[:2]
         if self.tracker is None or (self.tracker.cam.width, self.tracker.cam.height) != (w, h):

@@ -101,11 +101,7 @@ def _vision_main(cmd_conn, res_conn, values: dict, seed: int, nice: int) -> None
             for c in cmds:
                 if c[0] == "params":
                     apply(c[1])
-                    pipe.tracker_params = table.snapshot("SKY_")
-                    if pipe.tracker is not None:
-                        pipe.tracker.params = pipe.tracker_params
-                    pipe.seg.params = table.snapshot("SEG_")
-                    pipe.ground_params = table.snapshot("GND_")
+                    pipe.apply_params(table)
                 elif c[0] == "ref" and pipe.tracker is not None:
                     pipe.tracker.set_reference(*c[1:])
             if shm is None or shm.name != shm_name:
