@@ -276,6 +276,13 @@ class AppStatus:
     baro_alt_m: float | None = None
 
 
+def _providers_text(providers: list[str], missing: list[str]) -> str:
+    short = [p.replace("ExecutionProvider", "") for p in missing]
+    return providers[0].replace("ExecutionProvider", "") + (
+        f" ({', '.join(short)} not usable here)" if short else ""
+    )
+
+
 class GimbalApp:
     def __init__(
         self,
@@ -346,36 +353,20 @@ class GimbalApp:
         from firmware_app.vision import VisionPipeline, VisionScheduler
 
         oracle = getattr(self.board, "oracle_masks", None)
+        if self.board.realtime and self.params.get("SYS_VIS_PROC") and oracle is None:
+            self._start_vision_process()
+            return
         try:
             if oracle is not None:  # sim diagnosis: ground-truth masks, no network
                 seg = seg_mod.OracleSegmenter(oracle, self.params.snapshot("SEG_"))
                 self._message("vision on ORACLE masks (simulator ground truth)")
             else:
                 seg = seg_mod.Segmenter(params=self.params.snapshot("SEG_"))
-                short = [p.replace("ExecutionProvider", "") for p in seg.missing]
-                self._message(
-                    f"vision on {seg.providers[0].replace('ExecutionProvider', '')}"
-                    + (f" ({', '.join(short)} not usable here)" if short else "")
-                )
+                self._message("vision on " + _providers_text(seg.providers, seg.missing))
         except Exception as e:
             self._message(f"vision disabled: {e}")
             return
         self._vision_rng = self.rng.spawn(1)[0]  # the worker never shares the loop's generator
-        if self.board.realtime and self.params.get("SYS_VIS_PROC") and oracle is None:
-            from firmware_app.vision_proc import VisionProcess
-
-            del seg  # checked here (model, sha256, providers); the process loads its own
-            try:
-                self.vision = VisionProcess(
-                    self.params.values(),
-                    int(self._vision_rng.integers(2**63)),
-                    nice=self.params.get("SYS_VIS_NICE"),
-                )
-            except Exception as e:
-                self._message(f"vision disabled: {e}")
-                return
-            self._message("vision in its own process")
-            return
         pipe = VisionPipeline(
             seg,
             self.params.snapshot("SKY_"),
@@ -385,6 +376,24 @@ class GimbalApp:
         self.vision = VisionScheduler(
             pipe, threaded=self.board.realtime, latency_ticks=self.params.get("FUS_LAT_TICKS")
         )
+
+    def _start_vision_process(self) -> None:
+        """Wall-clock boards: the segmenter is loaded (model, sha256, providers) in the
+        vision process only (vision_proc.py); its start-up errors come back here."""
+        from firmware_app.vision_proc import VisionProcess
+
+        self._vision_rng = self.rng.spawn(1)[0]
+        try:
+            vp = VisionProcess(
+                self.params.values(),
+                int(self._vision_rng.integers(2**63)),
+                nice=self.params.get("SYS_VIS_NICE"),
+            )
+        except Exception as e:
+            self._message(f"vision disabled: {e}")
+            return
+        self.vision = vp
+        self._message(f"vision on {_providers_text(vp.providers, vp.missing)}, own process")
 
     # ----- parameters -----------------------------------------------------------------------
     def _refresh_params(self) -> None:

@@ -87,7 +87,7 @@ def _vision_main(cmd_conn, res_conn, values: dict, seed: int, nice: int) -> None
         res_conn.send(("fatal", f"{type(e).__name__}: {e}"))
         return
     rng = np.random.default_rng(seed)
-    res_conn.send(("ready", None))
+    res_conn.send(("ready", (list(seg.providers), list(seg.missing))))
     shm = None
     try:
         while True:
@@ -157,10 +157,11 @@ class VisionProcess:
         if not self._res_r.poll(start_timeout_s):
             self.close()
             raise RuntimeError("the vision process did not start")
-        kind, why = self._res_r.recv()
+        kind, info = self._res_r.recv()
         if kind != "ready":
             self.close()
-            raise RuntimeError(f"the vision process failed: {why}")
+            raise RuntimeError(f"the vision process failed: {info}")
+        self.providers, self.missing = info  # as Segmenter chose them, in the child
 
     def set_params(self, values: dict) -> None:
         self._cmds.append(("params", values))

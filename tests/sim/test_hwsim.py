@@ -90,7 +90,7 @@ def test_hwsim_with_camera_runs_vision_in_its_own_process(tmp_path):
     res = read_log(log)
     assert res.complete, res.summary()
     texts = [m.data["text"] for m in res.topic("/status/text")]
-    assert "vision in its own process" in texts, texts
+    assert "vision on CPU, own process" in texts, texts
     assert "skyline reference captured" in texts, texts
     assert not any(t.startswith("vision error") for t in texts), texts
     lines = [m.data for m in res.topic("/vision/line")]

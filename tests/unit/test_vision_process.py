@@ -47,6 +47,7 @@ def vp():
 
 
 def test_results_come_back_with_the_tracker_state_and_a_reference_reaches_the_child(vp):
+    assert vp.providers == ["CPUExecutionProvider"]  # chosen in the child, said back
     vp.submit(0, _frame(1), None, 120.0, 0.0)
     vp.submit(0, _frame(2), None, 120.0, 0.0)  # one frame in flight: skipped
     assert vp.dropped == 1
