@@ -379,7 +379,9 @@ class GimbalApp:
 
     def _start_vision_process(self) -> None:
         """Wall-clock boards: the segmenter is loaded (model, sha256, providers) in the
-        vision process only (vision_proc.py); its start-up errors come back here."""
+        vision process only (vision_proc.py). The loop does not wait for it: it runs on
+        the IMU until the process says it is ready (`_vision_update` reports that, or
+        the reason it failed, as a vision error)."""
         from firmware_app.vision_proc import VisionProcess
 
         self._vision_rng = self.rng.spawn(1)[0]
@@ -393,7 +395,7 @@ class GimbalApp:
             self._message(f"vision disabled: {e}")
             return
         self.vision = vp
-        self._message(f"vision on {_providers_text(vp.providers, vp.missing)}, own process")
+        self._message("vision process starting (IMU-only until it is ready)")
 
     # ----- parameters -----------------------------------------------------------------------
     def _refresh_params(self) -> None:
@@ -562,6 +564,10 @@ class GimbalApp:
 
     def _vision_update(self, now_ns: int) -> None:
         """The vision results released by now into the filter, then its estimate."""
+        vp = self.vision
+        if getattr(vp, "notice", None) is not None:
+            vp.notice = None
+            self._message(f"vision on {_providers_text(vp.providers, vp.missing)}, own process")
         if self.vision.errors != self._vision_errors_seen:
             self._vision_errors_seen = self.vision.errors
             if self.vision.errors in (1, 10, 100) or self.vision.errors % 1000 == 0:

@@ -133,9 +133,12 @@ class VisionProcess:
 
     threaded = True
 
-    def __init__(
-        self, values: dict, seed: int, nice: int = 0, start_timeout_s: float = 60.0
-    ) -> None:
+    def __init__(self, values: dict, seed: int, nice: int = 0, wait_s: float | None = None) -> None:
+        """Starts the child. With `wait_s` it waits that long for the segmenter to load
+        and raises RuntimeError with the child's reason if it fails; without, it returns
+        at once and the loop runs on the IMU until the child is ready (a TensorRT engine
+        build takes minutes on a Jetson's first run): `notice` then says so, and a failed
+        start comes back through `errors` / `last_error` like any vision failure."""
         ctx = mp.get_context("spawn")  # never fork a threaded parent
         self._cmd_r, self._cmd_w = ctx.Pipe(duplex=False)
         self._res_r, self._res_w = ctx.Pipe(duplex=False)
@@ -154,20 +157,49 @@ class VisionProcess:
         self.dropped = 0
         self.errors = 0
         self.last_error = ""
-        if not self._res_r.poll(start_timeout_s):
+        self.ready = False
+        self.providers: list[str] = []
+        self.missing: list[str] = []
+        self.notice: str | None = None  # one message for the app when the child is ready
+        if wait_s is None:
+            return
+        if not self._res_r.poll(wait_s):
             self.close()
-            raise RuntimeError("the vision process did not start")
+            raise RuntimeError(f"the vision process did not start within {wait_s:.0f} s")
         kind, info = self._res_r.recv()
         if kind != "ready":
             self.close()
             raise RuntimeError(f"the vision process failed: {info}")
+        self._ready(info)
+
+    def _ready(self, info) -> None:
         self.providers, self.missing = info  # as Segmenter chose them, in the child
+        self.ready = True
+
+    def _check_start(self) -> None:
+        if self.ready or self._dead:
+            return
+        try:
+            if not self._res_r.poll():
+                if not self.proc.is_alive():
+                    self._died(f"exited at start (code {self.proc.exitcode})")
+                return
+            kind, info = self._res_r.recv()
+        except (EOFError, OSError) as e:
+            self._died(f"failed at start ({e})")
+            return
+        if kind == "ready":
+            self._ready(info)
+            self.notice = "ready"
+        else:
+            self._died(f"failed at start ({info})")
 
     def set_params(self, values: dict) -> None:
         self._cmds.append(("params", values))
 
     def submit(self, tick: int, frame: Frame, rng, alt_m, yaw_rad=None) -> None:
-        if self._busy or self._dead:
+        self._check_start()
+        if self._busy or self._dead or not self.ready:
             self.dropped += 1
             return
         img = np.ascontiguousarray(frame.image, np.uint8)
@@ -196,6 +228,9 @@ class VisionProcess:
         self._busy = True
 
     def released(self, tick: int) -> list:
+        self._check_start()
+        if not self.ready:
+            return []
         out = []
         try:
             while self._res_r.poll():

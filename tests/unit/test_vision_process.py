@@ -41,7 +41,7 @@ def _result(vp: VisionProcess, timeout_s: float = 60.0) -> list:
 
 @pytest.fixture()
 def vp():
-    v = VisionProcess(build_param_table().values(), seed=1)
+    v = VisionProcess(build_param_table().values(), seed=1, wait_s=120.0)
     yield v
     v.close()
 
@@ -92,4 +92,33 @@ def test_a_child_that_cannot_start_is_a_clear_error():
     vals = build_param_table().values()
     vals["SEG_PROVIDER"] = 1  # TensorRT, which this CPU build of onnxruntime lacks
     with pytest.raises(RuntimeError, match="vision process failed.*Tensorrt"):
-        VisionProcess(vals, seed=1)
+        VisionProcess(vals, seed=1, wait_s=120.0)
+
+
+def test_without_waiting_the_start_is_reported_when_it_is_done():
+    """The app's way: frames are skipped until the child is ready (IMU-only meanwhile)."""
+    v = VisionProcess(build_param_table().values(), seed=1)
+    try:
+        assert not v.ready
+        end = time.monotonic() + 120.0
+        while not v.ready and not v.errors and time.monotonic() < end:
+            v.submit(0, _frame(1), None, 120.0, 0.0)  # skipped while it starts
+            v.released(0)
+            time.sleep(0.01)
+        assert v.ready and v.notice == "ready" and v.providers == ["CPUExecutionProvider"]
+        assert v.dropped >= 1
+    finally:
+        v.close()
+    vals = build_param_table().values()
+    vals["SEG_PROVIDER"] = 1
+    v = VisionProcess(vals, seed=1)
+    try:
+        end = time.monotonic() + 120.0
+        while not v.errors and time.monotonic() < end:
+            v.released(0)
+            time.sleep(0.01)
+        assert not v.ready and v.errors == 1
+        assert "failed at start" in v.last_error and "Tensorrt" in v.last_error
+        assert "vision off" in v.last_error
+    finally:
+        v.close()
