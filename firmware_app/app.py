@@ -52,7 +52,7 @@ from firmware_app.scheduler import Scheduler, Task
 TASKS = (
     # imu: the sample (read in the tick on lockstep boards, from the reader thread's queue
     # on wall-clock ones) through Madgwick, the particle filter's prediction and the vision
-    # updates released at this tick; 0.46-0.63 ms median on the 2-core soak.
+    # updates released at this tick; 0.46-0.71 ms median on the 2-core soak.
     Task("imu", 100, 1500),
     Task("baro", 25, 400),
     Task("camera", 20, 1500),
