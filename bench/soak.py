@@ -55,6 +55,7 @@ def soak(
     rt: int = 0,
     sim_cpus: tuple[int, ...] = (),
     spin_us: int | None = None,
+    rt_io: int | None = None,
 ) -> dict:
     from firmware_app.app import build_param_table
     from firmware_app.board import BoardConfig
@@ -65,6 +66,8 @@ def soak(
     over = {"FUS_VISION": int(vision), "SEG_THREADS": seg_threads}
     if spin_us is not None:
         over["SYS_SPIN_US"] = spin_us
+    if rt_io is not None:
+        over["SYS_RT_IO"] = rt_io
     table.apply_mapping(over, "soak", "soak")
     cfg = BoardConfig(
         seed=0,
@@ -110,6 +113,7 @@ def soak(
         "rt": rt,
         "cpu": cpu,
         "spin_us": table.get("SYS_SPIN_US"),
+        "rt_io": table.get("SYS_RT_IO"),
         "sim_cpus": list(sim_cpus),
         "ticks": st.ticks,
         # whole-run percentiles (10 µs resolution), not the scheduler's last-8192 window
@@ -141,7 +145,7 @@ def report(r: dict) -> None:
     print(
         f"camera={r['camera']} vision={r['vision']} seg_threads={r['seg_threads']} "
         f"sim_rt={r['sim_rt']} rt={r['rt']} cpu={r['cpu']} sim_cpus={r['sim_cpus']} "
-        f"spin_us={r['spin_us']} "
+        f"spin_us={r['spin_us']} rt_io={r.get('rt_io')} "
         f"{r['minutes']} min, {r['ticks']} ticks"
     )
     print(
@@ -184,6 +188,7 @@ def main() -> int:
     ap.add_argument("--seg-threads", type=int, default=1)
     ap.add_argument("--cpu", type=int)
     ap.add_argument("--spin-us", type=int, help="SYS_SPIN_US (the loop's busy-wait)")
+    ap.add_argument("--rt-io", type=int, choices=(0, 1), help="SYS_RT_IO (bus threads FIFO)")
     ap.add_argument("--sim-rt", type=int, default=0, help="SCHED_FIFO for the physics process")
     ap.add_argument(
         "--rt",
@@ -212,6 +217,7 @@ def main() -> int:
             a.rt,
             tuple(a.sim_cpus),
             a.spin_us,
+            a.rt_io,
         )
         report(r)
         runs.append(r)

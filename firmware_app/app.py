@@ -116,6 +116,15 @@ SYS_PARAMS = ParamGroup(
             reboot=True,
         ),
         Param(
+            "RT_IO",
+            int,
+            0,
+            range=(0, 1),
+            units="",
+            doc="with --rt-priority P: the bus and camera threads SCHED_FIFO at P-1 too",
+            reboot=True,
+        ),
+        Param(
             "VIS_NICE",
             int,
             5,

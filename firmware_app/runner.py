@@ -24,9 +24,12 @@ GC_YOUNG_TICKS = BASE_RATE_HZ
 GC_FULL_TICKS = 60 * BASE_RATE_HZ
 
 
-def apply_realtime(cpu: int | None, priority: int | None) -> list[str]:
-    """Optional CPU affinity and SCHED_FIFO for the loop's process; what could not be set
-    is said, not raised (SCHED_FIFO needs CAP_SYS_NICE or an rtprio limit)."""
+def apply_realtime(cpu: int | None, priority: int | None, io_threads: bool = False) -> list[str]:
+    """Optional CPU affinity and SCHED_FIFO for the loop's thread; what could not be set
+    is said, not raised (SCHED_FIFO needs CAP_SYS_NICE or an rtprio limit). With
+    `io_threads` (SYS_RT_IO) the bus and camera threads get SCHED_FIFO one level below:
+    they share the loop's GIL, and one preempted by an ordinary process while it holds
+    the GIL holds the loop off (priority inversion)."""
     import os
 
     notes = []
@@ -42,7 +45,21 @@ def apply_realtime(cpu: int | None, priority: int | None) -> list[str]:
             notes.append(f"SCHED_FIFO priority {priority}")
         except (OSError, PermissionError) as e:
             notes.append(f"SCHED_FIFO {priority} refused ({e}); running SCHED_OTHER")
+            return notes
+        if io_threads:
+            import threading
+
+            low = os.sched_param(max(1, priority - 1))
+            for t in threading.enumerate():
+                if t.name in IO_THREAD_NAMES and t.native_id is not None:
+                    try:
+                        os.sched_setscheduler(t.native_id, os.SCHED_FIFO, low)
+                    except OSError as e:
+                        notes.append(f"SCHED_FIFO for thread {t.name} refused ({e})")
     return notes
+
+
+IO_THREAD_NAMES = ("imu-io", "servo-io", "camera")
 
 
 def run_hw(
@@ -70,7 +87,7 @@ def run_hw(
     app = GimbalApp(board, params, log, timer=perf_ns)
     app.scheduler.cpu_timer = thread_cpu_ns
     app.config_path = config_path
-    for note in apply_realtime(cpu, rt_priority):
+    for note in apply_realtime(cpu, rt_priority, bool(params.get("SYS_RT_IO"))):
         app.note(note)
     if mavlink is not None:
         app.attach_mavlink(mavlink, signing_key)

@@ -210,3 +210,37 @@ def test_threaded_vision_does_not_lose_a_finished_result(ready):
         assert v.released(3) == []
     finally:
         v.close()
+
+
+def test_realtime_raises_the_bus_threads_below_the_loop_or_says_why():
+    """SYS_RT_IO: run in a subprocess, so the test session's own thread keeps its policy."""
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent(
+        """
+        import os, threading, json
+        from firmware_app.runner import apply_realtime
+        stop = threading.Event()
+        t = threading.Thread(target=stop.wait, name="servo-io", daemon=True)
+        other = threading.Thread(target=stop.wait, name="vision_0", daemon=True)
+        t.start(); other.start()
+        notes = apply_realtime(None, 10, io_threads=True)
+        pol = lambda tid: (os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority)
+        print(json.dumps({"notes": notes, "loop": pol(0), "io": pol(t.native_id),
+                          "other": pol(other.native_id), "fifo": os.SCHED_FIFO}))
+        stop.set()
+        """
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    import json
+
+    r = json.loads(p.stdout.strip().splitlines()[-1])
+    if any("refused" in n for n in r["notes"]):  # no CAP_SYS_NICE / rtprio here: said so
+        assert r["io"][0] != r["fifo"]
+        return
+    assert r["loop"] == [r["fifo"], 10]
+    assert r["io"] == [r["fifo"], 9]  # one below the loop
+    assert r["other"][0] != r["fifo"]  # the vision worker is not raised
