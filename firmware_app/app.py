@@ -422,10 +422,8 @@ class GimbalApp:
         # The filter and vision tunables apply live too.
         self.fusion.pf.params = self.params.snapshot("PF_")
         self.fusion.params = self.params.snapshot("FUS_")
-        if self.vision is not None and hasattr(self.vision, "set_params"):
-            self.vision.set_params(self.params.values())  # the vision process applies them
-        elif self.vision is not None:
-            self.vision.pipeline.apply_params(self.params)
+        if self.vision is not None:
+            self.vision.apply_params(self.params)
         self._param_version = self.params.version
 
     def set_mode(self, mode: str) -> None:

@@ -173,6 +173,9 @@ class VisionScheduler:
             return
         self._pending.append((tick + self.latency_ticks, res))
 
+    def apply_params(self, table) -> None:
+        self.pipeline.apply_params(table)
+
     def released(self, tick: int) -> list[VisionResult]:
         if self._pool is not None:
             f = self._future

@@ -45,7 +45,6 @@ class _TrackerProxy:
     def __init__(self, owner: VisionProcess) -> None:
         self._owner = owner
         self.state = TrackerMirror()
-        self.params = None
 
     def set_reference(self, fit, roll_rad, pitch_rad, alt_m, yaw_rad=None) -> None:
         self._owner._cmds.append(("ref", fit, roll_rad, pitch_rad, alt_m, yaw_rad))
@@ -194,8 +193,9 @@ class VisionProcess:
         else:
             self._died(f"failed at start ({info})")
 
-    def set_params(self, values: dict) -> None:
-        self._cmds.append(("params", values))
+    def apply_params(self, table) -> None:
+        """Live tunables: the child applies them before its next frame."""
+        self._cmds.append(("params", table.values()))
 
     def submit(self, tick: int, frame: Frame, rng, alt_m, yaw_rad=None) -> None:
         self._check_start()

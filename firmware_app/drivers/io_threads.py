@@ -95,11 +95,6 @@ class ImuReader:
             except queue.Empty:
                 return out
 
-    def read(self) -> ImuSample | None:
-        """The newest sample (older queued ones are discarded); `drain` keeps them all."""
-        got = self.drain()
-        return got[-1] if got else None
-
     def __getattr__(self, name: str) -> Any:  # stats, healthy, calib_status, ...
         return getattr(self.__dict__["imu"], name)
 

@@ -70,9 +70,9 @@ def test_parameter_changes_reach_the_child(vp):
     vp.submit(0, _frame(1), None, 120.0, 0.0)
     (res,) = _result(vp)
     assert res.seg_reason == ""
-    vals = build_param_table().values()
-    vals["SEG_DARK"] = 128.0  # this frame's mean brightness (~105) is now "too dark"
-    vp.set_params(vals)
+    table = build_param_table()
+    table.apply_mapping({"SEG_DARK": 128.0}, "test", "test")  # mean ~105 is now "too dark"
+    vp.apply_params(table)
     vp.submit(1, _frame(2), None, 120.0, 0.0)
     (res,) = _result(vp)
     assert res.seg_reason == "too dark" and not res.skyline.valid
