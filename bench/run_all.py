@@ -15,6 +15,7 @@ BENCHES = [
     "skyline_bias.py",
     "broad_inclination.py",
     "mavlink_flood.py",
+    "servo_port.py",
     "focal_depth.py",
     f"soak.py --minutes {os.environ.get('SOAK_MINUTES') or 1}",
 ]

@@ -154,9 +154,9 @@ def _sim_board(
         baro.init()
         port = buses.dxl_port
         if isinstance(port, str):
-            import dynamixel_sdk
+            from firmware_app.drivers.dynamixel import open_port
 
-            port = dynamixel_sdk.PortHandler(port)
+            port = open_port(port)
         servos = _servo_bus(port, cfg, cfg.servo_center, cfg.servo_direction)
         camera = None
         if buses.camera is not None:
@@ -190,10 +190,12 @@ def _hw_board(cfg: BoardConfig, app_rng: np.random.Generator) -> Board:
 
     clock = MonotonicClock()
     try:
-        import dynamixel_sdk
+        import dynamixel_sdk  # noqa: F401 (open_port needs it)
         import smbus2
     except ImportError as e:
         raise BoardError(f"hardware extras missing ({e}); pip install -e .[hw]") from e
+    from firmware_app.drivers.dynamixel import open_port
+
     try:
         bus = smbus2.SMBus(cfg.i2c_bus)
     except OSError as e:
@@ -205,9 +207,7 @@ def _hw_board(cfg: BoardConfig, app_rng: np.random.Generator) -> Board:
     imu.init()
     baro = Bmp280(bus, cfg.baro_address, clock=clock)
     baro.init()
-    servos = _servo_bus(
-        dynamixel_sdk.PortHandler(cfg.dxl_port), cfg, cfg.servo_center, cfg.servo_direction
-    )
+    servos = _servo_bus(open_port(cfg.dxl_port), cfg, cfg.servo_center, cfg.servo_direction)
     camera = OpenCvCamera(cfg.camera_source, clock=clock, threaded=True)
     imu, servos = _off_tick(imu, servos)
     return Board("hw", clock, imu, baro, camera, servos, None, app_rng)
@@ -229,8 +229,8 @@ def _hwsim_board(
     if cfg.scenario_path is None:
         raise BoardError("a hwsim board needs a scenario")
     try:
-        import dynamixel_sdk
-        import serial  # noqa: F401 (the hw extra must be there before a process starts)
+        import dynamixel_sdk  # noqa: F401 (the hw extra must be there before a process starts)
+        import serial  # noqa: F401
 
         from sim.devices.bmp280 import Bmp280Emulator
         from sim.devices.i2c import SimI2cBus
@@ -239,6 +239,7 @@ def _hwsim_board(
         raise BoardError(f"hwsim needs the sim and hw extras ({e}); pip install -e .[all]") from e
     from firmware_app.drivers.bmp280 import Bmp280
     from firmware_app.drivers.camera import OpenCvCamera
+    from firmware_app.drivers.dynamixel import open_port
 
     clock = MonotonicClock()
     phys = start_physics(cfg.scenario_path, cfg.seed, cfg.camera is not False, cfg.sim_rt_priority)
@@ -249,9 +250,7 @@ def _hwsim_board(
         i2c.attach(cfg.baro_address, LiveBaro(Bmp280Emulator(world_rng), phys.alt, clock))
         baro = Bmp280(i2c, cfg.baro_address, clock=clock)
         baro.init()
-        servos = _servo_bus(
-            dynamixel_sdk.PortHandler(phys.dxl_pty), cfg, cfg.servo_center, cfg.servo_direction
-        )
+        servos = _servo_bus(open_port(phys.dxl_pty), cfg, cfg.servo_center, cfg.servo_direction)
         camera = None
         if phys.ring is not None:
             camera = OpenCvCamera(ShmCapture(phys.ring), clock=clock, threaded=True)

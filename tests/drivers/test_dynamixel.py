@@ -8,6 +8,7 @@ from firmware_app.drivers.dynamixel import (
     HW_ERR_OVERLOAD,
     DynamixelBus,
     DynamixelError,
+    open_port,
 )
 from firmware_app.records import ServoCommand
 from sim.devices.dynamixel import (
@@ -61,13 +62,17 @@ def test_sync_write_and_read_round_trip_inprocess():
     assert st.pitch_rad == pytest.approx(math.radians(-20.0), abs=2 * math.pi / 4096)
 
 
-def test_sync_write_and_read_round_trip_over_a_real_pty():
+@pytest.mark.parametrize("handler", ["sdk", "waiting"])
+def test_sync_write_and_read_round_trip_over_a_real_pty(handler):
     import dynamixel_sdk
 
     emu = DynamixelBusEmulator([Xm430(1), Xm430(2)])
     bridge = PtyBridge(emu)
     try:
-        port = dynamixel_sdk.PortHandler(bridge.slave_name)
+        if handler == "sdk":
+            port = dynamixel_sdk.PortHandler(bridge.slave_name)
+        else:
+            port = open_port(bridge.slave_name)
         drv = DynamixelBus(port, (1, 2))
         drv.open()
         drv.write(ServoCommand(0, math.radians(5.0), math.radians(7.5)))
@@ -84,6 +89,31 @@ def test_sync_write_and_read_round_trip_over_a_real_pty():
         assert st is not None
         assert st.roll_rad == pytest.approx(math.radians(5.0), abs=2 * math.pi / 4096)
         assert st.pitch_rad == pytest.approx(math.radians(7.5), abs=2 * math.pi / 4096)
+        drv.close()
+    finally:
+        bridge.stop()
+
+
+def test_waiting_port_times_out_on_a_silent_servo_and_recovers():
+    """The select() wait honours the SDK's packet deadline: a servo that does not answer
+    is a counted timeout (not a hang), and the next transaction goes through."""
+    emu = DynamixelBusEmulator([Xm430(1), Xm430(2)])
+    bridge = PtyBridge(emu)
+    try:
+        drv = DynamixelBus(open_port(bridge.slave_name), (1, 2))
+        drv.open()
+        servos = list(emu.servos.values())
+        with bridge.locked():
+            servos[1].drop_next = 1
+        t0 = time.monotonic()
+        assert drv.read_state() is None
+        assert time.monotonic() - t0 < 1.0  # the packet timeout is ~34 ms
+        assert drv.stats.timeouts + drv.stats.corrupt >= 1
+        for _ in range(20):
+            st = drv.read_state()
+            if st is not None:
+                break
+        assert st is not None
         drv.close()
     finally:
         bridge.stop()
