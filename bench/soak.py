@@ -6,7 +6,9 @@ clock on emulated devices behind real ptys; sim/hwsim.py) for N minutes.
 
 Prints, for the 200 Hz tick: jitter p50 / p99 / max, overruns per task, the firmware
 process's RSS at the start and the end, and the ratio of each figure to its target
-(p99 jitter <= 1 ms, 0 control overruns, RSS growth <= 2 %). `--variants` runs short soaks
+(p99 jitter <= 1 ms, 0 control overruns, RSS growth <= 2 %), the hypervisor's steal, and
+the canary's figures (bench/canary.py: the control law alone in a process one SCHED_FIFO
+level above the loop, the machine's floor for a 200 Hz job). `--variants` runs short soaks
 with the camera off, with the camera on but vision off, and with both on, so the note can
 say where the time goes.
 """
@@ -22,6 +24,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+from canary import report as canary_report  # noqa: E402
 
 TARGET_P99_US = 1000.0
 TARGET_RSS_GROWTH = 0.02
@@ -56,7 +60,10 @@ def soak(
     sim_cpus: tuple[int, ...] = (),
     spin_us: int | None = None,
     rt_io: int | None = None,
+    canary: bool = True,
 ) -> dict:
+    from canary import Canary
+
     from firmware_app.app import build_param_table
     from firmware_app.board import BoardConfig
     from firmware_app.runner import run_hw
@@ -87,7 +94,8 @@ def soak(
         seen["control_source"] = app.status.control_source
 
     steal0 = cpu_steal_s()
-
+    # one level above the loop: the priority a control process of its own would get
+    can = Canary(rt + 1 if rt else 0) if canary else None
     res = run_hw(
         table,
         cfg,
@@ -99,6 +107,7 @@ def soak(
         on_stats=on_stats,
     )
     steal = cpu_steal_s() - steal0
+    can_res = can.stop() if can is not None else None
     st = res["stats"]
     ctl = next(t for t in st.tasks if t.name == "control")
     # RSS after the first 30 s (start-up allocations, first frames) against the end
@@ -129,6 +138,7 @@ def soak(
         "rss_mb": {"start": samples[0][1] if samples else None, "after_30s": ref, "end": end},
         "rss_growth": (end - ref) / ref if ref else None,
         "steal_s": steal,
+        "canary": can_res,
         "frames": seen.get("frames"),
         "vision_dropped": seen.get("vision_dropped"),
         "vision_errors": seen.get("vision_errors"),
@@ -171,6 +181,8 @@ def report(r: dict) -> None:
             f" (busy), vision errors {r['vision_errors']}, control on {r['control_source']}"
         )
     print(f"  hypervisor steal during the run: {r['steal_s']:.2f} s (both CPUs)")
+    if r.get("canary"):
+        print(canary_report(r["canary"]))
     for m in r.get("notes", []):
         print(f"  note: {m}")
     g = r["rss_growth"]
@@ -200,6 +212,11 @@ def main() -> int:
     ap.add_argument(
         "--sim-cpus", type=int, nargs="+", default=[], help="CPUs for the emulator processes"
     )
+    ap.add_argument(
+        "--no-canary",
+        action="store_true",
+        help="without the canary process (bench/canary.py: the machine's floor)",
+    )
     ap.add_argument("--json", help="write the results here")
     a = ap.parse_args()
     runs = []
@@ -218,6 +235,7 @@ def main() -> int:
             tuple(a.sim_cpus),
             a.spin_us,
             a.rt_io,
+            not a.no_canary,
         )
         report(r)
         runs.append(r)
