@@ -656,6 +656,9 @@ class GimbalApp:
         elif trk is not None and self.params.get("SKY_REREF"):
             self._maybe_rereference(trk)
         yaw = self.status.imu_estimate.yaw_rad if self.status.imu_estimate else None
+        att = self.fusion.attitude_at(f.t_ns) if yaw is not None else None
+        if att is not None:
+            yaw = att[2]  # the heading at the frame's capture, as the references take it
         self.vision.submit(self._tick, f, self._vision_rng, self.status.baro_alt_m, yaw)
 
     def _maybe_reference(self, trk) -> None:
@@ -686,9 +689,13 @@ class GimbalApp:
         dyaw = abs(wrap_pi(est.yaw_rad - st.ref_yaw))
         if dyaw <= self.params.get("SKY_MAX_YAW"):
             return
-        trk.set_reference(
-            st.frame_fit, fused.roll_rad, fused.pitch_rad, self.status.baro_alt_m, est.yaw_rad
-        )
+        fit = st.frame_fit
+        # The fit is of a frame captured a vision latency ago: the reference takes the
+        # attitude and heading of that moment (the fused estimate carried back by the
+        # gyro), not today's — in a turn they differ by the rates × the latency.
+        att = self.fusion.attitude_at(fit.t_ns) if fit.t_ns is not None else None
+        r, p, y = att if att is not None else (fused.roll_rad, fused.pitch_rad, est.yaw_rad)
+        trk.set_reference(fit, r, p, self.status.baro_alt_m, y)
         self._rerefs += 1
         if self._rerefs in (1, 10, 100) or self._rerefs % 1000 == 0:
             self._message(f"skyline re-referenced (#{self._rerefs}) at a new heading")

@@ -81,6 +81,15 @@ PARAMS = ParamGroup(
             units="rad",
             doc="the IMU's absolute level as a weak cue with each vision update (0: off)",
         ),
+        Param(
+            "IMU_VMAX",
+            float,
+            25.0,
+            range=(0.0, 200.0),
+            units="m/s",
+            doc="vehicle speed bound: in a turn at yaw rate w the IMU's level can be off by "
+            "atan(v*w/g), added to IMU_SIGMA (0: a fixed IMU_SIGMA)",
+        ),
     ],
     name="FusionParams",
 )
@@ -205,7 +214,14 @@ class Fusion:
             if sig > 0 and self._last_imu is not None:
                 # Madgwick's level is absolute but disturbed by vehicle accelerations: a
                 # weak cue that anchors relative (skyline) chains without following gusts.
-                anchor = (self._last_imu[0], self._last_imu[1], sig * sig)
+                # In a turn the accelerometer reads the apparent vertical, tilted from
+                # gravity by atan(v·ω/g) (coordinated turn at speed v, yaw rate ω): the
+                # anchor is that much weaker, or it would pull the chain toward the bank.
+                var = sig * sig
+                if self.params.imu_vmax > 0 and self._last_gyro is not None:
+                    wz = abs(float(self._last_gyro[2]))
+                    var += math.atan(self.params.imu_vmax * wz / 9.81) ** 2
+                anchor = (self._last_imu[0], self._last_imu[1], var)
             self.pf.update(cues, rng, anchor)
             self.last_cue_ns = self.t_ns
         return cues
@@ -236,6 +252,19 @@ class Fusion:
             self.pf.reset(cues[0][0], cues[0][1], rng, spread=math.sqrt(cues[0][2]))
             return cues
         return []
+
+    def attitude_at(self, t_ns: int) -> tuple[float, float, float] | None:
+        """(roll, pitch, yaw) at an earlier time t_ns: today's estimate carried back by the
+        gyro rotation since then (yaw is the IMU's). None when t_ns is older than the
+        gyro history or the filter has no estimate."""
+        if not self.pf.initialised:
+            return None
+        roll, pitch, _ = self.pf.estimate()
+        dR = self.hist.delta(t_ns, self.t_ns)
+        if dR is None or not (math.isfinite(roll) and math.isfinite(pitch)):
+            return None
+        yaw, p, r = rotmat_to_euler_zyx(euler_zyx_to_rotmat(self.yaw, pitch, roll) @ dR.T)
+        return r, p, yaw
 
     def estimate(self) -> AttitudeEstimate:
         roll, pitch, cov = self.pf.estimate()

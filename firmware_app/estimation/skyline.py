@@ -131,6 +131,7 @@ class LineFit:
     n: int
     points: np.ndarray  # (n, 2) inlier (u, v)
     boundary: np.ndarray | None = None  # (k, 2) every boundary point of the frame (u, v)
+    t_ns: int | None = None  # capture time of the frame it was fitted on
 
     def angles(self, cam: PinholeCamera) -> tuple[float, float]:
         """(φ, θ+ε): roll and apparent pitch of the line (rad)."""
@@ -282,7 +283,7 @@ class SkylineTracker:
             return None
         if np.ptp(full[:, 0]) < p.min_span * (self.cam.width - 1):
             return None
-        fit = replace(fit, boundary=full)
+        fit = replace(fit, boundary=full, t_ns=t_ns)
         if pred is not None:  # the whole fitted line, not just its inliers, must stay in band
             m, b = pred
             for u in (0.0, self.cam.width - 1.0):

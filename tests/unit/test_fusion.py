@@ -52,6 +52,47 @@ def test_fusion_with_a_late_cue_tracks_a_rolling_camera():
     assert abs(est.roll_rad - truth) < 0.5 * imu_err  # better than the drifting IMU
 
 
+def test_attitude_at_carries_the_estimate_back_to_a_frame_time():
+    """A skyline re-reference takes the attitude of its frame's capture, not of now: a
+    camera yawing at 0.14 rad/s (an 8 deg/s turn) and rolling at 0.1 rad/s was, 60 ms ago,
+    at yaw - 0.0084 and roll - 0.006; beyond the gyro history there is no answer."""
+    rng = np.random.default_rng(0)
+    f = Fusion(PfParams(n=200))
+    w = (0.1, 0.0, 0.14)
+    for k in range(200):
+        t = k * 5_000_000
+        f.on_imu(t, w, 0.005, 0.0, 0.0, 0.14 * k * 0.005, rng)
+    roll, pitch, _ = f.pf.estimate()
+    r, p, y = f.attitude_at(f.t_ns - 60_000_000)
+    assert y == pytest.approx(f.yaw - 0.14 * 0.06, abs=1e-3)
+    assert r == pytest.approx(roll - 0.1 * 0.06, abs=1e-3)
+    assert p == pytest.approx(pitch, abs=1e-3)
+    assert f.attitude_at(f.t_ns - 10_000_000_000) is None
+
+
+def test_imu_anchor_weakens_in_a_turn():
+    """In a coordinated turn (yaw rate 0.14 rad/s at up to 25 m/s) the accelerometer's
+    vertical is tilted by up to atan(v·w/g) ≈ 0.34 rad: the IMU's level, 0.3 rad off here,
+    must not pull the fused roll off a skyline that says 0 (FUS_IMU_VMAX); with a fixed
+    FUS_IMU_SIGMA it does, by σ_cue²/σ_imu² of the bank."""
+    from firmware_app.estimation.fusion import FusionParams
+
+    out = {}
+    for vmax in (0.0, 25.0):
+        rng = np.random.default_rng(1)
+        f = Fusion(PfParams(n=300), FusionParams(imu_vmax=vmax))
+        for k in range(600):
+            t = k * 5_000_000
+            f.on_imu(t, (0.0, 0.0, 0.14), 0.005, 0.3, 0.0, 0.14 * k * 0.005, rng)
+            if k % 10 == 0 and k >= 20:
+                f.on_cues(
+                    [SkyObservation(t - 50_000_000, "skyline", 0.0, 0.0, 0.002**2, True)], rng
+                )
+        out[vmax] = abs(f.estimate().roll_rad)
+    assert out[25.0] < 0.5e-3
+    assert out[0.0] > 3 * out[25.0]
+
+
 def test_innovation_gate_drops_an_outlier_and_restarts_on_persistent_disagreement():
     rng = np.random.default_rng(0)
     f = Fusion(PfParams(n=300))
