@@ -84,11 +84,11 @@ PARAMS = ParamGroup(
         Param(
             "IMU_VMAX",
             float,
-            25.0,
+            0.0,
             range=(0.0, 200.0),
             units="m/s",
-            doc="vehicle speed bound: in a turn at yaw rate w the IMU's level can be off by "
-            "atan(v*w/g), added to IMU_SIGMA (0: a fixed IMU_SIGMA)",
+            doc="vehicle cruise speed: in a turn at yaw rate w the IMU's level can be off by "
+            "atan(v*w/g), added to IMU_SIGMA (0: a fixed IMU_SIGMA, for hovering rigs)",
         ),
     ],
     name="FusionParams",
