@@ -269,12 +269,18 @@ class VisionProcess:
             self._shm = None
 
     def close(self) -> None:
-        try:
-            self._cmd_w.send(("stop",))
-        except (OSError, ValueError):
-            pass
-        self.proc.join(timeout=2.0)
-        if self.proc.is_alive():
-            self.proc.kill()
-            self.proc.join(timeout=2.0)
+        stop_child(self.proc, self._cmd_w, ("stop",), 2.0)
         self._release_shm()
+
+
+def stop_child(proc, conn, message, join_s: float) -> None:
+    """Ask a child process to stop (`message` on `conn`), wait `join_s`, then kill it: a
+    child that hangs must not keep the parent from exiting."""
+    try:
+        conn.send(message)
+    except (OSError, EOFError, ValueError):
+        pass  # the child is gone already, or the pipe closed
+    proc.join(timeout=join_s)
+    if proc.is_alive():
+        proc.kill()
+        proc.join(timeout=2.0)

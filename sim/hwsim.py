@@ -139,14 +139,9 @@ class PhysicsHandle:
     stats: Any  # shared: [ticks, late ticks, max lateness µs]
 
     def stop(self) -> None:
-        try:
-            self.conn.send("stop")
-        except (OSError, EOFError):
-            pass
-        self.proc.join(timeout=5.0)
-        if self.proc.is_alive():
-            self.proc.kill()
-            self.proc.join(timeout=2.0)
+        from firmware_app.vision_proc import stop_child
+
+        stop_child(self.proc, self.conn, "stop", 5.0)
         if self.ring is not None:
             self.ring.close()
 
