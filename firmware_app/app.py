@@ -31,6 +31,7 @@ from firmware_app.estimation import skyline as sky_mod
 from firmware_app.estimation.geometry import quat_to_euler_zyx, wrap_pi
 from firmware_app.estimation.madgwick import PARAMS as AHRS_PARAMS
 from firmware_app.estimation.madgwick import Madgwick
+from firmware_app.estimation.vel_aid import centripetal_in_body
 from firmware_app.flightlog import FlightLogWriter
 from firmware_app.params import Param, ParamGroup, ParamTable
 from firmware_app.records import (
@@ -306,7 +307,9 @@ class GimbalApp:
         self.params = params
         self.log = log
         self.scheduler = Scheduler(TASKS, timer=timer)
-        self.madgwick = Madgwick()
+        self.madgwick = Madgwick()  # the estimate the gimbal uses (velocity-aided if it can)
+        self.madgwick_raw: Madgwick | None = None  # the thesis's plain Madgwick, once aided
+        self._vel_aided = False
         self.gyro_cal = gcal_mod.GyroCalibrator(params.snapshot("GCAL_"))
         self.controller = GimbalController()
         self.fusion = fusion_mod.Fusion(params.snapshot("PF_"), params.snapshot("FUS_"))
@@ -412,6 +415,8 @@ class GimbalApp:
             return
         a = self.params.snapshot("AHRS_")
         self.madgwick.params = a
+        if self.madgwick_raw is not None:
+            self.madgwick_raw.params = a
         self.controller.set_params(
             ControllerParams.from_snapshots(
                 self.params.snapshot("MNT_"), self.params.snapshot("CTL_")
@@ -548,6 +553,8 @@ class GimbalApp:
         if dt <= 0.0 or dt > 0.5:
             dt = 0.01
             self.madgwick.init_from_accel(np.asarray(s.accel_m_s2))
+            if self.madgwick_raw is not None:
+                self.madgwick_raw.init_from_accel(np.asarray(s.accel_m_s2))
         cal = self.gyro_cal
         if not (cal.done or cal.failed):
             if cal.add(s.t_ns, s.gyro_rad_s, s.accel_m_s2):
@@ -556,18 +563,61 @@ class GimbalApp:
             elif cal.failed:
                 self._message("gyro calibration: never still; offset not removed")
         gyro = np.asarray(s.gyro_rad_s) - cal.bias
-        self.madgwick.update(gyro, np.asarray(s.accel_m_s2), dt)
+        accel = np.asarray(s.accel_m_s2)
+        aided = self._aided_accel(s.t_ns, gyro - self.madgwick.state.gyro_bias, accel)
+        if aided is not None and self.madgwick_raw is None:
+            # From the first velocity on, the plain filter runs beside the aided one, for
+            # the log's IMU-only column (the thesis's Madgwick); until then they are one.
+            self.madgwick_raw = Madgwick(self.madgwick.params)
+            self.madgwick_raw.reset(self.madgwick.state.q.copy())
+        if self.madgwick_raw is not None:
+            self.madgwick_raw.update(gyro, accel, dt)
+        if (aided is not None) != self._vel_aided:
+            self._vel_aided = aided is not None
+            self._message(
+                "IMU level: velocity-aided (autopilot 286)"
+                if self._vel_aided
+                else "IMU level: not velocity-aided (no fresh autopilot velocity)"
+            )
+        if aided is None:
+            self.madgwick.update(gyro, accel, dt)
+        else:
+            self.madgwick.update(gyro, aided, dt, self.madgwick.params.zeta)
+        # The in-flight gyro bias estimate (zero unless it was ever aided) for the filter's
+        # prediction and the rate damping too.
+        gyro = gyro - self.madgwick.state.gyro_bias
         roll, pitch = self.madgwick.roll_pitch()
         yaw = quat_to_euler_zyx(self.madgwick.state.q)[0]
         self.status.last_imu_ns = s.t_ns
-        self.status.imu_estimate = AttitudeEstimate(s.t_ns, "imu", roll, pitch, yaw)
+        src = "imu+vel" if self._vel_aided else "imu"
+        self.status.imu_estimate = AttitudeEstimate(s.t_ns, src, roll, pitch, yaw)
         self._last_gyro = (float(gyro[0]), float(gyro[1]), float(gyro[2]))
         if self.log is not None:
             self.log.write("/imu", s)
-            self.log.write("/estimate/imu", self.status.imu_estimate)
+            if self.madgwick_raw is None:
+                self.log.write("/estimate/imu", self.status.imu_estimate)
+            else:
+                r0, p0 = self.madgwick_raw.roll_pitch()
+                y0 = quat_to_euler_zyx(self.madgwick_raw.state.q)[0]
+                self.log.write("/estimate/imu", AttitudeEstimate(s.t_ns, "imu", r0, p0, y0))
+                self.log.write("/estimate/imu_vel", self.status.imu_estimate)
         if self.vision is not None:
-            self.fusion.on_imu(s.t_ns, self._last_gyro, dt, roll, pitch, yaw, self.rng)
+            self.fusion.on_imu(
+                s.t_ns, self._last_gyro, dt, roll, pitch, yaw, self.rng, self._vel_aided
+            )
         return True
+
+    def _aided_accel(self, t_ns: int, gyro: np.ndarray, accel: np.ndarray) -> np.ndarray | None:
+        """The accelerometer less the turn's centripetal acceleration (vel_aid.py), when
+        the autopilot's velocity and heading are fresh and AHRS_VEL_AID is on; else None."""
+        a = self.madgwick.params
+        if not a.vel_aid or self.mavlink is None or not self.madgwick.state.initialised:
+            return None
+        mot = self.mavlink.vehicle_motion(t_ns, int(a.vel_to * 1e9))
+        if mot is None:
+            return None
+        roll, pitch = self.madgwick.roll_pitch()
+        return accel - centripetal_in_body(mot[0], mot[1], roll, pitch, gyro, mot[2])
 
     def _vision_update(self, now_ns: int) -> None:
         """The vision results released by now into the filter, then its estimate."""
@@ -673,6 +723,7 @@ class GimbalApp:
         if abs(est.roll_rad) < lim and abs(est.pitch_rad) < lim:
             r, p = (est.roll_rad, est.pitch_rad) if self.params.get("CAM_REF_IMU") else (0.0, 0.0)
             trk.set_reference(fit, r, p, self.status.baro_alt_m, est.yaw_rad)
+            self._new_reference("initial", r, p, est.yaw_rad)
             self._message("skyline reference captured")
 
     def _maybe_rereference(self, trk) -> None:
@@ -696,9 +747,19 @@ class GimbalApp:
         att = self.fusion.attitude_at(fit.t_ns) if fit.t_ns is not None else None
         r, p, y = att if att is not None else (fused.roll_rad, fused.pitch_rad, est.yaw_rad)
         trk.set_reference(fit, r, p, self.status.baro_alt_m, y)
+        self._new_reference("heading", r, p, y)
         self._rerefs += 1
         if self._rerefs in (1, 10, 100) or self._rerefs % 1000 == 0:
             self._message(f"skyline re-referenced (#{self._rerefs}) at a new heading")
+
+    def _new_reference(self, why: str, roll: float, pitch: float, yaw: float) -> None:
+        """A skyline reference was taken: the fusion restarts its offset tracking, and the
+        log records it (tools/fusion_replay.py replays the hand-overs from it)."""
+        self.fusion.new_reference()
+        if self.log is not None:
+            rec = {"t_ns": self._tick_t_ns, "why": why, "roll_rad": roll, "pitch_rad": pitch}
+            rec["yaw_rad"] = yaw
+            self.log.write_json("/vision/reference", "SkylineReference", rec, self._tick_t_ns)
 
     def _calibrating(self) -> bool:
         """Servos held at neutral for the boot gyro calibration (see gyro_cal.py)."""

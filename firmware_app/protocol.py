@@ -102,7 +102,14 @@ def run_protocol(
         if kind != "mixed" and (not only or seq in only):
             sequence(kind, seq, full_s)
     if not only or "turning" in only:
-        for label, params in (("turning_fusion", None), ("turning_imu", {"FUS_VISION": 0})):
+        # IMU-only is the thesis's Madgwick (no velocity aiding); the velocity-aided IMU
+        # alone is run too, so the vision's share of the result is visible.
+        runs = (
+            ("turning_fusion", None),
+            ("turning_imu", {"FUS_VISION": 0, "AHRS_VEL_AID": 0}),
+            ("turning_imu_vel", {"FUS_VISION": 0}),
+        )
+        for label, params in runs:
             progress(f"{label}")
             rep = _run(label, "turning", out, 20.0 if short else None, params)
             results["stabilise"][label] = rep["stabilization"]
@@ -139,6 +146,9 @@ def checks(results: dict) -> dict[str, Any]:
             "le_0.3deg": lf <= TURNING_TARGET_RAD,
             "3x_better": li >= 3 * lf,
         }
+        if "turning_imu_vel" in st:
+            iv = st["turning_imu_vel"]
+            c["turning"]["imu_vel_rms_rad"] = max(iv["roll_rms_rad"], iv["pitch_rms_rad"])
     return c
 
 
@@ -181,4 +191,9 @@ def to_markdown(results: dict) -> str:
             f"≤ 0.3° (0.0052): {'yes' if t['le_0.3deg'] else 'NO'}; "
             f"≥ 3× better than IMU-only: {'yes' if t['3x_better'] else 'NO'}.",
         ]
+        if "imu_vel_rms_rad" in t:
+            lines.append(
+                f"The velocity-aided IMU alone (no vision): {t['imu_vel_rms_rad']:.4f}; "
+                "IMU-only above is the thesis's Madgwick, not aided."
+            )
     return "\n".join(lines) + "\n"

@@ -315,6 +315,22 @@ def run_scenario(
     sp = (math.radians(scenario.control.roll_deg), math.radians(scenario.control.pitch_deg))
     app = GimbalApp(board, table, log, mode=scenario.control.mode, setpoint_rad=sp, timer=perf_ns)
     app.config_path = config_path
+    autopilot = ap_link = None
+    if scenario.autopilot.enabled and mavlink is not None:
+        # One parser per link: the virtual flight controller cannot share an external
+        # peer's link. The run goes on without it (IMU level not velocity-aided).
+        app.note("sim: [autopilot] not started: the gimbal's link is the external peer's")
+    elif scenario.autopilot.enabled:
+        from firmware_app.telemetry.links import MemoryTransport
+        from sim.autopilot import VirtualAutopilot
+
+        mavlink, ap_link = MemoryTransport.pair()
+        autopilot = VirtualAutopilot(
+            ap_link,
+            scenario.autopilot,
+            np.random.default_rng([scenario.seed, 286]),
+            gimbal_sysid=int(table.get("SYS_SYSID")),
+        )
     if mavlink is not None:
         if isinstance(mavlink, str):
             from firmware_app.telemetry.links import open_link
@@ -356,6 +372,9 @@ def run_scenario(
             if log is not None and tick % truth_every == 0:
                 log.write("/sim/truth", world.truth_sample())
             world.advance()
+            if autopilot is not None:
+                autopilot.tick(world)
+                ap_link.read(1 << 16)  # what the gimbal sends its autopilot: not used here
             if on_tick is not None:
                 on_tick(tick, app, world)
             if progress is not None and tick % 200 == 0:

@@ -7,6 +7,8 @@
     [vehicle]  altitude_m, speed_m_s, turn_rate_deg_s, turn_period_s, climb_rate_m_s,
                vibration_m_s2, gust_m_s2, coordinated
     [world]    terrain, terrain_seed, clouds, haze, sun_elevation_deg, sun_azimuth_deg, water
+    [autopilot] enabled, rate_hz, vel_noise_m_s, yaw_noise_deg, rate_noise_rad_s, delay_ms (a flight
+               controller on the gimbal's MAVLink link: sim/autopilot.py)
     [control]  mode = "stabilize" | "hold" | "neutral", roll_deg, pitch_deg (setpoint)
     [camera]   enabled, width, height, rate_hz, fovy_deg, exposure_s
     [sensors]  emulator overrides (see sim/devices/*: noise scales, offsets)
@@ -57,6 +59,19 @@ class VehicleConfig:
 
 
 @dataclass(frozen=True)
+class AutopilotConfig:
+    """The vehicle's flight controller, as the gimbal sees it over MAVLink: its EKF's
+    attitude and NED velocity in AUTOPILOT_STATE_FOR_GIMBAL_DEVICE (sim/autopilot.py)."""
+
+    enabled: bool = False
+    rate_hz: int = 50  # PX4 sends 286 at 50 Hz to a gimbal device
+    vel_noise_m_s: float = 0.1  # white noise on each velocity axis (a GNSS-aided EKF)
+    yaw_noise_deg: float = 0.5
+    rate_noise_rad_s: float = 0.002  # on the yaw rate (the EKF's bias-corrected gyro)
+    delay_ms: float = 20.0  # estimate age when it reaches the gimbal
+
+
+@dataclass(frozen=True)
 class ControlConfig:
     mode: str = "stabilize"
     roll_deg: float = 0.0
@@ -91,6 +106,7 @@ class Scenario:
     vehicle: VehicleConfig = VehicleConfig()
     world: WorldConfig = WorldConfig()
     control: ControlConfig = ControlConfig()
+    autopilot: AutopilotConfig = AutopilotConfig()
     camera: CameraConfig = CameraConfig()
     sensors: tuple[tuple[str, Any], ...] = ()
     faults: tuple[Fault, ...] = ()
@@ -106,6 +122,7 @@ _SECTIONS = {
     "vehicle": VehicleConfig,
     "world": WorldConfig,
     "control": ControlConfig,
+    "autopilot": AutopilotConfig,
     "camera": CameraConfig,
 }
 
@@ -176,6 +193,11 @@ def parse_scenario(data: dict[str, Any], where: str = "<scenario>") -> Scenario:
     c = kw.get("control", ControlConfig())
     if c.mode not in ("stabilize", "hold", "neutral", "retract"):
         raise ScenarioError(f"{where} [control]: mode must be stabilize|hold|neutral|retract")
+    ap = kw.get("autopilot", AutopilotConfig())
+    if ap.enabled and not (0 < ap.rate_hz <= 200 and 200 % ap.rate_hz == 0):
+        raise ScenarioError(f"{where} [autopilot]: rate_hz must divide 200")
+    if min(ap.vel_noise_m_s, ap.yaw_noise_deg, ap.rate_noise_rad_s, ap.delay_ms) < 0:
+        raise ScenarioError(f"{where} [autopilot]: noise and delay must be >= 0")
     cam = kw.get("camera", CameraConfig())
     if 200 % cam.rate_hz:
         raise ScenarioError(f"{where} [camera]: rate_hz must divide 200")

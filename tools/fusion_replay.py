@@ -24,13 +24,22 @@ from firmware_app.records import SkyObservation
 
 
 def load(path: str):
+    """The log's IMU samples, IMU level, cues and truth. A velocity-aided run (an
+    autopilot on the link) logs the aided level as /estimate/imu_vel, which is the one
+    the in-loop fusion used."""
     r = read_log(path)
     topics = ("/imu", "/estimate/imu", "/estimate/skyline", "/estimate/ground", "/sim/truth")
-    return [list(iter_records(r, t)) for t in topics]
+    data = [list(iter_records(r, t)) for t in topics]
+    aided = {e["t_ns"]: e for e in iter_records(r, "/estimate/imu_vel")}
+    if aided:
+        data[1] = [aided.get(e["t_ns"], e) for e in data[1]]
+    data.append([e["t_ns"] for e in iter_records(r, "/vision/reference")])
+    return data
 
 
 def replay(data, pf: PfParams | None = None, fu: FusionParams | None = None, lat_ns=60_000_000):
-    imu, est, sky, gnd, tr = data
+    imu, est, sky, gnd, tr = data[:5]
+    refs = list(data[5]) if len(data) > 5 else []
     f = Fusion(pf or PfParams(), fu or FusionParams())
     rng = np.random.default_rng(0)
     cal = GyroCalibrator(GyroCalParams())
@@ -43,7 +52,11 @@ def replay(data, pf: PfParams | None = None, fu: FusionParams | None = None, lat
         g = np.asarray(m["gyro_rad_s"]) - cal.bias
         dt = 0.01 if last is None else (t - last) * 1e-9
         last = t
-        f.on_imu(t, g, dt, e["roll_rad"], e["pitch_rad"], e["yaw_rad"], rng)
+        aided = e.get("source") == "imu+vel"
+        f.on_imu(t, g, dt, e["roll_rad"], e["pitch_rad"], e["yaw_rad"], rng, aided)
+        while refs and refs[0] <= t:
+            refs.pop(0)
+            f.new_reference()
         batch = []
         while ci < len(cues) and cues[ci][0] <= t:
             s = cues[ci][1]

@@ -88,7 +88,18 @@ PARAMS = ParamGroup(
             range=(0.0, 200.0),
             units="m/s",
             doc="vehicle cruise speed: in a turn at yaw rate w the IMU's level can be off by "
-            "atan(v*w/g), added to IMU_SIGMA (0: a fixed IMU_SIGMA, for hovering rigs)",
+            "atan(v*w/g), added to IMU_SIGMA (0: a fixed IMU_SIGMA, for hovering rigs); "
+            "not applied while the IMU level is velocity-aided",
+        ),
+        Param(
+            "REF_TAU",
+            float,
+            3.0,
+            range=(0.0, 600.0),
+            units="s",
+            doc="while the IMU level is velocity-aided (absolute in turns too), the skyline "
+            "reference's offset from it is tracked with this time constant and removed "
+            "(0: off)",
         ),
     ],
     name="FusionParams",
@@ -163,6 +174,10 @@ class Fusion:
         self.rejected = 0
         self.rejected_in_row = 0
         self.restarts = 0
+        self.aided = False
+        self.ref_offset = np.zeros(2)  # skyline reference − aided IMU level (roll, pitch)
+        self.ref_drift = np.zeros(2)  # its rate, rad/s
+        self._ref_offset_ns: int | None = None
 
     def reset(self) -> None:
         self.__init__(self.pf.params, self.params)
@@ -176,9 +191,13 @@ class Fusion:
         imu_pitch: float,
         imu_yaw: float,
         rng: np.random.Generator,
+        aided: bool = False,
     ) -> None:
+        """`aided`: the IMU level is velocity-aided (vel_aid.py), so it is absolute in
+        turns as well and may correct the skyline reference (FUS_REF_TAU)."""
         self.t_ns = t_ns
         self.yaw = imu_yaw
+        self.aided = aided
         # The rotation over (t - dt, t] is that of the mean rate of the interval: the
         # trapezoid of the two samples. Integrating the end sample alone (rectangle) puts
         # the attitude half a sample (5 ms) ahead whenever the rate changes.
@@ -206,6 +225,8 @@ class Fusion:
             if dR is None:
                 continue  # older than the history: drop rather than apply it wrongly
             r, p = carry_to_now(o.roll_rad, o.pitch_rad, self.yaw, dR)
+            if o.cue == "skyline":
+                r, p = self._remove_ref_offset(r, p)
             cues.append((r, p, o.var_rad2))
         cues = self._gate(cues, rng)
         if cues:
@@ -218,13 +239,48 @@ class Fusion:
                 # gravity by atan(v·ω/g) (coordinated turn at speed v, yaw rate ω): the
                 # anchor is that much weaker, or it would pull the chain toward the bank.
                 var = sig * sig
-                if self.params.imu_vmax > 0 and self._last_gyro is not None:
+                if self.params.imu_vmax > 0 and self._last_gyro is not None and not self.aided:
                     wz = abs(float(self._last_gyro[2]))
                     var += math.atan(self.params.imu_vmax * wz / 9.81) ** 2
                 anchor = (self._last_imu[0], self._last_imu[1], var)
             self.pf.update(cues, rng, anchor)
             self.last_cue_ns = self.t_ns
         return cues
+
+    def new_reference(self) -> None:
+        """The skyline took a new reference (at the fused attitude, which already has the
+        offset removed): its offset and drift start again from zero. (Keeping the drift
+        across re-references was tried: the roll part of it changes with the heading, and
+        the turning scenario's roll error grew from 4.8 to 6.0 mrad.)"""
+        self.ref_offset = np.zeros(2)
+        self.ref_drift = np.zeros(2)
+        self._ref_offset_ns = None
+
+    def _remove_ref_offset(self, r: float, p: float) -> tuple[float, float]:
+        """The skyline is relative: its error is its reference's, constant between
+        re-references except for the slow drift of parallax (a skyline a few km away rises
+        as the vehicle flies toward it) and is common to every later observation, so it
+        is not white noise the filter could average. With a velocity-aided IMU level (an
+        absolute one whose error is fast noise) that offset is observable: track the
+        difference skyline − IMU through a first-order low-pass of time constant
+        FUS_REF_TAU and remove it. The result is a complementary filter: the skyline's
+        low noise at high frequency, the IMU's absolute level at low frequency."""
+        tau = self.params.ref_tau
+        if tau > 0 and self.aided and self._last_imu is not None:
+            if self._ref_offset_ns is not None:
+                # A critically damped second-order tracker (natural frequency 1/tau): it
+                # follows the parallax's ramp without the lag rate·tau of a low-pass.
+                dt = min((self.t_ns - self._ref_offset_ns) * 1e-9, tau)
+                wn = 1.0 / tau
+                d = np.array([r - self._last_imu[0], p - self._last_imu[1]])
+                self.ref_offset = self.ref_offset + self.ref_drift * dt
+                e = d - self.ref_offset
+                self.ref_offset = self.ref_offset + 2.0 * wn * dt * e
+                self.ref_drift = self.ref_drift + wn * wn * dt * e
+            self._ref_offset_ns = self.t_ns
+        # Without aiding the last offset stays (frozen): it is still the best guess of the
+        # reference's error, and dropping it would step the estimate.
+        return r - float(self.ref_offset[0]), p - float(self.ref_offset[1])
 
     def _gate(self, cues: list, rng: np.random.Generator) -> list:
         """Innovation gate: a cue far outside what the gyro-carried estimate allows is an

@@ -35,6 +35,33 @@ PARAMS = ParamGroup(
             units="m/s/s",
             doc="skip the accel correction when the accel norm is off g by more (0: never)",
         ),
+        Param(
+            "VEL_AID",
+            int,
+            1,
+            range=(0, 1),
+            units="",
+            doc="remove the turn's centripetal acceleration from the accelerometer, from the "
+            "autopilot's velocity (MAVLink 286) while it is fresh (estimation/vel_aid.py)",
+        ),
+        Param(
+            "VEL_TO",
+            float,
+            0.5,
+            range=(0.05, 5.0),
+            units="s",
+            doc="the autopilot's velocity is stale after this long: no aiding",
+        ),
+        Param(
+            "ZETA",
+            float,
+            0.003,
+            range=(0.0, 0.1),
+            units="rad/s",
+            doc="gyro bias drift gain (Madgwick 2010, eq. 47-48), used while the level is "
+            "velocity-aided: the boot calibration needs a still vehicle, a flying one gets "
+            "its gyro offset estimated here instead (0: off)",
+        ),
     ],
 )
 
@@ -49,6 +76,7 @@ class MadgwickState:
     q: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
     initialised: bool = False
     updates: int = 0
+    gyro_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))  # rad/s, body
 
 
 class Madgwick:
@@ -71,9 +99,17 @@ class Madgwick:
         self.state.q = rotmat_to_quat(rotation_between(a, np.array([0.0, 0.0, 1.0])))
         self.state.initialised = True
 
-    def update(self, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray, dt_s: float) -> np.ndarray:
-        """One step; returns q_world_body (w, x, y, z). Non-finite inputs are skipped."""
-        gx, gy, gz = (float(v) for v in gyro_rad_s)
+    def update(
+        self, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray, dt_s: float, zeta: float = 0.0
+    ) -> np.ndarray:
+        """One step; returns q_world_body (w, x, y, z). Non-finite inputs are skipped.
+
+        `zeta` > 0 estimates the gyro bias as Madgwick (2010) §3.4 does: the accelerometer's
+        normalised correction ŝ, as a body rate ω_ε = 2 q̂* ⊗ ŝ, is integrated into the bias,
+        ω_b += ζ ω_ε dt (it applies from the next sample). The bias stays in
+        `state.gyro_bias` and is removed from every later sample, ζ or not."""
+        b = self.state.gyro_bias
+        gx, gy, gz = (float(v) - float(bi) for v, bi in zip(gyro_rad_s, b))
         ax, ay, az = (float(v) for v in accel_m_s2)
         if not all(math.isfinite(v) for v in (gx, gy, gz, ax, ay, az, dt_s)) or dt_s <= 0.0:
             return self.state.q
@@ -98,6 +134,13 @@ class Madgwick:
             s2 = -2.0 * q0 * f0 + 2.0 * q3 * f1 - 4.0 * q2 * f2
             s3 = 2.0 * q1 * f0 + 2.0 * q2 * f1
             ns = math.sqrt(s0 * s0 + s1 * s1 + s2 * s2 + s3 * s3)
+            if ns > 1e-12 and zeta > 0.0:
+                # ω_ε = 2 q̂* ⊗ ŝ (vector part); q̂* = (q0, −q1, −q2, −q3)
+                k = 2.0 * zeta * dt_s / ns
+                ex = q0 * s1 - s0 * q1 - (q2 * s3 - q3 * s2)
+                ey = q0 * s2 - s0 * q2 - (q3 * s1 - q1 * s3)
+                ez = q0 * s3 - s0 * q3 - (q1 * s2 - q2 * s1)
+                self.state.gyro_bias = b + k * np.array([ex, ey, ez])
             if ns > 1e-12:
                 b = self.params.beta / ns
                 qd0 -= b * s0

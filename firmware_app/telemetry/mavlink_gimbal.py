@@ -48,6 +48,7 @@ import numpy as np
 from firmware_app.estimation.geometry import (
     euler_zyx_to_quat,
     euler_zyx_to_rotmat,
+    ned_to_enu,
     quat_to_euler_zyx,
     roll_pitch_from_up,
     rot_x,
@@ -67,6 +68,7 @@ except ImportError as e:  # pragma: no cover - packaging error
     raise ImportError("firmware_app.telemetry needs pymavlink >= 2.4.40") from e
 
 COMP_ID = mavlink.MAV_COMP_ID_GIMBAL  # 154
+VEL_MAX_M_S = 150.0  # a 286 velocity faster than this is a corrupt field
 VENDOR = b"skyline-gimbal"
 MODEL = b"SG-2AX Dynamixel"
 FW_VERSION = (0 << 24) | (0 << 16) | (1 << 8) | 0  # dev.patch.minor.major = 0.1.0
@@ -202,6 +204,9 @@ class VehicleState:
     source: str = ""
     estimator_status: int = 0
     landed_state: int = 0
+    v_ned: np.ndarray | None = None  # m/s, from 286; None when it sent NaN (unknown)
+    v_t_ns: int = -(1 << 62)
+    wz_ned: float | None = None  # yaw rate (NED z, rad/s) from 286's angular_velocity_z
 
 
 @dataclass
@@ -495,6 +500,33 @@ class MavlinkGimbal:
             self._set_vehicle(q, "286", m.estimator_status, m.landed_state)
         else:
             self.counters.rx_invalid_fields += 1
+            return
+        # Velocity: NaN is the spec's "unknown"; beyond any airframe's speed is a bad field.
+        # Velocity without heading is of no use (the aiding rotates it into the camera).
+        v = np.array((m.vx, m.vy, m.vz), dtype=float)
+        if np.all(np.isfinite(v)) and float(np.linalg.norm(v)) < VEL_MAX_M_S:
+            self.vehicle.v_ned, self.vehicle.v_t_ns = v, self._t_ns
+        elif not np.all(np.isnan(v)):
+            self.counters.rx_invalid_fields += 1
+        # angular_velocity_z is a MAVLink 2 extension: a sender that predates it leaves it
+        # zero-filled, so exactly 0.0 counts as unknown like NaN (a real rate never is).
+        wz = float(getattr(m, "angular_velocity_z", math.nan))
+        self.vehicle.wz_ned = wz if math.isfinite(wz) and wz != 0.0 and abs(wz) < 10.0 else None
+
+    def vehicle_motion(
+        self, now_ns: int, max_age_ns: int
+    ) -> tuple[np.ndarray, float, float | None] | None:
+        """(velocity ENU m/s, vehicle heading ENU rad, yaw rate ENU rad/s or None) from
+        the autopilot's last 286, if it was received less than max_age_ns before now_ns
+        with an attitude and a velocity; else None."""
+        v = self.vehicle
+        if v.v_ned is None or v.q_ned is None or not v.source.startswith("286"):
+            return None
+        if now_ns - v.v_t_ns > max_age_ns or now_ns - v.t_ns > max_age_ns:
+            return None
+        yaw_ned = quat_to_euler_zyx(v.q_ned)[0]
+        wz = -v.wz_ned if v.wz_ned is not None else None  # NED z is down
+        return ned_to_enu(v.v_ned), wrap_pi(math.pi / 2 - yaw_ned), wz
 
     def _on_attitude(self, m: Any, src: tuple[int, int]) -> None:
         if self.autopilot is not None and src != self.autopilot:

@@ -1,0 +1,158 @@
+"""Velocity aiding of the IMU level (issue 5, the `turning` scenario): the centripetal
+acceleration from the autopilot's velocity, the skyline reference-offset tracker, the
+286 velocity fields, and the virtual autopilot in the HIL loop."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from firmware_app.estimation.fusion import Fusion, FusionParams
+from firmware_app.estimation.geometry import euler_zyx_to_rotmat, roll_pitch_from_up
+from firmware_app.estimation.vel_aid import centripetal_in_body
+from firmware_app.records import SkyObservation
+
+G = 9.80665
+
+
+@pytest.mark.parametrize("heading", [0.0, 1.0, -2.5])
+@pytest.mark.parametrize("gimbal_pitch", [0.0, -0.4])
+def test_aided_accelerometer_reads_gravity_in_a_coordinated_turn(heading, gimbal_pitch):
+    """A vehicle at 25 m/s turning left at 0.14 rad/s: the accelerometer of a camera held
+    at (roll 0.02, pitch) reads gravity plus the centripetal acceleration, whose apparent
+    vertical is ~19° off; less `centripetal_in_body` it is gravity again."""
+    v, w = 25.0, 0.14
+    roll, pitch = 0.02, gimbal_pitch
+    R = euler_zyx_to_rotmat(heading, pitch, roll)  # body → ENU
+    v_enu = v * np.array([math.cos(heading), math.sin(heading), 0.0])
+    a_world = w * np.array([-v_enu[1], v_enu[0], 0.0])  # ω ẑ × v
+    accel = R.T @ (a_world + [0.0, 0.0, G])
+    gyro = R.T @ np.array([0.0, 0.0, w])
+    raw = roll_pitch_from_up(accel)
+    assert abs(raw[0] - roll) + abs(raw[1] - pitch) > 0.2  # the bank fools a plain AHRS
+    for yaw_rate in (None, w):  # from our gyro, or the autopilot's
+        aided = accel - centripetal_in_body(v_enu, heading, roll, pitch, gyro, yaw_rate)
+        r, p = roll_pitch_from_up(aided)
+        assert r == pytest.approx(roll, abs=1e-9) and p == pytest.approx(pitch, abs=1e-9)
+
+
+def _run_fusion(aided: bool, offset=(0.05, -0.03), drift=(0.0, 0.002), seconds=30.0):
+    """A level, still camera: the skyline says level + a reference offset that drifts
+    (parallax); the IMU says level with 9 mrad of white noise."""
+    f = Fusion(params=FusionParams(ref_tau=2.0))
+    rng = np.random.default_rng(1)
+    noise = np.random.default_rng(2)
+    t = 0
+    for k in range(int(seconds * 100)):
+        t = k * 10_000_000
+        ir, ip = noise.normal(0, 0.009, 2)
+        f.on_imu(t, (0.0, 0.0, 0.0), 0.01, ir, ip, 0.0, rng, aided)
+        if k % 5 == 4:
+            s = t * 1e-9
+            o = SkyObservation(
+                t, "skyline", offset[0] + drift[0] * s, offset[1] + drift[1] * s, 1e-6, True
+            )
+            f.on_cues([o], rng)
+    return f.estimate()
+
+
+def test_reference_offset_is_removed_only_when_the_imu_level_is_aided():
+    est = _run_fusion(aided=True)
+    assert abs(est.roll_rad) < 0.006 and abs(est.pitch_rad) < 0.006
+    plain = _run_fusion(aided=False)  # a hovering rig: the skyline reference is trusted
+    assert plain.roll_rad == pytest.approx(0.05, abs=0.01)
+    assert plain.pitch_rad == pytest.approx(-0.03 + 0.002 * 30, abs=0.01)
+
+
+def test_new_reference_restarts_the_offset():
+    f = Fusion(params=FusionParams(ref_tau=2.0))
+    f.ref_offset[:] = (0.1, 0.1)
+    f.ref_drift[:] = (0.01, 0.01)
+    f.new_reference()
+    assert not f.ref_offset.any() and not f.ref_drift.any()
+
+
+def test_turning_with_the_virtual_autopilot_aids_the_imu_level(tmp_path):
+    """HIL, `turning` without the camera: the autopilot's 286 reaches the gimbal over
+    MAVLink, the level is velocity-aided, and its error stays small where the plain
+    Madgwick (still logged as the IMU-only column) takes the bank for the vertical."""
+    from firmware_app.flightlog import iter_records, read_log
+    from sim.hil import run_scenario
+    from sim.scenario import load_scenario
+
+    log = tmp_path / "t.mcap"
+    summ = run_scenario(load_scenario("turning"), None, log, duration_s=12.0, camera=False)
+    assert "IMU level: velocity-aided (autopilot 286)" in summ.notes
+    r = read_log(log)
+    tr = list(iter_records(r, "/sim/truth"))
+    tt = np.array([x["t_ns"] for x in tr])
+    truth = np.array([x["cam_roll_rad"] for x in tr])
+
+    def roll_err(topic):
+        e = [x for x in iter_records(r, topic) if x["t_ns"] > 6e9]
+        t = np.array([x["t_ns"] for x in e])
+        return float(np.max(np.abs(np.array([x["roll_rad"] for x in e]) - np.interp(t, tt, truth))))
+
+    assert roll_err("/estimate/imu") > 0.15  # the thesis's Madgwick, fooled by the bank
+    assert roll_err("/estimate/imu_vel") < 0.03
+
+
+def test_autopilot_velocity_fields(tmp_path):
+    """286 velocity: NaN is 'unknown' (no aiding, not an error); an impossible speed is a
+    bad field; a good one gives the ENU velocity, heading and yaw rate; an old one none."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from firmware_app.telemetry.mavlink_gimbal import COMP_ID
+    from tests.telemetry.test_mavlink_protocol import Peer, run
+
+    p = Peer(sysid=1, compid=1)
+    q_east = [math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)]  # FRD yaw 90°: east
+    got = {}
+
+    def send(v, wz=0.0):
+        return lambda app, w: p.send(
+            p.mav.autopilot_state_for_gimbal_device_encode(
+                1, COMP_ID, w.t_ns // 1000, q_east, 0, *v, 0, 0.0, 0, 0, wz
+            )
+        )
+
+    def snap(key):
+        return lambda app, w: got.update(
+            {
+                key: (
+                    app.mavlink.vehicle_motion(w.t_ns, 500_000_000),
+                    app.mavlink.counters.rx_invalid_fields,
+                )
+            }
+        )
+
+    p.at(40, send((math.nan, math.nan, math.nan)))
+    p.at(60, snap("nan"))
+    p.at(80, send((1e4, 0.0, 0.0)))
+    p.at(100, snap("huge"))
+    p.at(120, send((0.0, 20.0, -1.0)))  # NED: east at 20 m/s, climbing 1 m/s
+    p.at(140, snap("good"))
+    p.at(160, send((0.0, 20.0, -1.0), wz=0.1))  # yawing right at 0.1 rad/s
+    p.at(180, snap("rate"))
+    p.at(195, lambda app, w: got.update(stale=app.mavlink.vehicle_motion(w.t_ns, 100_000_000)))
+    run(p, 1.0)
+    assert got["nan"] == (None, 0)
+    assert got["huge"] == (None, 1)
+    (v, heading, wz), bad = got["good"]
+    assert bad == 1
+    assert v == pytest.approx([20.0, 0.0, 1.0]) and heading == pytest.approx(0.0, abs=1e-6)
+    assert wz is None  # zero-filled extension (an older autopilot): our gyro's rate is used
+    assert got["rate"][0][2] == pytest.approx(-0.1)  # ENU: yawing right is negative
+    assert got["stale"] is None  # older than the timeout (AHRS_VEL_TO): no aiding
+    assert mavlink.MAVLINK_MSG_ID_AUTOPILOT_STATE_FOR_GIMBAL_DEVICE == 286
+
+
+def test_autopilot_section_is_validated():
+    from sim.scenario import ScenarioError, parse_scenario
+
+    with pytest.raises(ScenarioError, match="rate_hz must divide 200"):
+        parse_scenario({"autopilot": {"enabled": True, "rate_hz": 30}})
+    with pytest.raises(ScenarioError, match="unknown key"):
+        parse_scenario({"autopilot": {"enabeld": True}})
