@@ -755,7 +755,7 @@ class GimbalApp:
     def _new_reference(self, why: str, roll: float, pitch: float, yaw: float) -> None:
         """A skyline reference was taken: the fusion restarts its offset tracking, and the
         log records it (tools/fusion_replay.py replays the hand-overs from it)."""
-        self.fusion.new_reference()
+        self.fusion.new_reference(chained=why != "initial")
         if self.log is not None:
             rec = {"t_ns": self._tick_t_ns, "why": why, "roll_rad": roll, "pitch_rad": pitch}
             rec["yaw_rad"] = yaw

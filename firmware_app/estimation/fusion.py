@@ -101,6 +101,17 @@ PARAMS = ParamGroup(
             "reference's offset from it is tracked with this time constant and removed "
             "(0: off)",
         ),
+        Param(
+            "CHAIN_TAU",
+            float,
+            20.0,
+            range=(0.0, 3600.0),
+            units="s",
+            doc="without velocity aiding: once the skyline has been re-referenced (a chain "
+            "of hand-overs, no longer the static level start) track its offset from the "
+            "IMU level with this time constant (0: off; a hovering rig's IMU level is "
+            "absolute but noisy, so this is slow)",
+        ),
     ],
     name="FusionParams",
 )
@@ -177,6 +188,7 @@ class Fusion:
         self.aided = False
         self.ref_offset = np.zeros(2)  # skyline reference − aided IMU level (roll, pitch)
         self.ref_drift = np.zeros(2)  # its rate, rad/s
+        self.ref_chained = False  # the reference is a hand-over, not the level start
         self._ref_offset_ns: int | None = None
 
     def reset(self) -> None:
@@ -247,7 +259,7 @@ class Fusion:
             self.last_cue_ns = self.t_ns
         return cues
 
-    def new_reference(self) -> None:
+    def new_reference(self, chained: bool = False) -> None:
         """The skyline took a new reference (at the fused attitude, which already has the
         offset removed): its offset and drift start again from zero. (Keeping the drift
         across re-references was tried: the roll part of it changes with the heading, and
@@ -255,6 +267,7 @@ class Fusion:
         self.ref_offset = np.zeros(2)
         self.ref_drift = np.zeros(2)
         self._ref_offset_ns = None
+        self.ref_chained = chained
 
     def _remove_ref_offset(self, r: float, p: float) -> tuple[float, float]:
         """The skyline is relative: its error is its reference's, constant between
@@ -264,9 +277,18 @@ class Fusion:
         absolute one whose error is fast noise) that offset is observable: track the
         difference skyline − IMU through a first-order low-pass of time constant
         FUS_REF_TAU and remove it. The result is a complementary filter: the skyline's
-        low noise at high frequency, the IMU's absolute level at low frequency."""
-        tau = self.params.ref_tau
-        if tau > 0 and self.aided and self._last_imu is not None:
+        low noise at high frequency, the IMU's absolute level at low frequency.
+
+        Without aiding the IMU level is absolute only on average (vehicle accelerations),
+        and the first reference, taken static and level, is better than it: nothing is
+        tracked until the skyline has been handed over at a new heading; from then on a
+        chain of references has no better anchor, and FUS_CHAIN_TAU (slow) applies
+        (mixed_test01, a hovering rig that yaws: fusion 0.0240 → 0.0065 rad)."""
+        if self.aided:
+            tau = self.params.ref_tau
+        else:
+            tau = self.params.chain_tau if self.ref_chained else 0.0
+        if tau > 0 and self._last_imu is not None:
             if self._ref_offset_ns is not None:
                 # A critically damped second-order tracker (natural frequency 1/tau): it
                 # follows the parallax's ramp without the lag rate·tau of a low-pass.

@@ -38,10 +38,11 @@ def test_aided_accelerometer_reads_gravity_in_a_coordinated_turn(heading, gimbal
         assert r == pytest.approx(roll, abs=1e-9) and p == pytest.approx(pitch, abs=1e-9)
 
 
-def _run_fusion(aided: bool, offset=(0.05, -0.03), drift=(0.0, 0.002), seconds=30.0):
+def _run_fusion(aided: bool, offset=(0.05, -0.03), drift=(0.0, 0.002), seconds=30.0, chained=False):
     """A level, still camera: the skyline says level + a reference offset that drifts
     (parallax); the IMU says level with 9 mrad of white noise."""
-    f = Fusion(params=FusionParams(ref_tau=2.0))
+    f = Fusion(params=FusionParams(ref_tau=2.0, chain_tau=20.0))
+    f.new_reference(chained=chained)
     rng = np.random.default_rng(1)
     noise = np.random.default_rng(2)
     t = 0
@@ -61,9 +62,12 @@ def _run_fusion(aided: bool, offset=(0.05, -0.03), drift=(0.0, 0.002), seconds=3
 def test_reference_offset_is_removed_only_when_the_imu_level_is_aided():
     est = _run_fusion(aided=True)
     assert abs(est.roll_rad) < 0.006 and abs(est.pitch_rad) < 0.006
-    plain = _run_fusion(aided=False)  # a hovering rig: the skyline reference is trusted
+    plain = _run_fusion(aided=False)  # a hovering rig: the level start is trusted
     assert plain.roll_rad == pytest.approx(0.05, abs=0.01)
     assert plain.pitch_rad == pytest.approx(-0.03 + 0.002 * 30, abs=0.01)
+    # ... but a chain of hand-overs is pulled to the IMU level, slowly (FUS_CHAIN_TAU)
+    chain = _run_fusion(aided=False, drift=(0.0, 0.0), seconds=120.0, chained=True)
+    assert abs(chain.roll_rad) < 0.01 and abs(chain.pitch_rad) < 0.01
 
 
 def test_new_reference_restarts_the_offset():
@@ -156,3 +160,20 @@ def test_autopilot_section_is_validated():
         parse_scenario({"autopilot": {"enabled": True, "rate_hz": 30}})
     with pytest.raises(ScenarioError, match="unknown key"):
         parse_scenario({"autopilot": {"enabeld": True}})
+
+
+def test_losing_the_autopilot_falls_back_and_says_so(tmp_path):
+    """The link to the autopilot goes silent for 2 s mid-turn (the `mavlink_loss` fault):
+    the level stops being aided after AHRS_VEL_TO, says so, and is aided again once 286
+    arrives; the run goes on."""
+    from sim.hil import run_scenario
+    from sim.scenario import Fault, load_scenario
+
+    sc = load_scenario("turning").with_overrides(faults=(Fault(6.0, "mavlink_loss", 2.0),))
+    summ = run_scenario(sc, None, tmp_path / "t.mcap", duration_s=10.0, camera=False)
+    notes = summ.notes
+    on = "IMU level: velocity-aided (autopilot 286)"
+    off = "IMU level: not velocity-aided (no fresh autopilot velocity)"
+    assert off in notes and notes.index(on) < notes.index(off)
+    assert on in notes[notes.index(off) :]
+    assert summ.ticks >= 1900
