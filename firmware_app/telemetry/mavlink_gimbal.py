@@ -204,9 +204,10 @@ class VehicleState:
     source: str = ""
     estimator_status: int = 0
     landed_state: int = 0
-    v_ned: np.ndarray | None = None  # m/s, from 286; None when it sent NaN (unknown)
-    v_t_ns: int = -(1 << 62)
-    wz_ned: float | None = None  # yaw rate (NED z, rad/s) from 286's angular_velocity_z
+    # From the last 286 with a velocity: (velocity ENU m/s, heading ENU rad, yaw rate ENU
+    # rad/s or None), for the IMU's velocity aiding; None when it sent NaN (unknown).
+    motion: tuple[np.ndarray, float, float | None] | None = None
+    motion_t_ns: int = -(1 << 62)
 
 
 @dataclass
@@ -504,14 +505,18 @@ class MavlinkGimbal:
         # Velocity: NaN is the spec's "unknown"; beyond any airframe's speed is a bad field.
         # Velocity without heading is of no use (the aiding rotates it into the camera).
         v = np.array((m.vx, m.vy, m.vz), dtype=float)
-        if np.all(np.isfinite(v)) and float(np.linalg.norm(v)) < VEL_MAX_M_S:
-            self.vehicle.v_ned, self.vehicle.v_t_ns = v, self._t_ns
-        elif not np.all(np.isnan(v)):
-            self.counters.rx_invalid_fields += 1
+        if not (np.all(np.isfinite(v)) and float(np.linalg.norm(v)) < VEL_MAX_M_S):
+            if not np.all(np.isnan(v)):
+                self.counters.rx_invalid_fields += 1
+            self.vehicle.motion = None
+            return
         # angular_velocity_z is a MAVLink 2 extension: a sender that predates it leaves it
         # zero-filled, so exactly 0.0 counts as unknown like NaN (a real rate never is).
         wz = float(getattr(m, "angular_velocity_z", math.nan))
-        self.vehicle.wz_ned = wz if math.isfinite(wz) and wz != 0.0 and abs(wz) < 10.0 else None
+        wz_enu = -wz if math.isfinite(wz) and wz != 0.0 and abs(wz) < 10.0 else None
+        heading = wrap_pi(math.pi / 2 - quat_to_euler_zyx(self.vehicle.q_ned)[0])
+        self.vehicle.motion = (ned_to_enu(v), heading, wz_enu)
+        self.vehicle.motion_t_ns = self._t_ns
 
     def vehicle_motion(
         self, now_ns: int, max_age_ns: int
@@ -520,13 +525,9 @@ class MavlinkGimbal:
         the autopilot's last 286, if it was received less than max_age_ns before now_ns
         with an attitude and a velocity; else None."""
         v = self.vehicle
-        if v.v_ned is None or v.q_ned is None or not v.source.startswith("286"):
+        if v.motion is None or now_ns - v.motion_t_ns > max_age_ns:
             return None
-        if now_ns - v.v_t_ns > max_age_ns or now_ns - v.t_ns > max_age_ns:
-            return None
-        yaw_ned = quat_to_euler_zyx(v.q_ned)[0]
-        wz = -v.wz_ned if v.wz_ned is not None else None  # NED z is down
-        return ned_to_enu(v.v_ned), wrap_pi(math.pi / 2 - yaw_ned), wz
+        return v.motion
 
     def _on_attitude(self, m: Any, src: tuple[int, int]) -> None:
         if self.autopilot is not None and src != self.autopilot:
