@@ -33,7 +33,7 @@ def load(path: str):
     aided = {e["t_ns"]: e for e in iter_records(r, "/estimate/imu_vel")}
     if aided:
         data[1] = [aided.get(e["t_ns"], e) for e in data[1]]
-    data.append([e["t_ns"] for e in iter_records(r, "/vision/reference")])
+    data.append([(e["t_ns"], e["why"]) for e in iter_records(r, "/vision/reference")])
     return data
 
 
@@ -54,9 +54,8 @@ def replay(data, pf: PfParams | None = None, fu: FusionParams | None = None, lat
         last = t
         aided = e.get("source") == "imu+vel"
         f.on_imu(t, g, dt, e["roll_rad"], e["pitch_rad"], e["yaw_rad"], rng, aided)
-        while refs and refs[0] <= t:
-            refs.pop(0)
-            f.new_reference()
+        while refs and refs[0][0] <= t:
+            f.new_reference(chained=refs.pop(0)[1] != "initial")
         batch = []
         while ci < len(cues) and cues[ci][0] <= t:
             s = cues[ci][1]
