@@ -7,7 +7,8 @@ link that sends what PX4 sends a gimbal device (gimbal protocol v2).
   `q_estimated_delay_us` / `v_estimated_delay_us`.
 
 The EKF is modelled as the truth (the vehicle joints' reference motion and the vehicle
-body's attitude), delayed by `delay_ms` and with white noise on velocity and heading. It
+body's attitude), delayed by `delay_ms`, with white noise on velocity, heading and yaw
+rate. It
 runs in lockstep in sim time, so a run stays deterministic for its (scenario, seed).
 Only the gimbal's velocity aiding (AHRS_VEL_AID) uses what it sends; see
 firmware_app/estimation/vel_aid.py.
@@ -57,6 +58,7 @@ class VirtualAutopilot:
 
     def _send(self, msg) -> None:
         self.link.write(msg.pack(self.mav))
+        self.mav.seq = (self.mav.seq + 1) % 256  # pack() does not count, as send() would
 
     def tick(self, world) -> None:
         t_ns = world.t_ns

@@ -275,9 +275,10 @@ class Fusion:
         as the vehicle flies toward it) and is common to every later observation, so it
         is not white noise the filter could average. With a velocity-aided IMU level (an
         absolute one whose error is fast noise) that offset is observable: track the
-        difference skyline − IMU through a first-order low-pass of time constant
-        FUS_REF_TAU and remove it. The result is a complementary filter: the skyline's
-        low noise at high frequency, the IMU's absolute level at low frequency.
+        difference skyline − IMU through a critically damped second-order loop of time
+        constant FUS_REF_TAU (second order, so the parallax ramp has no lag) and remove it.
+        The result is a complementary filter: the skyline's low noise at high frequency,
+        the IMU's absolute level at low frequency.
 
         Without aiding the IMU level is absolute only on average (vehicle accelerations),
         and the first reference, taken static and level, is better than it: nothing is
