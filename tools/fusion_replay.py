@@ -10,6 +10,7 @@ Prints the fused roll and pitch RMSE (rad) against the simulator's truth.
 
 from __future__ import annotations
 
+import bisect
 import math
 import sys
 from dataclasses import replace
@@ -33,18 +34,29 @@ def load(path: str):
     aided = {e["t_ns"]: e for e in iter_records(r, "/estimate/imu_vel")}
     if aided:
         data[1] = [aided.get(e["t_ns"], e) for e in data[1]]
-    data.append([(e["t_ns"], e["why"]) for e in iter_records(r, "/vision/reference")])
+    fits = [e["t_ns"] for e in iter_records(r, "/vision/line") if e.get("m") is not None]
+    data.append(sorted(fits))
+    refs = iter_records(r, "/vision/reference")
+    data.append([(e["t_ns"], e["why"], e.get("roll_rad"), e.get("pitch_rad")) for e in refs])
     return data
 
 
 def replay(data, pf: PfParams | None = None, fu: FusionParams | None = None, lat_ns=60_000_000):
     imu, est, sky, gnd, tr = data[:5]
-    refs = list(data[5]) if len(data) > 5 else []
+    fit_ns = data[5] if len(data) > 6 else []
+    refs = list(data[6]) if len(data) > 6 else []
     f = Fusion(pf or PfParams(), fu or FusionParams())
     rng = np.random.default_rng(0)
     cal = GyroCalibrator(GyroCalParams())
     cues = sorted(((s["t_ns"] + lat_ns, s) for s in sky + gnd), key=lambda x: x[0])
     ci, last, out = 0, None, []
+    # A hand-over took the in-loop fused attitude at the last fitted frame (/vision/line)
+    # as the new reference, for the frames from then on; the replay takes its own, and
+    # those frames' skyline cues, which are the reference plus the change the skyline
+    # measured (thesis eqs. 1-4: additive), move by the difference. So a change of the
+    # filter is felt in the chain as it would be in the loop. (Logs without the reference
+    # attitude replay the hand-overs as logged.)
+    shifts: list[tuple[int, float, float]] = [(-1, 0.0, 0.0)]  # (from frame t_ns, roll, pitch)
     for m, e in zip(imu, est):
         t = m["t_ns"]
         if not cal.done and not cal.failed:
@@ -55,14 +67,29 @@ def replay(data, pf: PfParams | None = None, fu: FusionParams | None = None, lat
         aided = e.get("source") == "imu+vel"
         f.on_imu(t, g, dt, e["roll_rad"], e["pitch_rad"], e["yaw_rad"], rng, aided)
         while refs and refs[0][0] <= t:
-            f.new_reference(chained=refs.pop(0)[1] != "initial")
+            t_ref, why, ref_r, ref_p = refs.pop(0)
+            k = bisect.bisect_left(fit_ns, t_ref) - 1  # the last fitted frame before it
+            att = f.attitude_at(fit_ns[k]) if k >= 0 else None
+            if why == "initial":
+                shifts.append((t_ref, 0.0, 0.0))
+            elif att is not None and ref_r is not None:
+                shifts.append((t_ref, att[0] - ref_r, att[1] - ref_p))
+            f.new_reference(chained=why != "initial")
         batch = []
         while ci < len(cues) and cues[ci][0] <= t:
             s = cues[ci][1]
             ci += 1
+            dr = dp = 0.0
+            if s["source"] == "skyline":
+                _, dr, dp = next(x for x in reversed(shifts) if x[0] <= s["t_ns"])
             batch.append(
                 SkyObservation(
-                    s["t_ns"], s["source"], s["roll_rad"], s["pitch_rad"], s["var_rad2"], True
+                    s["t_ns"],
+                    s["source"],
+                    s["roll_rad"] + dr,
+                    s["pitch_rad"] + dp,
+                    s["var_rad2"],
+                    True,
                 )
             )
         if batch:
