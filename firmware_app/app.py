@@ -28,7 +28,7 @@ from firmware_app.estimation import gyro_cal as gcal_mod
 from firmware_app.estimation import particle_filter as pf_mod
 from firmware_app.estimation import segmenter as seg_mod
 from firmware_app.estimation import skyline as sky_mod
-from firmware_app.estimation.geometry import quat_to_euler_zyx, wrap_pi
+from firmware_app.estimation.geometry import quat_to_euler_zyx
 from firmware_app.estimation.madgwick import PARAMS as AHRS_PARAMS
 from firmware_app.estimation.madgwick import Madgwick
 from firmware_app.estimation.vel_aid import centripetal_in_body
@@ -727,7 +727,8 @@ class GimbalApp:
             self._message("skyline reference captured")
 
     def _maybe_rereference(self, trk) -> None:
-        """The heading has left the reference's skyline (SKY_MAX_YAW): take this skyline as
+        """The view has turned from the reference skyline by more than SKY_MAX_YAW (as the
+        registration measures it, skyline.heading_since_reference): take this skyline as
         the new reference, at the fused attitude (which the old reference and the IMU
         kept accurate until now). Each hand-over adds the fused error of that moment; the
         IMU's absolute level in the filter (FUS_IMU_SIGMA) keeps the chain from drifting."""
@@ -737,8 +738,8 @@ class GimbalApp:
             return
         if st.ref_yaw is None:
             return
-        dyaw = abs(wrap_pi(est.yaw_rad - st.ref_yaw))
-        if dyaw <= self.params.get("SKY_MAX_YAW"):
+        dyaw = sky_mod.heading_since_reference(st, est.yaw_rad)
+        if dyaw is None or abs(dyaw) <= self.params.get("SKY_MAX_YAW"):
             return
         fit = st.frame_fit
         # The fit is of a frame captured a vision latency ago: the reference takes the

@@ -39,6 +39,8 @@ class TrackerMirror:
     last_fit: Any = None
     frame_fit: Any = None
     ref_yaw: float | None = None
+    psi: float | None = None
+    psi_yaw: float | None = None
 
 
 class _TrackerProxy:
@@ -51,6 +53,8 @@ class _TrackerProxy:
         # until the child confirms it, the app must not capture it again
         self.state.ref = ("pending",)
         self.state.ref_yaw = yaw_rad
+        self.state.psi = 0.0 if yaw_rad is not None else None
+        self.state.psi_yaw = yaw_rad
 
 
 class _PipelineProxy:
@@ -124,7 +128,7 @@ def _mirror(pipe) -> TrackerMirror:
     if t is None:
         return TrackerMirror()
     s = t.state
-    return TrackerMirror(s.ref, s.last_fit, s.frame_fit, s.ref_yaw)
+    return TrackerMirror(s.ref, s.last_fit, s.frame_fit, s.ref_yaw, s.psi, s.psi_yaw)
 
 
 class VisionProcess:

@@ -146,9 +146,29 @@ class SkylineState:
     ref_alt_m: float | None = None
     ref_yaw: float | None = None
     ref_boundary: np.ndarray | None = None  # reference skyline (u, v), sorted by u
+    psi: float | None = None  # heading change since the reference, as last registered
+    psi_yaw: float | None = None  # the IMU heading of that frame
     history: list[tuple[int, float, float]] = field(default_factory=list)  # (t_ns, m, b)
     last_fit: LineFit | None = None
     frame_fit: LineFit | None = None  # this frame's fit (None: no valid line)
+
+
+def heading_since_reference(state, yaw_rad: float | None) -> float | None:
+    """Heading change of the view since the skyline reference (rad), or None.
+
+    The IMU's heading has no absolute reference (no magnetometer) and drifts: in the
+    mixed sequences by up to 0.3 °/s under large roll and pitch swings, so over a 50 s
+    reference its change said 5° where the view had turned 19°, and the registration,
+    held near the wrong heading, returned roll 0.18 rad off. The skyline's registration
+    measures the heading change itself (a mountain ridge pins it): the last registered
+    value plus the IMU's change since that frame (seconds, not minutes, of drift).
+    `state` is a SkylineState or the vision process's mirror of it."""
+    if yaw_rad is None or state.ref_yaw is None:
+        return None
+    psi, psi_yaw = getattr(state, "psi", None), getattr(state, "psi_yaw", None)
+    if psi is not None and psi_yaw is not None:
+        return psi + wrap_pi(yaw_rad - psi_yaw)
+    return wrap_pi(yaw_rad - state.ref_yaw)
 
 
 def clean_mask(sky: np.ndarray) -> np.ndarray:
@@ -319,6 +339,8 @@ class SkylineTracker:
         self.state.ref_boundary = b[np.argsort(b[:, 0])]
         self.state.ref_alt_m = alt_m
         self.state.ref_yaw = yaw_rad
+        self.state.psi = 0.0 if yaw_rad is not None else None
+        self.state.psi_yaw = yaw_rad
 
     def observe(
         self,
@@ -332,11 +354,8 @@ class SkylineTracker:
         fit = self.fit(t_ns, prob, gray, rng)
         st = self.state
         st.frame_fit = fit
-        turned = (
-            yaw_rad is not None
-            and st.ref_yaw is not None
-            and abs(wrap_pi(yaw_rad - st.ref_yaw)) > self.params.max_yaw
-        )
+        dpsi = heading_since_reference(st, yaw_rad)
+        turned = dpsi is not None and abs(dpsi) > self.params.max_yaw
         if fit is None or st.ref is None or turned:
             if fit is not None:
                 st.last_fit = fit
@@ -351,10 +370,18 @@ class SkylineTracker:
         reg = None
         if self.params.mode == 1 and st.ref_boundary is not None and fit.boundary is not None:
             reg = register_skyline(
-                self.cam, st.ref_boundary, st.ref_att, fit.boundary, (roll, pitch), self.params
+                self.cam,
+                st.ref_boundary,
+                st.ref_att,
+                fit.boundary,
+                (roll, pitch),
+                self.params,
+                psi0=dpsi or 0.0,
             )
         if reg is not None:
-            roll, pitch, var_reg, n_reg = reg
+            roll, pitch, var_reg, n_reg, psi = reg
+            if yaw_rad is not None:
+                st.psi, st.psi_yaw = psi, yaw_rad
         if alt_m is not None and st.ref_alt_m is not None:
             # Climbing by Δh lowers a skyline at distance D by atan(Δh/D), which reads as a
             # smaller apparent pitch: add it back.
@@ -382,17 +409,18 @@ def register_skyline(
     guess: tuple[float, float],
     params: SkylineParams,
     iters: int = 6,
-) -> tuple[float, float, float, int] | None:
+    psi0: float = 0.0,
+) -> tuple[float, float, float, int, float] | None:
     """Attitude (roll, pitch) that maps the current skyline onto the reference one.
 
     A straight-line fit of a mountain ridge is biased by the ridge's shape, and a rolled
     view sees another part of it (bench/skyline_bias.py: 0.2-0.3° on GT masks). Instead,
     every current boundary pixel is turned into a ray, rotated into the reference camera by
-    the candidate attitude (roll, pitch, and a small heading change ψ that the IMU cannot
-    see well), projected, and compared with the reference skyline curve at that column:
-    Gauss-Newton with Huber weights on the vertical residuals, started from the line
-    model's answer. Returns (roll, pitch, variance, points used) or None (too little
-    overlap, or residuals above SKY_MAX_RMS_PX)."""
+    the candidate attitude (roll, pitch, and the heading change ψ since the reference,
+    predicted as `psi0`: heading_since_reference), projected, and compared with the
+    reference skyline curve at that column: Gauss-Newton with Huber weights on the vertical
+    residuals, started from the line model's answer. Returns (roll, pitch, variance,
+    points used, ψ) or None (too little overlap, or residuals above SKY_MAX_RMS_PX)."""
     from firmware_app.estimation.geometry import R_BODY_CAM, euler_zyx_to_rotmat
 
     ref_u, ref_v = ref_pts[:, 0], ref_pts[:, 1]
@@ -414,7 +442,7 @@ def register_skyline(
         res[inside] = v[inside] - np.interp(u[inside], ref_u, ref_v)
         return res, inside
 
-    x = np.array([guess[0], guess[1], 0.0])
+    x = np.array([guess[0], guess[1], psi0])
     eps = 1e-5
     huber = params.huber_px
     for _ in range(iters):
@@ -432,10 +460,10 @@ def register_skyline(
         a, b = jac[good], r0[good]
         w = np.where(np.abs(b) <= huber, 1.0, huber / np.maximum(np.abs(b), 1e-12))
         sw = np.sqrt(w)
-        # A weak prior ψ ≈ 0 (σ 2°, against ~0.5 px residuals): a straight horizon does not
-        # constrain the heading at all, and must not let it trade against roll.
+        # A weak prior ψ ≈ psi0 (σ 2°, against ~0.5 px residuals): a straight horizon does
+        # not constrain the heading at all, and must not let it trade against roll.
         a = np.vstack([a * sw[:, None], [0.0, 0.0, _PSI_PRIOR]])
-        b = np.concatenate([b * sw, [_PSI_PRIOR * x[2]]])
+        b = np.concatenate([b * sw, [_PSI_PRIOR * (x[2] - psi0)]])
         step, *_ = np.linalg.lstsq(a, -b, rcond=None)
         step = np.clip(step, -0.05, 0.05)
         x = x + step
@@ -452,7 +480,7 @@ def register_skyline(
     if n < params.min_pts:
         return None
     rms = float(np.sqrt(np.mean(r[good] ** 2)))
-    if rms > params.max_rms_px or abs(x[2]) > 0.2:
+    if rms > params.max_rms_px or abs(x[2] - psi0) > 0.2:
         return None
     jtj = jac[good].T @ jac[good]
     jtj[2, 2] += _PSI_PRIOR**2  # the heading prior, as in the solve
@@ -463,4 +491,4 @@ def register_skyline(
     var = float(max(cov[0, 0], cov[1, 1]))
     if not math.isfinite(var):
         return None
-    return float(x[0]), float(x[1]), var, n
+    return float(x[0]), float(x[1]), var, n, float(x[2])

@@ -176,3 +176,30 @@ def test_a_short_piece_of_skyline_is_not_a_fit():
     m = horizon_mask(0.0, 0.0)
     m[:, int(0.4 * m.shape[1]) :] = 0.0  # ground (or no sky at the top) right of 40 %
     assert SkylineTracker(CAM).fit(0, _prob(m), None, np.random.default_rng(0)) is None
+
+
+def test_the_registration_measures_the_heading_change_the_imu_misses():
+    """The IMU's heading drifts (no magnetometer): here it reports 40 % of a 9° turn. The
+    registration's own heading change (heading_since_reference) follows the view, so the
+    roll and pitch stay right, and the reference is handed over once the view, not the
+    IMU, has turned past SKY_MAX_YAW."""
+    from firmware_app.estimation.skyline import SkylineParams, heading_since_reference
+
+    rng = np.random.default_rng(0)
+    trk = SkylineTracker(CAM, SkylineParams(mode=1, max_yaw=math.radians(5.0)))
+    trk.set_reference(trk.fit(0, ridge_mask(0.0, 0.0), None, rng), 0.0, 0.0, None, 0.0)
+    ms = 1_000_000
+    turned_at = None
+    for k in range(1, 10):
+        yaw = math.radians(1.0 * k)  # the view's true heading change
+        roll, pitch = math.radians(3.0) * math.sin(k), math.radians(2.0) * math.cos(k)
+        imu_yaw = 0.4 * yaw
+        obs = trk.observe(k * 50 * ms, ridge_mask(roll, pitch, yaw), None, rng, None, imu_yaw)
+        if not obs.valid:
+            turned_at = k
+            break
+        assert abs(obs.roll_rad - roll) < math.radians(0.05), (k, obs.roll_rad, roll)
+        assert abs(obs.pitch_rad - pitch) < math.radians(0.05), (k, obs.pitch_rad, pitch)
+        dpsi = heading_since_reference(trk.state, imu_yaw)
+        assert dpsi == pytest.approx(yaw, abs=math.radians(0.3))
+    assert turned_at == 6  # the view at 6°, while the IMU said 2.4°
