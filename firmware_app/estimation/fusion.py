@@ -104,13 +104,31 @@ PARAMS = ParamGroup(
         Param(
             "CHAIN_TAU",
             float,
-            20.0,
+            4.0,
             range=(0.0, 3600.0),
             units="s",
             doc="without velocity aiding: once the skyline has been re-referenced (a chain "
             "of hand-overs, no longer the static level start) track its offset from the "
-            "IMU level with this time constant (0: off; a hovering rig's IMU level is "
-            "absolute but noisy, so this is slow)",
+            "IMU level with this time constant (0: off; a hovering rig's IMU error is "
+            "mostly fast, gusts, so a few seconds)",
+        ),
+        Param(
+            "BIAS_TAU",
+            float,
+            300.0,
+            range=(0.0, 600.0),
+            units="s",
+            doc="without velocity aiding: the gyro's residual roll/pitch-rate offset is "
+            "learnt from the vision innovations with this time constant and removed "
+            "from the prediction (0: off)",
+        ),
+        Param(
+            "BIAS_MAX",
+            float,
+            0.01,
+            range=(0.0, 0.2),
+            units="rad/s",
+            doc="bound of that learnt offset",
         ),
     ],
     name="FusionParams",
@@ -190,6 +208,8 @@ class Fusion:
         self.ref_drift = np.zeros(2)  # its rate, rad/s
         self.ref_chained = False  # the reference is a hand-over, not the level start
         self._ref_offset_ns: int | None = None
+        self.gyro_bias = np.zeros(3)  # residual body-rate offset learnt from vision, rad/s
+        self._bias_ns: int | None = None
 
     def reset(self) -> None:
         self.__init__(self.pf.params, self.params)
@@ -213,7 +233,7 @@ class Fusion:
         # The rotation over (t - dt, t] is that of the mean rate of the interval: the
         # trapezoid of the two samples. Integrating the end sample alone (rectangle) puts
         # the attitude half a sample (5 ms) ahead whenever the rate changes.
-        w = np.asarray(gyro_rad_s, float)
+        w = np.asarray(gyro_rad_s, float) - self.gyro_bias
         w_mid = w if self._last_gyro is None else 0.5 * (w + self._last_gyro)
         self._last_gyro = w
         self.hist.add(t_ns, w_mid, dt_s)
@@ -240,7 +260,10 @@ class Fusion:
             if o.cue == "skyline":
                 r, p = self._remove_ref_offset(r, p)
             cues.append((r, p, o.var_rad2))
+        restarts = self.restarts
         cues = self._gate(cues, rng)
+        if cues and self.restarts == restarts:
+            self._learn_bias(cues)
         if cues:
             sig = self.params.imu_sigma
             anchor = None
@@ -258,6 +281,41 @@ class Fusion:
             self.pf.update(cues, rng, anchor)
             self.last_cue_ns = self.t_ns
         return cues
+
+    def _learn_bias(self, cues: list) -> None:
+        """The gyro's residual offset after the boot calibration (its in-run drift, the
+        calibration's own error) makes the prediction run ahead of every cue by the same
+        sign, and the particle filter, a proportional correction, then sits behind the
+        cues: 0.2 mrad of pitch on the hold sequences, a fused estimate worse than the
+        skyline alone. Between two updates the prediction departs from the cues by the
+        residual offset × Δt, so −ν/Δt (ν: the inverse-variance mean innovation, cue −
+        prior) measures it; low-passed with time constant FUS_BIAS_TAU that is
+        b += −ν / FUS_BIAS_TAU per update: the integral term of a PI (Mahony-style)
+        observer. Mapped to body rates through the ZYX kinematics, bounded by
+        FUS_BIAS_MAX. Slow (300 s), because ν carries the cue's noise: on the hold replays
+        40 s left roll_test02 worse than the skyline, 100-300 s put all six below it. A
+        constant reference error gives no steady innovation, so it is not taken for a
+        bias. Not while the IMU level is velocity-aided: Madgwick's ζ term learns the bias
+        there (in the turning scenario this term on top changed nothing in replay)."""
+        tau = self.params.bias_tau
+        t_last, self._bias_ns = self._bias_ns, self.t_ns
+        if tau <= 0 or self.aided or t_last is None:
+            return
+        dt = min((self.t_ns - t_last) * 1e-9, 1.0)
+        r0, p0, _ = self.pf.estimate()
+        if dt <= 0 or not (math.isfinite(r0) and math.isfinite(p0)):
+            return
+        wsum = sum(1.0 / c[2] for c in cues)
+        nu_r = sum((c[0] - r0) / c[2] for c in cues) / wsum
+        nu_p = sum((c[1] - p0) / c[2] for c in cues) / wsum
+        d_rr, d_pr = -nu_r / tau, -nu_p / tau  # Euler-rate offsets
+        sr, cr = math.sin(r0), math.cos(r0)
+        cp = max(math.cos(p0), 1e-3)
+        d_wy = d_pr / max(cr, 1e-3)
+        d_wx = d_rr - sr * math.sin(p0) / cp * d_wy
+        lim = self.params.bias_max
+        self.gyro_bias[0] = min(max(self.gyro_bias[0] + d_wx, -lim), lim)
+        self.gyro_bias[1] = min(max(self.gyro_bias[1] + d_wy, -lim), lim)
 
     def new_reference(self, chained: bool = False) -> None:
         """The skyline took a new reference (at the fused attitude, which already has the
@@ -283,8 +341,13 @@ class Fusion:
         Without aiding the IMU level is absolute only on average (vehicle accelerations),
         and the first reference, taken static and level, is better than it: nothing is
         tracked until the skyline has been handed over at a new heading; from then on a
-        chain of references has no better anchor, and FUS_CHAIN_TAU (slow) applies
-        (mixed_test01, a hovering rig that yaws: fusion 0.0240 → 0.0065 rad)."""
+        chain of references has no better anchor, and FUS_CHAIN_TAU applies
+        (mixed_test01, a hovering rig that yaws: fusion 0.0240 → 0.0065 rad with 20 s).
+        A few seconds, not tens: in the hovering rig the IMU's error is mostly gusts
+        (mixed_test03: 9-11 mrad raw, 4 mrad after a 2 s average, 1.5-3 mrad after 10 s),
+        while a chain's error wanders as fast (13-17 mrad below 0.1 Hz), so a 4 s
+        crossover takes the best of each (replays that redo the hand-overs: mixed_test02
+        6.4 → 5.8, mixed_test03 12.9 → 6.3 mrad against 20 s)."""
         if self.aided:
             tau = self.params.ref_tau
         else:

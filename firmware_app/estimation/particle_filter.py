@@ -74,7 +74,7 @@ PARAMS = ParamGroup(
         Param(
             "SPAWN",
             float,
-            0.05,
+            0.2,
             range=(0.0, 0.9),
             units="",
             doc="fraction respawned per cue update",

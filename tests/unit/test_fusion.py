@@ -107,3 +107,36 @@ def test_innovation_gate_drops_an_outlier_and_restarts_on_persistent_disagreemen
     for _ in range(f.params.gate_n):  # the world agrees on 0.14: restart there
         f.on_cues([SkyObservation(t, "skyline", 0.14, 0.0, 1e-6, True)], rng)
     assert f.restarts == 1 and f.estimate().roll_rad == pytest.approx(0.14, abs=3e-3)
+
+
+def _lag_behind_cues(bias_tau: float, seed: int = 0):
+    """A still camera whose gyro reads +2 mrad/s of pitch rate the calibration missed; the
+    skyline (20 Hz, 60 ms late, 0.3 mrad noise) says level. Returns the fusion's mean pitch
+    error over the last 20 s of 60 and its learnt bias."""
+    from dataclasses import replace
+
+    from firmware_app.estimation.fusion import FusionParams
+
+    rng = np.random.default_rng(seed)
+    f = Fusion(PfParams(), replace(FusionParams(), bias_tau=bias_tau))
+    errs = []
+    for k in range(12000):  # 5 ms ticks
+        t = k * 5_000_000
+        f.on_imu(t, (0.0, 0.002, 0.0), 0.005, 0.0, 0.0, 0.0, rng)
+        if k % 10 == 0 and k >= 12:
+            obs = SkyObservation(t - 60_000_000, "skyline", 0.0, rng.normal(0, 3e-4), 9e-8, True)
+            f.on_cues([obs], rng)
+        if k >= 8000:
+            errs.append(f.estimate().pitch_rad)
+    return float(np.mean(errs)), f.gyro_bias.copy()
+
+
+def test_a_residual_gyro_bias_is_learnt_from_the_cues():
+    """Without the integral term the filter sits behind the cues by bias × its response
+    time; with it (FUS_BIAS_TAU) the bias is learnt and the mean error goes."""
+    lag_off, b_off = _lag_behind_cues(0.0)
+    lag_on, b_on = _lag_behind_cues(10.0)
+    assert b_off[1] == 0.0
+    assert b_on[1] == pytest.approx(0.002, rel=0.2)
+    assert abs(lag_off) > 5e-5  # measurable without it ...
+    assert abs(lag_on) < 0.3 * abs(lag_off)  # ... and mostly gone with it
