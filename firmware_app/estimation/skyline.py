@@ -158,7 +158,7 @@ def heading_since_reference(state, yaw_rad: float | None) -> float | None:
 
     The IMU's heading has no absolute reference (no magnetometer) and drifts: in the
     mixed sequences by up to 0.3 °/s under large roll and pitch swings, so over a 50 s
-    reference its change said 5° where the view had turned 19°, and the registration,
+    reference its change said 2.5° where the view had turned 19°, and the registration,
     held near the wrong heading, returned roll 0.18 rad off. The skyline's registration
     measures the heading change itself (a mountain ridge pins it): the last registered
     value plus the IMU's change since that frame (seconds, not minutes, of drift).
