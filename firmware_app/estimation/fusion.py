@@ -301,10 +301,9 @@ class Fusion:
         t_last, self._bias_ns = self._bias_ns, self.t_ns
         if tau <= 0 or self.aided or t_last is None:
             return
-        dt = min((self.t_ns - t_last) * 1e-9, 1.0)
         r0, p0, _ = self.pf.estimate()
-        if dt <= 0 or not (math.isfinite(r0) and math.isfinite(p0)):
-            return
+        if self.t_ns <= t_last or not (math.isfinite(r0) and math.isfinite(p0)):
+            return  # (a second update in the same tick would count the same drift twice)
         wsum = sum(1.0 / c[2] for c in cues)
         nu_r = sum((c[0] - r0) / c[2] for c in cues) / wsum
         nu_p = sum((c[1] - p0) / c[2] for c in cues) / wsum
