@@ -165,9 +165,8 @@ def heading_since_reference(state, yaw_rad: float | None) -> float | None:
     `state` is a SkylineState or the vision process's mirror of it."""
     if yaw_rad is None or state.ref_yaw is None:
         return None
-    psi, psi_yaw = getattr(state, "psi", None), getattr(state, "psi_yaw", None)
-    if psi is not None and psi_yaw is not None:
-        return psi + wrap_pi(yaw_rad - psi_yaw)
+    if state.psi is not None and state.psi_yaw is not None:
+        return state.psi + wrap_pi(yaw_rad - state.psi_yaw)
     return wrap_pi(yaw_rad - state.ref_yaw)
 
 
