@@ -21,6 +21,9 @@ python -m offline_geometry reconstruct VIEWS_DIR --method tsdf --out mesh.ply
 [--voxel V] [--every K] --json: TSDF fusion of the RGB-D frames of VIEWS_DIR (7-Scenes
 layout: frame-*.depth.png, frame-*.pose.txt, camera-intrinsics.txt), marching cubes, a PLY
 or OBJ mesh. The learned methods (wavelet-sdf, sdf) are refused until they exist (issue 10).
+python -m offline_geometry reconstruct-points PTS --out mesh.ply [--iters N]
+[--resolution R] --json: an SDF fitted to the oriented points of PTS (a PLY/PCD/NPY cloud,
+normals estimated when absent, or a Stanford .conf listing range scans), marching cubes.
 python -m offline_geometry bench-recon [--json FILE]: the parts of the issue-10 benchmark
 that exist (TSDF, ours and Open3D's).
 
@@ -214,6 +217,22 @@ def cmd_reconstruct(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_reconstruct_points(a: argparse.Namespace) -> int:
+    from offline_geometry.common.io import GeometryInputError
+    from offline_geometry.reconstruction.points_sdf import PointsSDFConfig, reconstruct_points
+    from offline_geometry.reconstruction.tsdf import ReconstructionError
+
+    cfg = PointsSDFConfig(iters=a.iters, resolution=a.resolution, seed=a.seed)
+    try:
+        out = reconstruct_points(a.points, a.out, cfg, progress=not a.json)
+    except (GeometryInputError, ReconstructionError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_INPUT
+    out.pop("config")
+    print(json.dumps(out) if a.json else json.dumps(out, indent=1))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m offline_geometry")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -245,6 +264,14 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--every", type=int, default=1, help="use every K-th frame")
     rc.add_argument("--json", action="store_true", help="one JSON line")
     rc.set_defaults(func=cmd_reconstruct)
+    rp = sub.add_parser("reconstruct-points", help="a mesh from an oriented point cloud")
+    rp.add_argument("points", help="PLY/PCD/NPY cloud, or a Stanford .conf of range scans")
+    rp.add_argument("--out", required=True, help="mesh.ply or mesh.obj")
+    rp.add_argument("--iters", type=int, default=1500, help="SDF fitting steps")
+    rp.add_argument("--resolution", type=int, default=128, help="marching-cubes cells")
+    rp.add_argument("--seed", type=int, default=0)
+    rp.add_argument("--json", action="store_true", help="one JSON line")
+    rp.set_defaults(func=cmd_reconstruct_points)
     for name, (_, what) in BENCHES.items():  # options: the benchmark's own parser
         sub.add_parser(name, help=what, add_help=False)
     return p

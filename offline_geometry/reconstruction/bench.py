@@ -8,8 +8,12 @@
   20 withheld poses and compare it with the real Kinect depth (median absolute error over
   pixels valid in both).
 
-Time and peak memory of each stage are reported. The learned wavelet-SDF / SDF models and
-the point-cloud path are not built yet; the JSON says so instead of inventing numbers.
+- the bunny range scans (the point path): the six real scans registered through bun.conf,
+  an SDF fitted to their oriented points (`points_sdf.py`), scored against the
+  reconstructed bunny mesh, with Open3D's screened Poisson on the same points as the peer.
+
+Time and peak memory of each stage are reported. The learned wavelet-SDF / SDF models of
+the rendered views are not built yet; the JSON says so instead of inventing numbers.
 """
 
 from __future__ import annotations
@@ -140,6 +144,65 @@ def bunny_views(out: Path, views: int, hw=(240, 320)) -> dict:
     return res
 
 
+def open3d_poisson(cloud, depth: int = 8) -> Mesh | None:
+    """The peer of the point path: Open3D's screened Poisson reconstruction of the same
+    oriented points, trimmed at the 5 % lowest-density vertices (its tutorial's recipe)."""
+    try:
+        import open3d as o3d
+    except ImportError:
+        return None
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points))
+    pc.normals = o3d.utility.Vector3dVector(cloud.normals)
+    m, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pc, depth=depth)
+    dens = np.asarray(dens)
+    m.remove_vertices_by_mask(dens < np.quantile(dens, 0.05))
+    if len(m.triangles) == 0:
+        return None
+    return Mesh(np.asarray(m.vertices), np.asarray(m.triangles))
+
+
+def bunny_points(out: Path, iters: int = 1500) -> dict:
+    """The point path on the real bunny range scans (registered through bun.conf), scored
+    against the reconstructed bunny mesh; Open3D's Poisson on the same points beside it."""
+    from offline_geometry.reconstruction.points_sdf import (
+        PointsSDFConfig,
+        extract_mesh,
+        fit_points_sdf,
+        oriented_cloud,
+    )
+
+    gt_v, gt_f = read_obj(SHARED / "meshes" / "stanford_bunny.obj")
+    tau = float(np.ptp(gt_v, 0).max()) / 100.0
+    cloud = oriented_cloud(SHARED / "registration" / "bunny" / "bun.conf")
+    cfg = PointsSDFConfig(iters=iters)
+    t0 = perf_ns()
+    sdf = fit_points_sdf(cloud, cfg, progress=True)
+    t_fit = (perf_ns() - t0) * 1e-9
+    t0 = perf_ns()
+    mesh = extract_mesh(sdf, cfg.resolution)
+    t_mc = (perf_ns() - t0) * 1e-9
+    res = mesh_scores(mesh, gt_v, gt_f, tau)
+    res.update(
+        mesh=write_mesh(mesh, out / "bunny_points_sdf.ply"),
+        time_s=t_fit + t_mc,
+        fit_s=t_fit,
+        marching_cubes_s=t_mc,
+        points=len(cloud),
+        scans=cloud.source,
+        iters=iters,
+        peak_rss_mb=_rss_mb(),
+    )
+    t0 = perf_ns()
+    po = open3d_poisson(cloud)
+    if po is not None:
+        mo = mesh_scores(po, gt_v, gt_f, tau)
+        mo.update(
+            mesh=write_mesh(po, out / "bunny_open3d_poisson.ply"), time_s=(perf_ns() - t0) * 1e-9
+        )
+        res["open3d_poisson"] = mo
+    return res
+
+
 def seven_scenes(out: Path, voxel: float = 0.02) -> dict:
     root = SHARED / "rgbd_7scenes"
     frames = [read_rgbd(root / f"frame-{i:06d}") for i in range(200)]
@@ -192,13 +255,14 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m offline_geometry bench-recon")
     ap.add_argument("--out", default="runs/bench_recon")
     ap.add_argument("--views", type=int, default=24, help="rendered bunny views")
+    ap.add_argument("--points-iters", type=int, default=1500, help="point-path SDF steps")
     ap.add_argument("--json", help="also write the results to this file")
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     res = {
         "bunny_views": bunny_views(out, a.views),
-        "bunny_points": "not built yet (issue 10 open): the point-cloud SDF path",
+        "bunny_points": bunny_points(out, a.points_iters),
         "7scenes": seven_scenes(out),
     }
     text = json.dumps(res, indent=1, default=float)
@@ -211,6 +275,14 @@ def main(argv: list[str] | None = None) -> int:
         o = b["open3d_tsdf"]
         line += f" | Open3D chamfer {o['chamfer']:.5f} f1 {o['f1']:.3f}"
         line += f" (ratio ours/Open3D {t['chamfer'] / o['chamfer']:.2f})"
+    print(line)
+    bp = res["bunny_points"]
+    line = f"bunny range scans ({bp['points']} points): ours SDF chamfer {bp['chamfer']:.5f}"
+    line += f" f1 {bp['f1']:.3f} ({bp['time_s']:.0f} s)"
+    if "open3d_poisson" in bp:
+        o = bp["open3d_poisson"]
+        line += f" | Open3D Poisson chamfer {o['chamfer']:.5f} f1 {o['f1']:.3f}"
+        line += f" (ratio ours/Open3D {bp['chamfer'] / o['chamfer']:.2f})"
     print(line)
     s, t = res["7scenes"], res["7scenes"]["tsdf"]
     line = (
