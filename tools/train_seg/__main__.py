@@ -14,6 +14,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--out", required=True)
     r.add_argument("--n", type=int, default=3000)
     r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--views-per-world", type=int, default=50, help="views per rendered world")
+    r.add_argument("--p-water", type=float, default=0.3, help="fraction of worlds with a lake")
+    r.add_argument("--p-no-horizon", type=float, default=0.04, help="views with no horizon")
     t = sub.add_parser("train", help="train (resumes from the run's checkpoint)")
     t.add_argument("--config", help="TOML config")
     t.add_argument("--out", help="override out_dir")
@@ -34,7 +37,14 @@ def main(argv: list[str] | None = None) -> int:
         if a.cmd == "render":
             from tools.train_seg.data import SynthSpec, render_synthetic
 
-            render_synthetic(a.out, SynthSpec(n_images=a.n, seed=a.seed))
+            spec = SynthSpec(
+                n_images=a.n,
+                views_per_world=a.views_per_world,
+                seed=a.seed,
+                p_water=a.p_water,
+                p_no_horizon=a.p_no_horizon,
+            )
+            render_synthetic(a.out, spec)
         elif a.cmd == "train":
             from tools.train_seg.config import TrainConfig
             from tools.train_seg.train import train

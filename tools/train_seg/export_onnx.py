@@ -107,6 +107,23 @@ def write_manifest(onnx_path: Path, cfg: TrainConfig, extra: dict[str, Any]) -> 
     return path
 
 
+def synthetic_sets(cfg: TrainConfig) -> list[dict[str, Any]]:
+    """Every rendered set the run trained on, with the SynthSpec it was rendered from (seed,
+    size, views per world, lake and no-horizon shares), read from each set's spec.json."""
+    sets = []
+    for i, d in enumerate([cfg.synth_dir, *cfg.extra_synth_dirs]):
+        spec_p = Path(d) / "spec.json"
+        spec = json.loads(spec_p.read_text()) if spec_p.exists() else None
+        row: dict[str, Any] = {"dir": d, "spec": spec}
+        if i == 0:  # the main set gives the last synth_val_frac to validation
+            n_val = max(1, int(cfg.synth_images * cfg.synth_val_frac))
+            row.update(train=cfg.synth_images - n_val, val=n_val)
+        elif spec:
+            row["train"] = spec["n_images"]
+        sets.append(row)
+    return sets
+
+
 def export_run(
     run_dir: str | Path,
     out_path: Path | None = None,
@@ -137,9 +154,8 @@ def export_run(
         "fp16_initializer_fraction": fp16_initializer_fraction(out_path),
         "file_bytes": out_path.stat().st_size,
         "synthetic_dataset": {
-            "seed": cfg.synth_seed,
-            "images": cfg.synth_images,
-            "renderer": "sim/ (MuJoCo), tools/train_seg/data.py",
+            "sets": synthetic_sets(cfg),
+            "renderer": "sim/ (MuJoCo) via tools/train_seg/data.py",
         },
         "real_images_used_for_training": summary.get("real_images", []),
         "real_images_source": f"{cfg.real_root} split '{cfg.real_split}'",
