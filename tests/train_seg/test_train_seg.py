@@ -112,6 +112,50 @@ def test_export_parity_manifest_round_trip_and_sha_check(tmp_path, tiny_synth):
         Segmenter(bad)
 
 
+def test_roll_augmentation_rolls_the_horizon_and_invents_no_border():
+    """A level horizon rolled by 20°: the mask's boundary slope is tan 20° (the mask follows
+    the image), and the zoom leaves no pixel from outside the frame (a sky/ground image
+    keeps exactly its two colours once the interpolated edge is excluded)."""
+    from tools.train_seg.data import augment, rotate_zoom
+
+    h, w = 96, 128
+    img = np.zeros((h, w, 3), np.float32)
+    img[: h // 2] = (0.5, 0.7, 0.9)
+    img[h // 2 :] = (0.2, 0.3, 0.1)
+    sky = np.zeros((h, w), bool)
+    sky[: h // 2] = True
+    r_img, r_sky = rotate_zoom(img, sky, 20.0)
+    a, _b = fit_line(boundary_points(r_sky))
+    assert abs(a) == pytest.approx(np.tan(np.radians(20.0)), abs=0.03)
+    far = np.abs(r_img - img[0, 0]).sum(-1) * np.abs(r_img - img[-1, -1]).sum(-1) > 1e-4
+    edge = np.abs(np.diff(r_sky.astype(int), axis=0, prepend=r_sky[:1].astype(int))) > 0
+    from scipy import ndimage
+
+    assert not (far & ~ndimage.binary_dilation(edge, iterations=3)).any()
+    # sky pixels stay where the image is sky-coloured
+    assert (np.abs(r_img[r_sky] - img[0, 0]).sum(-1) < 0.2).mean() > 0.97
+    rng = np.random.default_rng(0)
+    rgb8 = (img * 255).astype(np.uint8)
+    out, m = augment(rgb8, sky, rng, rotate_deg=25.0)
+    assert out.shape == rgb8.shape and m.shape == sky.shape and out.dtype == np.uint8
+
+
+def test_the_manifest_lists_every_synthetic_set(tmp_path):
+    from tools.train_seg.export_onnx import synthetic_sets
+
+    main, extra = tmp_path / "a", tmp_path / "b"
+    for d, spec in (
+        (main, SynthSpec(n_images=100, seed=3)),
+        (extra, SynthSpec(n_images=40, seed=4)),
+    ):
+        d.mkdir()
+        (d / "spec.json").write_text(json.dumps(spec.__dict__))
+    cfg = TrainConfig(synth_dir=str(main), synth_images=100, extra_synth_dirs=[str(extra)])
+    sets = synthetic_sets(cfg)
+    assert [s["spec"]["seed"] for s in sets] == [3, 4]
+    assert sets[0]["train"] == 90 and sets[0]["val"] == 10 and sets[1]["train"] == 40
+
+
 def test_invalid_frames_are_flagged_not_guessed(tmp_path):
     torch.manual_seed(0)
     onnx_path = tmp_path / "m.onnx"
@@ -191,8 +235,9 @@ def test_shipped_model_on_held_out_synthetic_images(held_out):
 
 @pytest.mark.xfail(
     strict=True,
-    reason="open (issue 4): lakes that reflect the sky keep the full held-out set at "
-    "0.975 (frames without a lake: 0.993)",
+    reason="open (issue 4): the shipped model is 0.975 on this set; one of its six worlds "
+    "(a hazy, tinted snow world, frames 100-149) is 0.899, the other five 0.990-0.995. "
+    "Candidates that pass it (v9: 0.985) miss a real Horizon-UAV goal (see the README)",
 )
 def test_shipped_model_reaches_098_on_every_held_out_frame(held_out):
     res, _ = held_out

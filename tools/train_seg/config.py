@@ -42,6 +42,7 @@ class TrainConfig:
     weight_decay: float = 1e-4
     dice_weight: float = 0.0  # the thesis uses BCE only
     finetune_synth_ratio: float = 1.0  # synthetic images per real image in fine-tuning
+    rotate_deg: float = 0.0  # roll augmentation: half the images rolled by up to ± this
     device: str = "auto"  # auto | cpu | cuda
     num_threads: int = 0  # 0: torch default
     extra: dict[str, Any] = field(default_factory=dict)

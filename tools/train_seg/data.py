@@ -182,15 +182,38 @@ def load_pair(img: Path, mask: Path, hw: tuple[int, int]) -> tuple[np.ndarray, n
     return np.ascontiguousarray(rgb), sky
 
 
+def rotate_zoom(img: np.ndarray, sky: np.ndarray, deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """Rotate about the centre by `deg` and zoom in just enough that no corner leaves the
+    original frame (so no invented border): a rolled view of the same scene. The mask is
+    rotated with nearest-neighbour sampling."""
+    import cv2
+
+    h, w = sky.shape
+    a = math.radians(abs(deg))
+    # the rotated w×h frame fits inside the original when scaled by this factor
+    s = max((w * math.cos(a) + h * math.sin(a)) / w, (w * math.sin(a) + h * math.cos(a)) / h)
+    M = cv2.getRotationMatrix2D((w / 2, h / 2), deg, s)
+    img = cv2.warpAffine(img, M, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    m = cv2.warpAffine(
+        sky.astype(np.uint8), M, (w, h), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_REFLECT
+    )
+    return img, m.astype(bool)
+
+
 def augment(
-    rgb: np.ndarray, sky: np.ndarray, rng: np.random.Generator
+    rgb: np.ndarray, sky: np.ndarray, rng: np.random.Generator, rotate_deg: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Photometric and geometric augmentation (the mask follows geometric changes)."""
+    """Photometric and geometric augmentation (the mask follows geometric changes). With
+    `rotate_deg` > 0, half the images are rolled by up to ±rotate_deg (`rotate_zoom`)."""
     import cv2
 
     img = rgb.astype(np.float32) / 255.0
     if rng.random() < 0.5:
         img, sky = img[:, ::-1], sky[:, ::-1]
+    if rotate_deg > 0 and rng.random() < 0.5:
+        img, sky = rotate_zoom(
+            np.ascontiguousarray(img), np.ascontiguousarray(sky), rng.uniform(-1, 1) * rotate_deg
+        )
     gamma = float(np.exp(rng.uniform(-0.4, 0.4)))
     img = np.clip(img, 0, 1) ** gamma
     img = img * rng.uniform(0.75, 1.25, 3)[None, None, :] + rng.uniform(-0.08, 0.08)

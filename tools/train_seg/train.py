@@ -151,7 +151,7 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
                 step = state["epoch"] * len(batches) + b
                 for g in opt.param_groups:  # cosine schedule per phase
                     g["lr"] = lr * 0.5 * (1 + math.cos(math.pi * step / max(total_steps, 1)))
-                xb, yb = zip(*(augment(X[i], Y[i], rng) for i in idx))
+                xb, yb = zip(*(augment(X[i], Y[i], rng, cfg.rotate_deg) for i in idx))
                 xt = to_tensor(np.stack(xb), cfg).to(device)
                 yt = torch.from_numpy(np.stack(yb)[:, None].astype(np.float32)).to(device)
                 loss = loss_fn(model(xt), yt, cfg.dice_weight)
