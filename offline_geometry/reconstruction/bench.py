@@ -29,7 +29,7 @@ import numpy as np
 from firmware_app.clock import perf_ns
 from offline_geometry.common.io import read_obj, read_rgbd
 from offline_geometry.common.metrics import sample_surface, surface_metrics
-from offline_geometry.reconstruction.render import render_depth
+from offline_geometry.reconstruction.render import look_at, render_depth
 from offline_geometry.reconstruction.tsdf import Mesh, TSDFVolume, frustum_bounds, write_mesh
 
 REPO = Path(__file__).resolve().parents[2]
@@ -39,21 +39,6 @@ NOT_BUILT = "not built yet (issue 10 open): the learned SDF models do not exist"
 
 def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 1.0, 0.0)) -> np.ndarray:
-    """Camera-to-world pose (OpenCV axes: x right, y down, z forward) looking at target."""
-    z = target - eye
-    z = z / np.linalg.norm(z)
-    x = np.cross(z, np.asarray(up))
-    if np.linalg.norm(x) < 1e-6:
-        x = np.cross(z, [1.0, 0.0, 0.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z], 1)
-    T[:3, 3] = eye
-    return T
 
 
 def sphere_poses(centre: np.ndarray, radius: float, n: int, seed: int = 0) -> list[np.ndarray]:

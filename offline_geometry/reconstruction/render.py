@@ -82,3 +82,19 @@ def render_depth(
         np.minimum.at(zbuf, (py[hit] * w + px[hit]), d[hit])
     zbuf[~np.isfinite(zbuf)] = 0.0
     return zbuf.reshape(h, w)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 1.0, 0.0)) -> np.ndarray:
+    """Camera-to-world pose (OpenCV axes: x right, y down, z forward) looking at target;
+    the image's up is the world direction `up`."""
+    z = target - eye
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, np.asarray(up))
+    if np.linalg.norm(x) < 1e-6:
+        x = np.cross(z, [1.0, 0.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], 1)
+    T[:3, 3] = eye
+    return T

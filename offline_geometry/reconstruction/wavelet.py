@@ -82,3 +82,21 @@ def inverse_pyramid(bands: list[torch.Tensor]) -> torch.Tensor:
         ll = ihaar2d(cur)
         cur = torch.cat([ll, bands[k - 1][:, c:]], 1)
     return ihaar2d(cur)
+
+
+def multiscale_haar(x: torch.Tensor, scales: int = 3) -> list[torch.Tensor]:
+    """The thesis's input to the wavelet encoder (seed lines 2146-2160): a single-level Haar
+    decomposition of the depth map at each of `scales` resolutions (the map, then its 2×2
+    and 4×4 area averages), so W_k is (B, 4C, H/2^k, W/2^k) for k = 1..scales. Each W_k's
+    LL band is the 2^k-block mean ×2; its detail bands are that scale's edges. (The
+    recursive `haar_pyramid` gives the same bands, ×2^(k−1).)"""
+    h, w = x.shape[-2:]
+    if h % (1 << scales) or w % (1 << scales):
+        raise ValueError(f"{h}×{w} does not divide by 2^{scales}")
+    out = []
+    cur = x
+    for k in range(scales):
+        if k:
+            cur = torch.nn.functional.avg_pool2d(cur, 2)
+        out.append(haar2d(cur))
+    return out

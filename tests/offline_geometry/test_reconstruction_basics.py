@@ -60,7 +60,7 @@ def _sphere_depth(T, K, hw, centre, r):
 
 
 def _look_at(eye, target):
-    from offline_geometry.reconstruction.bench import look_at
+    from offline_geometry.reconstruction.render import look_at
 
     return look_at(eye, target)
 

@@ -49,3 +49,13 @@ def test_bad_shapes_are_refused():
         haar2d(torch.zeros(4, 4))
     with pytest.raises(ValueError, match="divide"):
         haar_pyramid(torch.zeros(1, 1, 20, 16), 3)
+
+
+def test_multiscale_haar_matches_the_pyramid_up_to_scale():
+    from offline_geometry.reconstruction.wavelet import multiscale_haar
+
+    g = torch.Generator().manual_seed(2)
+    x = torch.rand(1, 1, 32, 32, generator=g, dtype=torch.float64)
+    ws, ps = multiscale_haar(x, 3), haar_pyramid(x, 3)
+    for k, (w, p) in enumerate(zip(ws, ps)):
+        assert torch.allclose(w * 2**k, p, atol=1e-12)
