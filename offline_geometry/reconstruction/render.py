@@ -15,23 +15,15 @@ import numpy as np
 CHUNK = 40_000  # tiles per vectorised batch (~64 candidate pixels each; bounds memory)
 
 
-def render_depth(
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    K: np.ndarray,
-    pose: np.ndarray,
-    hw: tuple[int, int],
-    near: float = 0.05,
-    tile: int = 8,
-) -> np.ndarray:
-    """H×W depth in metres (0 where no triangle is seen) of a mesh from a camera with
-    intrinsics K and camera-to-world `pose` (OpenCV axes)."""
+def _raster(vertices, faces, K, pose, hw, near, tile):
+    """Yield, per vectorised batch of triangle tiles, the covered pixels: (flat pixel index,
+    camera depth, barycentric weights (l1, l2, l3) made perspective-correct, triangle)."""
     h, w = hw
     T = np.asarray(pose, dtype=np.float64)
     v = (np.asarray(vertices, dtype=np.float64) - T[:3, 3]) @ T[:3, :3]  # world → camera
     f = np.asarray(faces, dtype=np.int64)
     z = v[:, 2]
-    keep = (z[f] > near).all(1)
+    keep = np.flatnonzero((z[f] > near).all(1))
     f = f[keep]
     zc = np.maximum(z, near)
     u = v[:, 0] * K[0, 0] / zc + K[0, 2] - 0.5  # pixel centres at integers
@@ -43,8 +35,7 @@ def render_depth(
     lo = np.maximum(lo, 0)
     hi = np.minimum(hi, [w - 1, h - 1])
     ok = (hi >= lo).all(1)
-    P, Z, lo, hi = P[ok], Z[ok], lo[ok], hi[ok]
-    zbuf = np.full(h * w, np.inf)
+    P, Z, lo, hi, keep = P[ok], Z[ok], lo[ok], hi[ok], keep[ok]
     # split large boxes into tile×tile pieces
     nx = (hi[:, 0] - lo[:, 0]) // tile + 1
     ny = (hi[:, 1] - lo[:, 1]) // tile + 1
@@ -75,13 +66,63 @@ def render_depth(
         l3 = 1.0 - l1 - l2
         eps = -1e-9
         hit = inside & good[:, None, None] & (l1 >= eps) & (l2 >= eps) & (l3 >= eps)
-        # perspective-correct depth: interpolate 1/z
-        zt = Z[t]
-        inv = l1 / zt[:, 0, None, None] + l2 / zt[:, 1, None, None] + l3 / zt[:, 2, None, None]
+        # perspective-correct: interpolate 1/z, and the attributes as l_i/z_i
+        zt = Z[t][:, :, None, None]
+        q1, q2, q3 = l1 / zt[:, 0], l2 / zt[:, 1], l3 / zt[:, 2]
+        inv = q1 + q2 + q3
         d = 1.0 / np.where(hit, inv, 1.0)
-        np.minimum.at(zbuf, (py[hit] * w + px[hit]), d[hit])
+        tt = np.broadcast_to(t[:, None, None], hit.shape)
+        yield (
+            (py[hit] * w + px[hit]),
+            d[hit],
+            np.stack([q1[hit], q2[hit], q3[hit]], 1) * d[hit][:, None],
+            keep[tt[hit]],
+        )
+
+
+def render_depth(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    K: np.ndarray,
+    pose: np.ndarray,
+    hw: tuple[int, int],
+    near: float = 0.05,
+    tile: int = 8,
+) -> np.ndarray:
+    """H×W depth in metres (0 where no triangle is seen) of a mesh from a camera with
+    intrinsics K and camera-to-world `pose` (OpenCV axes)."""
+    h, w = hw
+    zbuf = np.full(h * w, np.inf)
+    for pix, d, _, _ in _raster(vertices, faces, K, pose, hw, near, tile):
+        np.minimum.at(zbuf, pix, d)
     zbuf[~np.isfinite(zbuf)] = 0.0
     return zbuf.reshape(h, w)
+
+
+def render_depth_color(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    colors: np.ndarray,
+    K: np.ndarray,
+    pose: np.ndarray,
+    hw: tuple[int, int],
+    near: float = 0.05,
+    tile: int = 8,
+    background: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Depth (H×W, 0 = nothing) and colour (H×W×3 in [0, 1], `background` where nothing is
+    seen) of a mesh with per-vertex colours: a z-buffer pass, then the nearest surface's
+    perspective-correct interpolation of its triangle's vertex colours."""
+    h, w = hw
+    depth = render_depth(vertices, faces, K, pose, hw, near, tile).ravel()
+    col = np.full((h * w, 3), float(background))
+    f = np.asarray(faces, dtype=np.int64)
+    c = np.asarray(colors, dtype=np.float64)
+    for pix, d, bary, tri in _raster(vertices, faces, K, pose, hw, near, tile):
+        front = np.abs(d - depth[pix]) <= 1e-9 * np.maximum(d, 1.0)
+        fv = f[tri[front]]
+        col[pix[front]] = np.einsum("nk,nkc->nc", bary[front], c[fv])
+    return depth.reshape(h, w), col.reshape(h, w, 3)
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 1.0, 0.0)) -> np.ndarray:

@@ -185,3 +185,26 @@ def test_obj_reader(tmp_path):
     p.write_text("v 0 zero 0\n")
     with pytest.raises(GeometryInputError, match="malformed"):
         read_obj(p)
+
+
+def test_colour_rendering_takes_the_nearest_surface_and_interpolates_vertex_colours():
+    from offline_geometry.reconstruction.render import render_depth, render_depth_color
+
+    K = np.array([[100.0, 0, 32], [0, 100.0, 32], [0, 0, 1]])
+    T = np.eye(4)  # camera at the origin looking down +z
+    v = np.array(
+        [[-1, -1, 2], [1, -1, 2], [0, 1, 2],  # far triangle, vertex colours R, G, B
+         [-0.2, -0.2, 1], [0.2, -0.2, 1], [0, 0.2, 1]], float  # near small grey one
+    )  # fmt: skip
+    f = np.array([[0, 1, 2], [3, 4, 5]])
+    col = np.array(
+        [[1, 0, 0], [0, 1, 0], [0, 0, 1], [0.5, 0.5, 0.5], [0.5, 0.5, 0.5], [0.5, 0.5, 0.5]]
+    )
+    d, c = render_depth_color(v, f, col, K, T, (64, 64), background=0.25)
+    assert np.array_equal(d, render_depth(v, f, K, T, (64, 64)))
+    assert d[32, 32] == pytest.approx(1.0) and np.allclose(c[32, 32], 0.5)  # the near one
+    assert np.allclose(c[63, 63], 0.25) and d[63, 63] == 0  # nothing there: background
+    # pixel (row 2, col 7) sees world (-0.49, -0.59, 2) on the far triangle: barycentric
+    # weights R 0.6425, G 0.1525, B 0.205 (fronto-parallel, so affine = perspective-correct)
+    assert d[2, 7] == pytest.approx(2.0)
+    assert np.allclose(c[2, 7], [0.6425, 0.1525, 0.205], atol=1e-3)

@@ -1,0 +1,323 @@
+"""Wavelet-conditioned triplane SDF with NeuS volume rendering (thesis Ch. 6, issue 10).
+
+Model (seed lines 2190-2290):
+- learnable triplanes F_xy, F_xz, F_yz, 3 × C × R × R (C = 16, R = 64 by default);
+- the frozen wavelet prior's features projected onto the same planes with cosine weights
+  (`wavelet_planes.project_to_planes`, 4 channels), concatenated to each plane;
+- one 2-D U-Net ψ shared by the three planes (four down and four up blocks, as the thesis)
+  fuses [F; Z] into the plane features the decoder reads, plus the learnable planes
+  themselves (a residual, so the planes keep their own gradient path);
+- an MLP SDF decoder g on the three bilinear samples and the position, written as a
+  correction to a sphere, f(x) = ‖x‖ − r0 + g(·) with g's last layer starting near zero
+  (the geometric initialisation NeuS uses), and a colour head on g's feature, the normal
+  and the view direction.
+
+The "sdf" ablation is the same model with the wavelet planes set to zero, so the two differ
+only in the prior's input.
+
+Rendering (NeuS, Wang et al. 2021): along each ray, α_i = max((Φ_s(f_i) − Φ_s(f_{i+1})) /
+Φ_s(f_i), 0) with Φ_s the logistic sigmoid of slope s = exp(10·v), v learnable; weights
+w_i = α_i Π_{j<i}(1 − α_j); colour Σ w_i c_i + (1 − Σ w_i)·background. Hierarchical
+sampling: a stratified coarse pass without gradients, then importance samples drawn from its
+weights at a fixed sharper s, merged and sorted. Loss: photometric L2 + λ·Eikonal
+((‖∇f‖ − 1)² at the samples).
+
+Plane sampling is our own bilinear gather (not grid_sample) because the Eikonal term needs
+the second derivative through the sampling, which torch's grid_sample does not provide.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from offline_geometry.reconstruction.wavelet_planes import PLANES
+
+
+@dataclass
+class TriplaneSDFConfig:
+    res: int = 64
+    ch: int = 16
+    wave_ch: int = 4
+    use_wavelet: bool = True
+    unet_base: int = 16
+    hidden: int = 64
+    n_samples: int = 32  # coarse, stratified
+    n_importance: int = 32
+    rays: int = 512
+    iters: int = 1500
+    lr_planes: float = 1e-2
+    lr_net: float = 2e-3
+    lam_eikonal: float = 0.1
+    init_var: float = 0.3  # s = exp(10·v): 20 at the start
+    r0: float = 0.5  # the sphere the SDF starts from (normalised units)
+    background: float = 0.0
+    mc_resolution: int = 128
+    seed: int = 0
+    threads: int = 0
+
+
+def bilinear_planes(planes: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """Features (N, 3C) of normalised points q (N, 3) ∈ [−1, 1]³ from planes (3, C, R, R),
+    sampled bilinearly (align_corners=False, border clamped) with plain indexing, so it is
+    twice differentiable in q. Same layout as `wavelet_planes.sample_planes`."""
+    R = planes.shape[-1]
+    out = []
+    for k, (_, (a, b), _) in enumerate(PLANES):
+        P = planes[k].reshape(planes.shape[1], R * R)
+        gx = ((q[:, a] + 1) * 0.5 * R - 0.5).clamp(0, R - 1)
+        gy = ((q[:, b] + 1) * 0.5 * R - 0.5).clamp(0, R - 1)
+        x0 = gx.detach().floor().clamp(0, R - 2)
+        y0 = gy.detach().floor().clamp(0, R - 2)
+        tx, ty = gx - x0, gy - y0
+        i0 = (y0 * R + x0).long()
+        f00, f01 = P[:, i0], P[:, i0 + 1]
+        f10, f11 = P[:, i0 + R], P[:, i0 + R + 1]
+        f = (f00 * (1 - tx) + f01 * tx) * (1 - ty) + (f10 * (1 - tx) + f11 * tx) * ty
+        out.append(f.T)
+    return torch.cat(out, 1)
+
+
+class UNet2D(nn.Module):
+    """Four down and four up blocks with skips (64 → 4 → 64 for R = 64)."""
+
+    def __init__(self, cin: int, cout: int, base: int = 16, depth: int = 4) -> None:
+        super().__init__()
+        chs = [base * min(2**i, 4) for i in range(depth + 1)]
+
+        def block(a, b):
+            return nn.Sequential(
+                nn.Conv2d(a, b, 3, padding=1), nn.GroupNorm(4, b), nn.SiLU(),
+                nn.Conv2d(b, b, 3, padding=1), nn.GroupNorm(4, b), nn.SiLU(),
+            )  # fmt: skip
+
+        self.inc = block(cin, chs[0])
+        self.down = nn.ModuleList(block(chs[i], chs[i + 1]) for i in range(depth))
+        self.up = nn.ModuleList(block(chs[i + 1] + chs[i], chs[i]) for i in reversed(range(depth)))
+        self.out = nn.Conv2d(chs[0], cout, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, x):
+        skips = [self.inc(x)]
+        for d in self.down:
+            skips.append(d(F.max_pool2d(skips[-1], 2)))
+        y = skips.pop()
+        for u in self.up:
+            s = skips.pop()
+            y = u(torch.cat([F.interpolate(y, size=s.shape[-2:], mode="nearest"), s], 1))
+        return self.out(y)
+
+
+class TriplaneSDF(nn.Module):
+    def __init__(self, cfg: TriplaneSDFConfig, wave_planes: torch.Tensor | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg
+        R, C = cfg.res, cfg.ch
+        g = torch.Generator().manual_seed(cfg.seed)
+        self.planes = nn.Parameter(torch.randn(3, C, R, R, generator=g) * 0.01)
+        wp = torch.zeros(3, cfg.wave_ch, R, R)
+        if cfg.use_wavelet:
+            if wave_planes is None or tuple(wave_planes.shape) != (3, cfg.wave_ch, R, R):
+                raise ValueError(
+                    f"use_wavelet needs wave planes of shape (3, {cfg.wave_ch}, {R}, {R})"
+                )
+            wp = wave_planes.detach().float()
+        self.register_buffer("wave", wp)
+        self.fuse = UNet2D(C + cfg.wave_ch, C, cfg.unet_base)
+        h = cfg.hidden
+        self.sdf_net = nn.Sequential(
+            nn.Linear(3 * C + 3, h), nn.Softplus(beta=100), nn.Linear(h, h), nn.Softplus(beta=100)
+        )
+        self.sdf_out = nn.Linear(h, 1)
+        nn.init.normal_(self.sdf_out.weight, 0.0, 1e-4)
+        nn.init.zeros_(self.sdf_out.bias)
+        self.color = nn.Sequential(nn.Linear(h + 6, h), nn.ReLU(), nn.Linear(h, 3))
+        self.variance = nn.Parameter(torch.tensor(cfg.init_var))
+
+    def fused_planes(self) -> torch.Tensor:
+        return self.planes + self.fuse(torch.cat([self.planes, self.wave], 1))
+
+    def sdf(self, q: torch.Tensor, planes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        hfeat = self.sdf_net(torch.cat([bilinear_planes(planes, q), q], 1))
+        f = q.norm(dim=1) - self.cfg.r0 + self.sdf_out(hfeat)[:, 0]
+        return f, hfeat
+
+    @property
+    def s(self) -> torch.Tensor:
+        return torch.exp(10.0 * self.variance).clamp(1.0, 1e4)
+
+
+def ray_box(o: torch.Tensor, d: torch.Tensor, lim: float = 1.0):
+    """Near and far of rays against the cube [−lim, lim]³ (far ≤ near: a miss)."""
+    inv = 1.0 / torch.where(d.abs() < 1e-9, torch.full_like(d, 1e-9), d)
+    t0, t1 = (-lim - o) * inv, (lim - o) * inv
+    near = torch.minimum(t0, t1).amax(1).clamp_min(0.0)
+    far = torch.maximum(t0, t1).amin(1)
+    return near, far
+
+
+def _alpha(f: torch.Tensor, s) -> torch.Tensor:
+    """NeuS discrete opacity of each interval [t_i, t_{i+1}] from the SDF at its ends."""
+    p, n = torch.sigmoid(f[:, :-1] * s), torch.sigmoid(f[:, 1:] * s)
+    return ((p - n) / (p + 1e-5)).clamp(0.0, 1.0)
+
+
+def _weights(alpha: torch.Tensor) -> torch.Tensor:
+    T = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1 - alpha + 1e-7], 1), 1)[:, :-1]
+    return alpha * T
+
+
+def render_rays(model: TriplaneSDF, o: torch.Tensor, d: torch.Tensor, planes, gen, train=True):
+    """Colour (N, 3), accumulated opacity (N,), Eikonal term, and the expected depth of
+    rays (o, d) in normalised units."""
+    cfg = model.cfg
+    near, far = ray_box(o, d)
+    hit = far > near + 1e-4
+    far = torch.where(hit, far, near + 1e-3)
+    N, S = len(o), cfg.n_samples
+    u = (torch.arange(S, dtype=o.dtype) + (torch.rand(N, S, generator=gen) if train else 0.5)) / S
+    t = near[:, None] + (far - near)[:, None] * u
+    if cfg.n_importance:
+        with torch.no_grad():
+            p = o[:, None] + d[:, None] * t[..., None]
+            f, _ = model.sdf(p.reshape(-1, 3), planes)
+            w = _weights(_alpha(f.view(N, S), 64.0)) + 1e-5
+            cdf = torch.cumsum(w / w.sum(1, keepdim=True), 1)
+            cdf = torch.cat([torch.zeros_like(cdf[:, :1]), cdf], 1)
+            uu = torch.rand(N, cfg.n_importance, generator=gen) if train else (
+                torch.linspace(0, 1, cfg.n_importance + 2)[1:-1].expand(N, -1)
+            )  # fmt: skip
+            idx = torch.searchsorted(cdf, uu.contiguous(), right=True).clamp(1, S - 1)
+            lo, hi = t.gather(1, idx - 1), t.gather(1, idx)
+            c0, c1 = cdf.gather(1, idx - 1), cdf.gather(1, idx)
+            frac = ((uu - c0) / (c1 - c0).clamp_min(1e-6)).clamp(0, 1)
+            t = torch.sort(torch.cat([t, lo + (hi - lo) * frac], 1), 1).values
+    M = t.shape[1]
+    p = (o[:, None] + d[:, None] * t[..., None]).reshape(-1, 3)
+    if train:
+        p.requires_grad_(True)
+    f, hfeat = model.sdf(p, planes)
+    if train:
+        (grad,) = torch.autograd.grad(f.sum(), p, create_graph=True)
+    else:
+        with torch.enable_grad():
+            pp = p.detach().requires_grad_(True)
+            ff, _ = model.sdf(pp, planes)
+            (grad,) = torch.autograd.grad(ff.sum(), pp)
+    normal = grad / grad.norm(dim=1, keepdim=True).clamp_min(1e-6)
+    dirs = d[:, None].expand(N, M, 3).reshape(-1, 3)
+    rgb = torch.sigmoid(model.color(torch.cat([hfeat, normal, dirs], 1))).view(N, M, 3)
+    alpha = _alpha(f.view(N, M), model.s)
+    alpha = alpha * hit[:, None]
+    w = _weights(alpha)  # (N, M−1)
+    acc = w.sum(1)
+    colour = (w[..., None] * rgb[:, :-1]).sum(1) + (1 - acc[:, None]) * cfg.background
+    eik = ((grad.norm(dim=1) - 1) ** 2).mean()
+    depth = (w * 0.5 * (t[:, :-1] + t[:, 1:])).sum(1)
+    return colour, acc, eik, depth
+
+
+class SceneBox:
+    """World ↔ normalised coordinates: q = (x − centre) / half."""
+
+    def __init__(self, centre: np.ndarray, half: float) -> None:
+        self.centre = np.asarray(centre, np.float64)
+        self.half = float(half)
+
+
+def rays_of(K: np.ndarray, pose: np.ndarray, hw, box: SceneBox, pix: np.ndarray | None = None):
+    """Normalised origins and unit directions of pixel-centre rays (all, or the flat indices
+    `pix`)."""
+    h, w = hw
+    if pix is None:
+        pix = np.arange(h * w)
+    u, v = pix % w + 0.5, pix // w + 0.5
+    dc = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], 1)
+    dw = dc @ pose[:3, :3].T
+    dw /= np.linalg.norm(dw, axis=1, keepdims=True)
+    o = np.broadcast_to((pose[:3, 3] - box.centre) / box.half, dw.shape)
+    return torch.from_numpy(np.ascontiguousarray(o)).float(), torch.from_numpy(dw).float()
+
+
+def fit_views(
+    images, Ks, poses, box: SceneBox, cfg: TriplaneSDFConfig, wave_planes=None, progress=False
+):
+    """Per-scene optimisation on posed colour images (each H×W×3 in [0, 1]). Returns the
+    model and its history."""
+    from firmware_app.clock import perf_ns
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    model = TriplaneSDF(cfg, wave_planes)
+    net_params = [p for n, p in model.named_parameters() if n != "planes"]
+    opt = torch.optim.Adam(
+        [{"params": [model.planes], "lr": cfg.lr_planes}, {"params": net_params, "lr": cfg.lr_net}]
+    )
+    hw = images[0].shape[:2]
+    n_pix = hw[0] * hw[1]
+    cols = [torch.from_numpy(np.asarray(im, np.float32).reshape(-1, 3)) for im in images]
+    history = []
+    t0 = perf_ns()
+    it = range(cfg.iters)
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc="triplane SDF", unit="it")
+    for step in it:
+        frac = step / max(cfg.iters - 1, 1)
+        for g, base in zip(opt.param_groups, (cfg.lr_planes, cfg.lr_net)):
+            g["lr"] = base * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
+        v = int(rng.integers(len(images)))
+        pix = rng.choice(n_pix, cfg.rays, replace=False)
+        o, d = rays_of(Ks[v], poses[v], hw, box, pix)
+        planes = model.fused_planes()
+        c, _, eik, _ = render_rays(model, o, d, planes, gen, train=True)
+        l_rgb = ((c - cols[v][pix]) ** 2).mean()
+        loss = l_rgb + cfg.lam_eikonal * eik
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if step % 50 == 0 or step == cfg.iters - 1:
+            psnr = -10 * math.log10(max(float(l_rgb.detach()), 1e-10))
+            history.append(
+                {
+                    "iter": step,
+                    "rgb": float(l_rgb.detach()),
+                    "psnr": psnr,
+                    "eikonal": float(eik.detach()),
+                    "s": float(model.s.detach()),
+                }
+            )
+            if progress:
+                it.set_postfix(psnr=f"{psnr:.1f}", s=f"{float(model.s):.0f}")
+    model.eval()
+    return model, {"history": history, "fit_s": (perf_ns() - t0) * 1e-9, "config": asdict(cfg)}
+
+
+@torch.no_grad()
+def extract_mesh(model: TriplaneSDF, box: SceneBox, resolution: int = 128):
+    """Marching cubes of the SDF over the normalised cube, back in world units."""
+    from offline_geometry.reconstruction.points_sdf import largest_pieces
+    from offline_geometry.reconstruction.tsdf import marching_cubes
+
+    planes = model.fused_planes()
+    ax = -1 + (np.arange(resolution) + 0.5) * (2.0 / resolution)
+    grid = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3)
+    vals = []
+    for i in range(0, len(grid), 131072):
+        q = torch.from_numpy(grid[i : i + 131072]).float()
+        vals.append(model.sdf(q, planes)[0].numpy())
+    field = np.concatenate(vals).reshape((resolution,) * 3)
+    m = marching_cubes(field, None, np.full(3, -1.0), 2.0 / resolution)
+    m = largest_pieces(m)
+    m.vertices = m.vertices * box.half + box.centre
+    return m

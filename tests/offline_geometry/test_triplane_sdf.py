@@ -1,0 +1,100 @@
+"""Issue 10: the triplane SDF and its NeuS renderer: our bilinear plane sampling against
+torch's grid_sample (and its second derivative, which the Eikonal term needs), ray-box
+bounds, the rendering of an exact sphere SDF (opacity and depth), and a short per-scene fit
+that lowers the photometric loss."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from offline_geometry.reconstruction.triplane_sdf import (
+    SceneBox,
+    TriplaneSDF,
+    TriplaneSDFConfig,
+    bilinear_planes,
+    fit_views,
+    ray_box,
+    render_rays,
+)
+from offline_geometry.reconstruction.wavelet_planes import sample_planes
+
+
+def test_bilinear_gather_matches_grid_sample_and_is_twice_differentiable():
+    g = torch.Generator().manual_seed(0)
+    planes = torch.randn(3, 5, 16, 16, generator=g, dtype=torch.float64)
+    q = torch.rand(200, 3, generator=g, dtype=torch.float64) * 1.8 - 0.9
+    ours = bilinear_planes(planes, q)
+    ref = sample_planes(planes, q)
+    assert torch.allclose(ours, ref, atol=1e-10)
+    qq = q[:4].clone().requires_grad_(True)
+    pl = planes[:, :2, :4, :4].clone().requires_grad_(True)
+    assert torch.autograd.gradgradcheck(lambda a, b: bilinear_planes(b, a).sum(1), (qq, pl))
+
+
+def test_ray_box_bounds():
+    o = torch.tensor([[0.0, 0.0, -3.0], [0.0, 5.0, -3.0]])
+    d = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    near, far = ray_box(o, d)
+    assert near[0] == pytest.approx(2.0) and far[0] == pytest.approx(4.0)
+    assert far[1] <= near[1]  # a miss
+
+
+def _sphere_model(r0=0.5):
+    cfg = TriplaneSDFConfig(use_wavelet=False, r0=r0, n_samples=64, n_importance=32, res=16)
+    m = TriplaneSDF(cfg)
+    with torch.no_grad():
+        m.planes.zero_()
+        m.sdf_out.weight.zero_()
+        m.variance.fill_(0.8)  # s = e^8 ≈ 3000: a sharp surface
+    return m
+
+
+def test_neus_rendering_of_an_exact_sphere():
+    """f(x) = ‖x‖ − 0.5 exactly: a ray through the centre from z = −3 is opaque with its
+    expected depth at the surface (2.5); a ray beside the sphere stays transparent."""
+    m = _sphere_model()
+    o = torch.tensor([[0.0, 0.0, -3.0], [0.0, 0.8, -3.0]])
+    d = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        c, acc, eik, depth = render_rays(m, o, d, m.fused_planes(), gen, train=False)
+    assert acc[0] > 0.98 and acc[1] < 0.02
+    assert depth[0] / acc[0] == pytest.approx(2.5, abs=0.02)
+    assert float(eik) < 1e-6  # an exact distance field
+
+
+def test_a_short_fit_lowers_the_photometric_loss():
+    from offline_geometry.reconstruction.autoencoder import _sphere
+    from offline_geometry.reconstruction.bench import sphere_poses
+    from offline_geometry.reconstruction.render import render_depth_color
+
+    v, f = _sphere(np.zeros(3), 0.3, 12, 20)
+    col = 0.4 + 0.5 * (v - v.min(0)) / np.ptp(v, 0)
+    K = np.array([[60.0, 0, 24], [0, 60.0, 24], [0, 0, 1]])
+    poses = sphere_poses(np.zeros(3), 1.5, 6)
+    imgs = [
+        render_depth_color(v, f, col, K, T, (48, 48), near=0.01)[1].astype(np.float32)
+        for T in poses
+    ]
+    cfg = TriplaneSDFConfig(
+        use_wavelet=False,
+        res=16,
+        ch=8,
+        unet_base=8,
+        hidden=32,
+        rays=128,
+        n_samples=16,
+        n_importance=8,
+        iters=40,
+        threads=2,
+    )
+    _, info = fit_views(imgs, [K] * 6, poses, SceneBox(np.zeros(3), 0.5), cfg)
+    h = info["history"]
+    assert h[-1]["rgb"] < 0.7 * h[0]["rgb"], h
+
+
+def test_wavelet_mode_needs_planes_of_the_right_shape():
+    with pytest.raises(ValueError, match="wave planes"):
+        TriplaneSDF(TriplaneSDFConfig(use_wavelet=True))
