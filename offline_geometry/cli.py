@@ -20,7 +20,9 @@ each parsing its own options (`--help`).
 python -m offline_geometry reconstruct VIEWS_DIR --method tsdf --out mesh.ply
 [--voxel V] [--every K] --json: TSDF fusion of the RGB-D frames of VIEWS_DIR (7-Scenes
 layout: frame-*.depth.png, frame-*.pose.txt, camera-intrinsics.txt), marching cubes, a PLY
-or OBJ mesh. The learned methods (wavelet-sdf, sdf) are refused until they exist (issue 10).
+or OBJ mesh. `--method sdf|wavelet-sdf [--iters N]`: the triplane SDF fitted to the colour
+frames by NeuS rendering, with (wavelet-sdf) or without the wavelet prior's planes built from
+the depth frames; the box is the frames' depth frustum.
 python -m offline_geometry reconstruct-points PTS --out mesh.ply [--iters N]
 [--resolution R] --json: an SDF fitted to the oriented points of PTS (a PLY/PCD/NPY cloud,
 normals estimated when absent, or a Stanford .conf listing range scans), marching cubes.
@@ -172,13 +174,6 @@ def cmd_reconstruct(a: argparse.Namespace) -> int:
         write_mesh,
     )
 
-    if a.method != "tsdf":
-        print(
-            f"error: --method {a.method}: the learned SDF reconstruction is not built yet "
-            "(issue 10 open); use --method tsdf",
-            file=sys.stderr,
-        )
-        return EXIT_INPUT
     t0 = perf_ns()
     try:
         root = Path(a.views_dir)
@@ -196,10 +191,29 @@ def cmd_reconstruct(a: argparse.Namespace) -> int:
             )
         K = frames[0].K
         lo, hi = frustum_bounds([f.depth_m for f in frames], [f.pose for f in frames], K, 0.1)
-        vol = TSDFVolume(lo, hi, a.voxel)
-        for f in frames:
-            vol.integrate(f.depth_m, K, f.pose)
-        mesh = vol.extract()
+        if a.method == "tsdf":
+            vol = TSDFVolume(lo, hi, a.voxel)
+            for f in frames:
+                vol.integrate(f.depth_m, K, f.pose)
+            mesh = vol.extract()
+        else:
+            from offline_geometry.reconstruction.triplane_sdf import (
+                SceneBox,
+                TriplaneSDFConfig,
+                reconstruct_views,
+            )
+            from offline_geometry.reconstruction.views import Views
+
+            views = Views(
+                [f.color.astype(np.float32) / 255.0 for f in frames],
+                [f.depth_m for f in frames],
+                [f.K for f in frames],
+                [f.pose for f in frames],
+                frames[0].depth_m.shape,
+            )
+            box = SceneBox(0.5 * (lo + hi), float(np.max(hi - lo)) / 2)
+            cfg = TriplaneSDFConfig(iters=a.iters, use_wavelet=a.method == "wavelet-sdf")
+            mesh, _ = reconstruct_views(views, box, cfg, progress=not a.json)
         path = write_mesh(mesh, a.out)
     except (GeometryInputError, ReconstructionError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -262,6 +276,7 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--out", required=True, help="mesh.ply or mesh.obj")
     rc.add_argument("--voxel", type=float, default=0.02, help="TSDF voxel (m)")
     rc.add_argument("--every", type=int, default=1, help="use every K-th frame")
+    rc.add_argument("--iters", type=int, default=1000, help="SDF fitting steps (sdf methods)")
     rc.add_argument("--json", action="store_true", help="one JSON line")
     rc.set_defaults(func=cmd_reconstruct)
     rp = sub.add_parser("reconstruct-points", help="a mesh from an oriented point cloud")

@@ -12,8 +12,11 @@
   an SDF fitted to their oriented points (`points_sdf.py`), scored against the
   reconstructed bunny mesh, with Open3D's screened Poisson on the same points as the peer.
 
-Time and peak memory of each stage are reported. The learned wavelet-SDF / SDF models of
-the rendered views are not built yet; the JSON says so instead of inventing numbers.
+- the bunny, colour views (the same poses, a procedural per-vertex texture): the triplane
+  SDF with NeuS rendering, with the wavelet prior's planes (`wavelet_sdf`) and without
+  (`sdf`), scored like the TSDF mesh.
+
+Time and peak memory of each stage are reported.
 """
 
 from __future__ import annotations
@@ -34,7 +37,9 @@ from offline_geometry.reconstruction.tsdf import Mesh, TSDFVolume, frustum_bound
 
 REPO = Path(__file__).resolve().parents[2]
 SHARED = REPO.parent / "shared" / "data"
-NOT_BUILT = "not built yet (issue 10 open): the learned SDF models do not exist"
+NOT_BUILT = (
+    "not run yet (issue 10 open): the triplane SDF is not wired to 7-Scenes in the benchmark"
+)
 
 
 def _rss_mb() -> float:
@@ -87,7 +92,7 @@ def open3d_tsdf(depths, poses, K, voxel: float, trunc: float, hw) -> Mesh | None
     return Mesh(np.asarray(m.vertices), np.asarray(m.triangles))
 
 
-def bunny_views(out: Path, views: int, hw=(240, 320)) -> dict:
+def bunny_views(out: Path, views: int, hw=(240, 320), sdf_iters: int = 1000) -> dict:
     gt_v, gt_f = read_obj(SHARED / "meshes" / "stanford_bunny.obj")
     centre = 0.5 * (gt_v.min(0) + gt_v.max(0))
     ext = float(np.ptp(gt_v, 0).max())
@@ -105,8 +110,6 @@ def bunny_views(out: Path, views: int, hw=(240, 320)) -> dict:
         "tau": tau,
         "units": "metres (the mesh's units)",
         "render_s": t_render,
-        "wavelet_sdf": NOT_BUILT,
-        "sdf": NOT_BUILT,
     }
     t0 = perf_ns()
     lo, hi = frustum_bounds(depths, poses, K, 4 * voxel)
@@ -126,6 +129,38 @@ def bunny_views(out: Path, views: int, hw=(240, 320)) -> dict:
             mesh=write_mesh(o3, out / "bunny_open3d_tsdf.ply"), time_s=(perf_ns() - t0) * 1e-9
         )
         res["open3d_tsdf"] = mo
+    res.update(learned_views(out, gt_v, gt_f, views, hw, tau, sdf_iters))
+    return res
+
+
+def learned_views(out: Path, gt_v, gt_f, n_views: int, hw, tau: float, iters: int) -> dict:
+    """The triplane SDF on colour renders of the bunny (procedural texture), with and
+    without the wavelet prior's planes (the depth of the same views feeds the prior)."""
+    from offline_geometry.reconstruction.triplane_sdf import (
+        SceneBox,
+        TriplaneSDFConfig,
+        reconstruct_views,
+    )
+    from offline_geometry.reconstruction.views import render_views
+
+    V = render_views(gt_v, gt_f, n_views, hw)
+    centre = 0.5 * (gt_v.min(0) + gt_v.max(0))
+    box = SceneBox(centre, float(np.ptp(gt_v, 0).max()) / 2 / 0.8)
+    res = {}
+    for key, use_w in (("wavelet_sdf", True), ("sdf", False)):
+        cfg = TriplaneSDFConfig(iters=iters, use_wavelet=use_w)
+        t0 = perf_ns()
+        mesh, info = reconstruct_views(V, box, cfg, progress=True)
+        m = mesh_scores(mesh, gt_v, gt_f, tau)
+        m.update(
+            mesh=write_mesh(mesh, out / f"bunny_{key}.ply"),
+            time_s=(perf_ns() - t0) * 1e-9,
+            fit_s=info["fit_s"],
+            iters=iters,
+            final=info["history"][-1],
+            peak_rss_mb=_rss_mb(),
+        )
+        res[key] = m
     return res
 
 
@@ -236,39 +271,47 @@ def withheld_depth_error(mesh: Mesh, frames, K, hw) -> float:
     return float(np.median(np.concatenate(errs)))
 
 
+def _mesh_line(head: str, ours: dict, peer_name: str, peer: dict | None) -> str:
+    """One printed line: our mesh scores and, when the peer ran, its scores and the ratio."""
+    line = f"{head} chamfer {ours['chamfer']:.5f} f1 {ours['f1']:.3f} ({ours['time_s']:.1f} s)"
+    if peer is not None:
+        line += f" | {peer_name} chamfer {peer['chamfer']:.5f} f1 {peer['f1']:.3f}"
+        line += f" ({peer['time_s']:.1f} s; chamfer ratio ours/peer "
+        line += f"{ours['chamfer'] / peer['chamfer']:.2f})"
+    return line
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m offline_geometry bench-recon")
     ap.add_argument("--out", default="runs/bench_recon")
     ap.add_argument("--views", type=int, default=24, help="rendered bunny views")
     ap.add_argument("--points-iters", type=int, default=1500, help="point-path SDF steps")
+    ap.add_argument("--sdf-iters", type=int, default=1000, help="triplane SDF steps per method")
     ap.add_argument("--json", help="also write the results to this file")
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     res = {
-        "bunny_views": bunny_views(out, a.views),
+        "bunny_views": bunny_views(out, a.views, sdf_iters=a.sdf_iters),
         "bunny_points": bunny_points(out, a.points_iters),
         "7scenes": seven_scenes(out),
     }
     text = json.dumps(res, indent=1, default=float)
     if a.json:
         Path(a.json).write_text(text)
-    b, t = res["bunny_views"], res["bunny_views"]["tsdf"]
-    line = f"bunny ({b['views']} views, {b['resolution']}): ours TSDF chamfer "
-    line += f"{t['chamfer']:.5f} f1 {t['f1']:.3f}"
-    if "open3d_tsdf" in b:
-        o = b["open3d_tsdf"]
-        line += f" | Open3D chamfer {o['chamfer']:.5f} f1 {o['f1']:.3f}"
-        line += f" (ratio ours/Open3D {t['chamfer'] / o['chamfer']:.2f})"
-    print(line)
+    b = res["bunny_views"]
+    print(_mesh_line(f"bunny ({b['views']} views, {b['resolution']}): ours TSDF", b["tsdf"],
+                     "Open3D", b.get("open3d_tsdf")))  # fmt: skip
+    for key in ("wavelet_sdf", "sdf"):
+        m = b[key]
+        print(
+            f"bunny views, {key}: chamfer {m['chamfer']:.5f} f1 {m['f1']:.3f} ({m['time_s']:.0f} s)"
+            f" | ratio to our TSDF {m['chamfer'] / b['tsdf']['chamfer']:.2f} (goal for wavelet_sdf"
+            " <= 0.8, and below sdf)"
+        )
     bp = res["bunny_points"]
-    line = f"bunny range scans ({bp['points']} points): ours SDF chamfer {bp['chamfer']:.5f}"
-    line += f" f1 {bp['f1']:.3f} ({bp['time_s']:.0f} s)"
-    if "open3d_poisson" in bp:
-        o = bp["open3d_poisson"]
-        line += f" | Open3D Poisson chamfer {o['chamfer']:.5f} f1 {o['f1']:.3f}"
-        line += f" (ratio ours/Open3D {bp['chamfer'] / o['chamfer']:.2f})"
-    print(line)
+    print(_mesh_line(f"bunny range scans ({bp['points']} points): ours SDF", bp,
+                     "Open3D Poisson", bp.get("open3d_poisson")))  # fmt: skip
     s, t = res["7scenes"], res["7scenes"]["tsdf"]
     line = (
         f"7-Scenes withheld depth error (median): ours TSDF {t['depth_err_median_m'] * 100:.2f} cm"

@@ -47,10 +47,10 @@ class TriplaneSDFConfig:
     use_wavelet: bool = True
     unet_base: int = 16
     hidden: int = 64
-    n_samples: int = 32  # coarse, stratified
-    n_importance: int = 32
-    rays: int = 512
-    iters: int = 1500
+    n_samples: int = 24  # coarse, stratified
+    n_importance: int = 24
+    rays: int = 256
+    iters: int = 1000
     lr_planes: float = 1e-2
     lr_net: float = 2e-3
     lam_eikonal: float = 0.1
@@ -60,6 +60,11 @@ class TriplaneSDFConfig:
     mc_resolution: int = 128
     seed: int = 0
     threads: int = 0
+
+
+# The thesis's scale (seed lines 2340-2352: the same 64×64×16 planes; SDFStudio-like ray
+# budgets and a GPU's iteration count). The default above is sized for a 2-core CPU.
+THESIS_SCALE = dict(rays=1024, n_samples=64, n_importance=64, iters=100_000, hidden=256)
 
 
 def bilinear_planes(planes: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
@@ -321,3 +326,42 @@ def extract_mesh(model: TriplaneSDF, box: SceneBox, resolution: int = 128):
     m = largest_pieces(m)
     m.vertices = m.vertices * box.half + box.centre
     return m
+
+
+def wavelet_planes_for(views, box: SceneBox, res: int, weights=None) -> torch.Tensor:
+    """Encode every view's depth with the frozen wavelet prior and project the latents onto
+    the planes (`wavelet_planes.project_to_planes`)."""
+    from offline_geometry.reconstruction.autoencoder import (
+        DEFAULT_WEIGHTS,
+        load_frozen,
+        normalise_depth,
+    )
+    from offline_geometry.reconstruction.wavelet_planes import project_to_planes
+
+    ae = load_frozen(weights or DEFAULT_WEIGHTS)
+    feats = []
+    with torch.no_grad():
+        for D in views.depths:
+            n, _ = normalise_depth(D)
+            feats.append(ae.encode(torch.from_numpy(n)[None, None])[0][0])
+    planes, _ = project_to_planes(
+        feats, views.depths, views.Ks, views.poses, box.centre, box.half, res
+    )
+    return planes
+
+
+def reconstruct_views(
+    views, box: SceneBox, cfg: TriplaneSDFConfig, progress: bool = False, ae_weights=None
+):
+    """Posed colour (and, for the wavelet prior, depth) views → fitted SDF → mesh; returns
+    (mesh, info) with the fit's history and timings."""
+    from firmware_app.clock import perf_ns
+
+    t0 = perf_ns()
+    wp = wavelet_planes_for(views, box, cfg.res, ae_weights) if cfg.use_wavelet else None
+    t_wave = (perf_ns() - t0) * 1e-9
+    model, info = fit_views(views.images, views.Ks, views.poses, box, cfg, wp, progress)
+    t0 = perf_ns()
+    mesh = extract_mesh(model, box, cfg.mc_resolution)
+    info.update(wavelet_s=t_wave, marching_cubes_s=(perf_ns() - t0) * 1e-9)
+    return mesh, info

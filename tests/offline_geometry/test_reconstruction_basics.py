@@ -167,9 +167,13 @@ def test_cli_reconstruct_tsdf_and_its_errors(tmp_path, capsys):
     assert "no valid depth" in capsys.readouterr().err
     assert main(["reconstruct", str(tmp_path), "--out", str(tmp_path / "c.ply")]) == 2
     assert "no *.depth.png frames" in capsys.readouterr().err
-    args = ["reconstruct", str(tmp_path / "views"), "--method", "wavelet-sdf", "--out", "x.ply"]
-    assert main(args) == 2
-    assert "not built yet" in capsys.readouterr().err
+    # the learned methods run end to end (a few steps only: the fit itself is benchmarked)
+    for method in ("sdf", "wavelet-sdf"):
+        out = tmp_path / f"{method}.ply"
+        args = ["reconstruct", str(tmp_path / "views"), "--method", method, "--out", str(out),
+                "--iters", "3", "--json"]  # fmt: skip
+        assert main(args) == 0 and out.exists()
+        assert json.loads(capsys.readouterr().out)["triangles"] > 100
 
 
 def test_obj_reader(tmp_path):
