@@ -32,7 +32,7 @@ import numpy as np
 from firmware_app.clock import perf_ns
 from offline_geometry.common.io import read_obj, read_rgbd
 from offline_geometry.common.metrics import sample_surface, surface_metrics
-from offline_geometry.reconstruction.render import look_at, render_depth
+from offline_geometry.reconstruction.render import render_depth, sphere_poses
 from offline_geometry.reconstruction.tsdf import Mesh, TSDFVolume, frustum_bounds, write_mesh
 
 REPO = Path(__file__).resolve().parents[2]
@@ -44,15 +44,6 @@ NOT_BUILT = (
 
 def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def sphere_poses(centre: np.ndarray, radius: float, n: int, seed: int = 0) -> list[np.ndarray]:
-    """`n` cameras on a Fibonacci sphere (upper 80 %) looking at the centre."""
-    i = np.arange(n) + 0.5
-    phi = np.arccos(1 - 1.6 * i / n)  # from the top down to ~−53° elevation
-    th = np.pi * (1 + 5**0.5) * i
-    dirs = np.stack([np.cos(th) * np.sin(phi), np.cos(phi), np.sin(th) * np.sin(phi)], 1)
-    return [look_at(centre + radius * d, centre) for d in dirs]
 
 
 def mesh_scores(mesh: Mesh, gt_v, gt_f, tau: float, n: int = 200_000) -> dict:

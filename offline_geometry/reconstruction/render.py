@@ -139,3 +139,12 @@ def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 1.0, 0.0)) -> np.ndarr
     T[:3, :3] = np.stack([x, y, z], 1)
     T[:3, 3] = eye
     return T
+
+
+def sphere_poses(centre: np.ndarray, radius: float, n: int, seed: int = 0) -> list[np.ndarray]:
+    """`n` cameras on a Fibonacci sphere (upper 80 %) looking at the centre."""
+    i = np.arange(n) + 0.5
+    phi = np.arccos(1 - 1.6 * i / n)  # from the top down to ~−53° elevation
+    th = np.pi * (1 + 5**0.5) * i
+    dirs = np.stack([np.cos(th) * np.sin(phi), np.cos(phi), np.sin(th) * np.sin(phi)], 1)
+    return [look_at(centre + radius * d, centre) for d in dirs]

@@ -204,17 +204,12 @@ def render_rays(model: TriplaneSDF, o: torch.Tensor, d: torch.Tensor, planes, ge
             frac = ((uu - c0) / (c1 - c0).clamp_min(1e-6)).clamp(0, 1)
             t = torch.sort(torch.cat([t, lo + (hi - lo) * frac], 1), 1).values
     M = t.shape[1]
-    p = (o[:, None] + d[:, None] * t[..., None]).reshape(-1, 3)
-    if train:
-        p.requires_grad_(True)
-    f, hfeat = model.sdf(p, planes)
-    if train:
-        (grad,) = torch.autograd.grad(f.sum(), p, create_graph=True)
-    else:
-        with torch.enable_grad():
-            pp = p.detach().requires_grad_(True)
-            ff, _ = model.sdf(pp, planes)
-            (grad,) = torch.autograd.grad(ff.sum(), pp)
+    p = (o[:, None] + d[:, None] * t[..., None]).reshape(-1, 3).detach().requires_grad_(True)
+    with torch.enable_grad():  # the normals need ∇f even when rendering without training
+        f, hfeat = model.sdf(p, planes)
+        (grad,) = torch.autograd.grad(f.sum(), p, create_graph=train)
+    if not train:
+        f, hfeat = f.detach(), hfeat.detach()
     normal = grad / grad.norm(dim=1, keepdim=True).clamp_min(1e-6)
     dirs = d[:, None].expand(N, M, 3).reshape(-1, 3)
     rgb = torch.sigmoid(model.color(torch.cat([hfeat, normal, dirs], 1))).view(N, M, 3)

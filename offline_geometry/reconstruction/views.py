@@ -33,8 +33,7 @@ class Views:
 
 
 def render_views(v, f, n: int, hw=(240, 320), radius_factor: float = 2.2, seed: int = 0) -> Views:
-    from offline_geometry.reconstruction.bench import sphere_poses
-    from offline_geometry.reconstruction.render import render_depth_color
+    from offline_geometry.reconstruction.render import render_depth_color, sphere_poses
 
     centre = 0.5 * (v.min(0) + v.max(0))
     ext = float(np.ptp(v, 0).max())

@@ -67,8 +67,7 @@ def test_neus_rendering_of_an_exact_sphere():
 
 def test_a_short_fit_lowers_the_photometric_loss():
     from offline_geometry.reconstruction.autoencoder import _sphere
-    from offline_geometry.reconstruction.bench import sphere_poses
-    from offline_geometry.reconstruction.render import render_depth_color
+    from offline_geometry.reconstruction.render import render_depth_color, sphere_poses
 
     v, f = _sphere(np.zeros(3), 0.3, 12, 20)
     col = 0.4 + 0.5 * (v - v.min(0)) / np.ptp(v, 0)
