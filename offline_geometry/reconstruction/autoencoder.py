@@ -22,6 +22,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -289,7 +290,7 @@ def train(cfg: WaveletAEConfig, out_dir: Path, resume: bool = True, progress: bo
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "config.json").write_text(__import__("json").dumps(asdict(cfg), indent=1))
+    (out_dir / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
