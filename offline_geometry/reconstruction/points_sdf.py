@@ -191,11 +191,16 @@ def extract_mesh(sdf: FittedSDF, resolution: int = 128, pad: float = 0.05) -> Me
     lo = sdf.lo - pad * ext.max()
     voxel = float((ext.max() * (1 + 2 * pad)) / resolution)
     dims = np.ceil((sdf.hi + pad * ext.max() - lo) / voxel).astype(int)
+    return mesh_of_sdf(sdf, lo, voxel, tuple(dims))
+
+
+def mesh_of_sdf(fn, lo: np.ndarray, voxel: float, dims, chunk: int = 131072) -> Mesh:
+    """Sample a signed distance `fn` (N×3 → N) at the centres of a dims grid of `voxel` cells
+    from `lo`, in chunks; marching cubes; the small islands dropped (`largest_pieces`)."""
     axes = [lo[i] + (np.arange(dims[i]) + 0.5) * voxel for i in range(3)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    field = sdf(grid).reshape(tuple(dims))
-    mesh = marching_cubes(field, None, lo, voxel)
-    return largest_pieces(mesh)
+    field = np.concatenate([fn(grid[i : i + chunk]) for i in range(0, len(grid), chunk)])
+    return largest_pieces(marching_cubes(field.reshape(tuple(dims)), None, lo, voxel))
 
 
 def largest_pieces(mesh: Mesh, min_frac: float = 0.01) -> Mesh:

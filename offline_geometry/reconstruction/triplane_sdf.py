@@ -36,7 +36,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from offline_geometry.reconstruction.wavelet_planes import PLANES
+from offline_geometry.reconstruction.wavelet_planes import sample_planes
 
 
 @dataclass
@@ -65,27 +65,6 @@ class TriplaneSDFConfig:
 # The thesis's scale (seed lines 2340-2352: the same 64×64×16 planes; SDFStudio-like ray
 # budgets and a GPU's iteration count). The default above is sized for a 2-core CPU.
 THESIS_SCALE = dict(rays=1024, n_samples=64, n_importance=64, iters=100_000, hidden=256)
-
-
-def bilinear_planes(planes: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-    """Features (N, 3C) of normalised points q (N, 3) ∈ [−1, 1]³ from planes (3, C, R, R),
-    sampled bilinearly (align_corners=False, border clamped) with plain indexing, so it is
-    twice differentiable in q. Same layout as `wavelet_planes.sample_planes`."""
-    R = planes.shape[-1]
-    out = []
-    for k, (_, (a, b), _) in enumerate(PLANES):
-        P = planes[k].reshape(planes.shape[1], R * R)
-        gx = ((q[:, a] + 1) * 0.5 * R - 0.5).clamp(0, R - 1)
-        gy = ((q[:, b] + 1) * 0.5 * R - 0.5).clamp(0, R - 1)
-        x0 = gx.detach().floor().clamp(0, R - 2)
-        y0 = gy.detach().floor().clamp(0, R - 2)
-        tx, ty = gx - x0, gy - y0
-        i0 = (y0 * R + x0).long()
-        f00, f01 = P[:, i0], P[:, i0 + 1]
-        f10, f11 = P[:, i0 + R], P[:, i0 + R + 1]
-        f = (f00 * (1 - tx) + f01 * tx) * (1 - ty) + (f10 * (1 - tx) + f11 * tx) * ty
-        out.append(f.T)
-    return torch.cat(out, 1)
 
 
 class UNet2D(nn.Module):
@@ -149,7 +128,7 @@ class TriplaneSDF(nn.Module):
         return self.planes + self.fuse(torch.cat([self.planes, self.wave], 1))
 
     def sdf(self, q: torch.Tensor, planes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        hfeat = self.sdf_net(torch.cat([bilinear_planes(planes, q), q], 1))
+        hfeat = self.sdf_net(torch.cat([sample_planes(planes, q), q], 1))
         f = q.norm(dim=1) - self.cfg.r0 + self.sdf_out(hfeat)[:, 0]
         return f, hfeat
 
@@ -306,19 +285,14 @@ def fit_views(
 @torch.no_grad()
 def extract_mesh(model: TriplaneSDF, box: SceneBox, resolution: int = 128):
     """Marching cubes of the SDF over the normalised cube, back in world units."""
-    from offline_geometry.reconstruction.points_sdf import largest_pieces
-    from offline_geometry.reconstruction.tsdf import marching_cubes
+    from offline_geometry.reconstruction.points_sdf import mesh_of_sdf
 
     planes = model.fused_planes()
-    ax = -1 + (np.arange(resolution) + 0.5) * (2.0 / resolution)
-    grid = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3)
-    vals = []
-    for i in range(0, len(grid), 131072):
-        q = torch.from_numpy(grid[i : i + 131072]).float()
-        vals.append(model.sdf(q, planes)[0].numpy())
-    field = np.concatenate(vals).reshape((resolution,) * 3)
-    m = marching_cubes(field, None, np.full(3, -1.0), 2.0 / resolution)
-    m = largest_pieces(m)
+
+    def f(x: np.ndarray) -> np.ndarray:
+        return model.sdf(torch.from_numpy(x).float(), planes)[0].numpy()
+
+    m = mesh_of_sdf(f, np.full(3, -1.0), 2.0 / resolution, (resolution,) * 3)
     m.vertices = m.vertices * box.half + box.centre
     return m
 

@@ -15,7 +15,7 @@ reached stay zero, with zero weight, which the caller may use as a mask).
 
 Plane layout, shared with the triplane model: plane k's grid spans [−1, 1]² of the box's
 normalised coordinates, row index along the second axis, column along the first, so that
-`torch.nn.functional.grid_sample(plane, (a, b))` reads coordinate (a, b) — xy: (x, y),
+`sample_planes` (and torch's grid_sample) read coordinate (a, b) — xy: (x, y),
 xz: (x, z), yz: (y, z).
 """
 
@@ -93,11 +93,21 @@ def project_to_planes(
 
 
 def sample_planes(planes: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-    """Bilinear features of normalised points q (N, 3) from planes (3, C, R, R): (N, 3C),
-    concatenated xy | xz | yz."""
+    """Features (N, 3C) of normalised points q (N, 3) ∈ [−1, 1]³ from planes (3, C, R, R),
+    sampled bilinearly (align_corners=False, border clamped) with plain indexing, so it is
+    twice differentiable in q. Layout: `PLANES` (xy | xz | yz), as the splat."""
+    R = planes.shape[-1]
     out = []
     for k, (_, (a, b), _) in enumerate(PLANES):
-        g = q[:, [a, b]].view(1, -1, 1, 2)
-        f = torch.nn.functional.grid_sample(planes[k : k + 1], g, align_corners=False)
-        out.append(f[0, :, :, 0].T)
+        P = planes[k].reshape(planes.shape[1], R * R)
+        gx = ((q[:, a] + 1) * 0.5 * R - 0.5).clamp(0, R - 1)
+        gy = ((q[:, b] + 1) * 0.5 * R - 0.5).clamp(0, R - 1)
+        x0 = gx.detach().floor().clamp(0, R - 2)
+        y0 = gy.detach().floor().clamp(0, R - 2)
+        tx, ty = gx - x0, gy - y0
+        i0 = (y0 * R + x0).long()
+        f00, f01 = P[:, i0], P[:, i0 + 1]
+        f10, f11 = P[:, i0 + R], P[:, i0 + R + 1]
+        f = (f00 * (1 - tx) + f01 * tx) * (1 - ty) + (f10 * (1 - tx) + f11 * tx) * ty
+        out.append(f.T)
     return torch.cat(out, 1)

@@ -13,24 +13,31 @@ from offline_geometry.reconstruction.triplane_sdf import (
     SceneBox,
     TriplaneSDF,
     TriplaneSDFConfig,
-    bilinear_planes,
     fit_views,
     ray_box,
     render_rays,
 )
-from offline_geometry.reconstruction.wavelet_planes import sample_planes
+from offline_geometry.reconstruction.wavelet_planes import PLANES, sample_planes
 
 
 def test_bilinear_gather_matches_grid_sample_and_is_twice_differentiable():
     g = torch.Generator().manual_seed(0)
     planes = torch.randn(3, 5, 16, 16, generator=g, dtype=torch.float64)
     q = torch.rand(200, 3, generator=g, dtype=torch.float64) * 1.8 - 0.9
-    ours = bilinear_planes(planes, q)
-    ref = sample_planes(planes, q)
+    ours = sample_planes(planes, q)
+    ref = torch.cat(
+        [
+            torch.nn.functional.grid_sample(
+                planes[k : k + 1], q[:, list(ab)].view(1, -1, 1, 2), align_corners=False
+            )[0, :, :, 0].T
+            for k, (_, ab, _) in enumerate(PLANES)
+        ],
+        1,
+    )
     assert torch.allclose(ours, ref, atol=1e-10)
     qq = q[:4].clone().requires_grad_(True)
     pl = planes[:, :2, :4, :4].clone().requires_grad_(True)
-    assert torch.autograd.gradgradcheck(lambda a, b: bilinear_planes(b, a).sum(1), (qq, pl))
+    assert torch.autograd.gradgradcheck(lambda a, b: sample_planes(b, a).sum(1), (qq, pl))
 
 
 def test_ray_box_bounds():
