@@ -273,3 +273,59 @@ def test_shipped_model_falls_back_when_providers_are_restricted():
     assert cpu_only.providers == ["CPUExecutionProvider"] and not cpu_only.missing
     with pytest.raises(SegmenterError, match="TensorrtExecutionProvider is not available"):
         Segmenter(params=SegmenterParams(provider=1), available_providers=["CPUExecutionProvider"])
+
+
+def test_a_held_out_video_is_never_trained_on_and_is_scored(tiny_synth, tmp_path):
+    """`real_holdout` removes whole source videos from the real split's training images and
+    scores them after each fine-tune epoch with the evaluator's metrics; an unknown video
+    name is a clear error, not a silently empty hold-out."""
+    import cv2
+
+    root = tmp_path / "real"
+    (root / "images").mkdir(parents=True)
+    (root / "masks" / "sky").mkdir(parents=True)
+    names, rows = [], ["filename,slope,offset"]
+    for k, (img, mask) in enumerate(list_pairs(tiny_synth)[:12]):
+        name = f"{'v1' if k < 8 else 'v2'}-converted.mp4-00.00.{k:02d}_0.jpg"
+        cv2.imwrite(str(root / "images" / name), cv2.imread(str(img)))
+        m = cv2.imread(str(mask), cv2.IMREAD_GRAYSCALE)
+        cv2.imwrite(str(root / "masks" / "sky" / (Path(name).stem + ".png")), m)
+        fit = fit_line(boundary_points(m > 127)) or (0.0, m.shape[0] / 2)
+        rows.append(f"{name},{fit[0]},{fit[1] / m.shape[0]}")
+        names.append(name)
+    (root / "label.csv").write_text("\n".join(rows) + "\n")
+    (root / "split.json").write_text(json.dumps({"finetune": names, "test": []}))
+    (Path(tiny_synth) / "spec.json").write_text(
+        json.dumps({**SynthSpec(n_images=24, seed=1).__dict__, "render_hw": [240, 320]})
+    )
+    cfg = TrainConfig(
+        out_dir=str(tmp_path / "run"),
+        input_hw=(64, 96),
+        synth_dir=str(tiny_synth),
+        synth_images=24,
+        synth_seed=1,
+        synth_val_frac=0.25,
+        real_root=str(root),
+        real_holdout=["v2"],
+        epochs_synth=0,
+        epochs_finetune=1,
+        batch_size=4,
+    )
+    summ = train(cfg, progress=False)
+    assert sorted(summ["real_images"]) == sorted(names[:8])
+    assert sorted(summ["real_holdout_images"]) == sorted(names[8:])
+    held = summ["history"][-1]["real_holdout"]
+    assert held["n"] == 4 and 0.0 <= held["iou_mean"] <= 1.0 and 0.0 <= held["pass_rate"] <= 1.0
+    cfg.real_holdout = ["v3"]
+    cfg.out_dir = str(tmp_path / "run2")
+    with pytest.raises(ValueError, match="no video"):
+        train(cfg, progress=False)
+
+
+def test_a_spec_written_before_p_snow_reads_as_the_default():
+    """Sets rendered before SynthSpec had p_snow keep matching their config (no re-render),
+    and the default share reproduces the old fixed ground probabilities exactly."""
+    old = {k: v for k, v in SynthSpec(n_images=300, seed=7).__dict__.items() if k != "p_snow"}
+    assert SynthSpec.from_json(json.dumps(old)) == SynthSpec(n_images=300, seed=7)
+    p = 0.1
+    assert [(1 - p) * 7 / 9, (1 - p) * 2 / 9, p] == [0.7, 0.2, 0.1]

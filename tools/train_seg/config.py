@@ -33,6 +33,9 @@ class TrainConfig:
     # real fine-tuning data: Horizon-UAV layout, restricted to one split list
     real_root: str = DEFAULT_REAL_ROOT
     real_split: str = "finetune"  # never "test"
+    # source videos of that split kept out of training and scored after each fine-tune
+    # epoch: a real validation set that no weight of the run has seen
+    real_holdout: list[str] = field(default_factory=list)
     # optimisation
     epochs_synth: int = 6
     epochs_finetune: int = 25

@@ -33,9 +33,18 @@ class SynthSpec:
     render_hw: tuple[int, int] = (240, 320)
     p_water: float = 0.3
     p_no_horizon: float = 0.04
+    p_snow: float = 0.1  # share of snow worlds; the rest stay grass : desert = 7 : 2
+
+    @classmethod
+    def from_json(cls, text: str) -> SynthSpec:
+        """A spec.json as written by `render_synthetic`; keys added to SynthSpec later
+        (p_snow) take their defaults, which reproduce the sets rendered before them."""
+        d = json.loads(text)
+        d["render_hw"] = tuple(d.get("render_hw", cls.render_hw))
+        return cls(**d)
 
 
-def _world(rng: np.random.Generator, idx: int, p_water: float = 0.3):
+def _world(rng: np.random.Generator, idx: int, p_water: float = 0.3, p_snow: float = 0.1):
     from sim.terrain import WorldConfig
 
     sun_el = float(rng.choice([rng.uniform(-5, 12), rng.uniform(12, 70)], p=[0.2, 0.8]))
@@ -47,7 +56,11 @@ def _world(rng: np.random.Generator, idx: int, p_water: float = 0.3):
         sun_elevation_deg=sun_el,
         sun_azimuth_deg=float(rng.uniform(0, 360)),
         water=bool(rng.random() < p_water),
-        ground=str(rng.choice(["grass", "desert", "snow"], p=[0.7, 0.2, 0.1])),
+        ground=str(
+            rng.choice(
+                ["grass", "desert", "snow"], p=[(1 - p_snow) * 7 / 9, (1 - p_snow) * 2 / 9, p_snow]
+            )
+        ),
         overcast=float(rng.choice([0.0, rng.uniform(0.2, 1.0)], p=[0.65, 0.35])),
         ground_tint=tuple(float(v) for v in rng.uniform(0.8, 1.2, 3)),
         sky_size=128,
@@ -79,7 +92,7 @@ def render_synthetic(
         bar = tqdm(total=spec.n_images, desc="render", unit="img")
     i = 0
     for w in range(n_worlds):
-        wc = _world(rng, w, spec.p_water)
+        wc = _world(rng, w, spec.p_water, spec.p_snow)
         scene, heights, elev = build_scene(wc, cache)
         m = mujoco.MjModel.from_xml_path(str(scene))
         m.hfield_data[:] = heights.ravel().astype(np.float32)
@@ -145,6 +158,11 @@ def render_synthetic(
     (out / "meta.jsonl").write_text("\n".join(json.dumps(r) for r in meta) + "\n")
     (out / "spec.json").write_text(json.dumps(asdict(spec)))
     return out
+
+
+def video_of(name: str) -> str:
+    """The source video of a Horizon-UAV frame: "a2-converted.mp4-00.04.37…_0.jpg" → "a2"."""
+    return name.split(".mp4")[0].removesuffix("-converted")
 
 
 def list_pairs(root: str | Path, names: list[str] | None = None) -> list[tuple[Path, Path]]:

@@ -58,26 +58,12 @@ def read_labels(root: Path) -> dict[str, tuple[float, float]]:
     return out
 
 
-def evaluate(
-    model_path: str,
-    data: str,
-    split: str | None = "test",
-    limit: int | None = None,
-    latency_runs: int = 200,
-) -> dict:
+def score_pairs(logits_of, pairs, labels: dict[str, tuple[float, float]]) -> dict:
+    """Score `logits_of(rgb uint8 H×W×3) -> sky logit map` (any size: resized bilinearly to
+    the label resolution) on (image, mask) pairs. Shared by `evaluate` (an ONNX model) and
+    training's real hold-out (torch weights), so both report the same metrics."""
     import cv2
 
-    from firmware_app.estimation.segmenter import Segmenter
-
-    root = Path(data)
-    names = None
-    if split:
-        names = json.loads((root / "split.json").read_text())[split]
-    pairs = list_pairs(root, names)
-    if limit:
-        pairs = pairs[:limit]
-    labels = read_labels(root) if (root / "label.csv").exists() else {}
-    seg = Segmenter(model_path)
     ious, dtheta, drho, passes = [], [], [], []
     inter_sum = union_sum = 0
     per = []
@@ -85,8 +71,7 @@ def evaluate(
         bgr = cv2.imread(str(img_p))
         gt = cv2.imread(str(mask_p), cv2.IMREAD_GRAYSCALE) > 127
         h, w = gt.shape
-        rgb = bgr[..., ::-1]
-        z = seg.logits(np.ascontiguousarray(rgb))
+        z = logits_of(np.ascontiguousarray(bgr[..., ::-1]))
         zf = cv2.resize(z.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
         pred = zf > 0
         u = int((pred | gt).sum())
@@ -113,14 +98,6 @@ def evaluate(
             passes.append(ok)
             rec.update(dtheta_deg=dt, drho_norm=dr, passed=ok)
         per.append(rec)
-    x = np.ascontiguousarray(cv2.imread(str(pairs[0][0]))[..., ::-1])
-    for _ in range(10):
-        seg.logits(x)
-    times = []
-    for _ in range(latency_runs):
-        t = time.perf_counter()
-        seg.logits(x)
-        times.append(time.perf_counter() - t)
     dth = np.array(dtheta) if dtheta else np.array([np.nan])
     return {
         "n": len(pairs),
@@ -131,6 +108,42 @@ def evaluate(
         "angle_err_deg_median": float(np.median(dth)),
         "angle_err_deg_p90": float(np.percentile(dth, 90)),
         "rho_err_norm_mean": float(np.mean(drho)) if drho else float("nan"),
+        "per_image": per,
+    }
+
+
+def evaluate(
+    model_path: str,
+    data: str,
+    split: str | None = "test",
+    limit: int | None = None,
+    latency_runs: int = 200,
+) -> dict:
+    import cv2
+
+    from firmware_app.estimation.segmenter import Segmenter
+
+    root = Path(data)
+    names = None
+    if split:
+        names = json.loads((root / "split.json").read_text())[split]
+    pairs = list_pairs(root, names)
+    if limit:
+        pairs = pairs[:limit]
+    labels = read_labels(root) if (root / "label.csv").exists() else {}
+    seg = Segmenter(model_path)
+    res = score_pairs(seg.logits, pairs, labels)
+    x = np.ascontiguousarray(cv2.imread(str(pairs[0][0]))[..., ::-1])
+    for _ in range(10):
+        seg.logits(x)
+    times = []
+    for _ in range(latency_runs):
+        t = time.perf_counter()
+        seg.logits(x)
+        times.append(time.perf_counter() - t)
+    per = res.pop("per_image")
+    return {
+        **res,
         "latency_ms_median": float(np.median(times) * 1000),
         "providers": seg.providers,
         "per_image": per,

@@ -18,7 +18,14 @@ import torch
 from torch.nn import functional as F
 
 from tools.train_seg.config import TrainConfig
-from tools.train_seg.data import SynthSpec, augment, list_pairs, load_pair, render_synthetic
+from tools.train_seg.data import (
+    SynthSpec,
+    augment,
+    list_pairs,
+    load_pair,
+    render_synthetic,
+    video_of,
+)
 from tools.train_seg.model import SkySegNet
 
 
@@ -37,17 +44,45 @@ def load_arrays(pairs, hw) -> tuple[np.ndarray, np.ndarray]:
     return np.stack(imgs), np.stack(masks)
 
 
-def real_finetune_names(cfg: TrainConfig) -> list[str]:
+def real_split_names(cfg: TrainConfig) -> tuple[list[str], list[str]]:
+    """(trained on, held out) names of the real split: `real_holdout` names whole videos."""
     split = json.loads((Path(cfg.real_root) / "split.json").read_text())
-    return list(split[cfg.real_split])
+    names = list(split[cfg.real_split])
+    held = set(cfg.real_holdout)
+    unknown = held - {video_of(n) for n in names}
+    if unknown:
+        raise ValueError(f"real_holdout: no video {sorted(unknown)} in split {cfg.real_split!r}")
+    return [n for n in names if video_of(n) not in held], [n for n in names if video_of(n) in held]
+
+
+@torch.no_grad()
+def real_holdout_metrics(model, cfg: TrainConfig, device) -> dict | None:
+    """The evaluator's metrics (IoU, Hesse-line pass rate, Δθ) on the held-out videos,
+    from the torch weights with the manifest's preprocessing (INTER_AREA to input_hw)."""
+    import cv2
+
+    from tools.train_seg.evaluate import read_labels, score_pairs
+
+    held = real_split_names(cfg)[1]
+    if not held:
+        return None
+    model.eval()
+    h, w = cfg.input_hw
+
+    def logits_of(rgb: np.ndarray) -> np.ndarray:
+        x = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)[None]
+        return model(to_tensor(x, cfg).to(device)).cpu().numpy()[0, 0]
+
+    root = Path(cfg.real_root)
+    res = score_pairs(logits_of, list_pairs(root, held), read_labels(root))
+    res.pop("per_image")
+    return res
 
 
 def synth_arrays(cfg: TrainConfig):
     d = Path(cfg.synth_dir)
     spec = SynthSpec(n_images=cfg.synth_images, seed=cfg.synth_seed)
-    if not (d / "spec.json").exists() or json.loads((d / "spec.json").read_text()) != json.loads(
-        json.dumps(spec.__dict__)
-    ):
+    if not (d / "spec.json").exists() or SynthSpec.from_json((d / "spec.json").read_text()) != spec:
         render_synthetic(d, spec)
     x, y = load_arrays(list_pairs(d), cfg.input_hw)
     n_val = max(1, int(len(x) * cfg.synth_val_frac))
@@ -106,7 +141,7 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
     rng = np.random.default_rng(cfg.seed)
     device = pick_device(cfg.device)
     (sx, sy), (vx, vy) = synth_arrays(cfg)
-    real_names = real_finetune_names(cfg) if cfg.epochs_finetune > 0 else []
+    real_names = real_split_names(cfg)[0] if cfg.epochs_finetune > 0 else []
     rx = ry = None
     if real_names:
         rx, ry = load_arrays(list_pairs(cfg.real_root, real_names), cfg.input_hw)
@@ -163,14 +198,15 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
             state["epoch"] += 1
             state["train_s"] += time.perf_counter() - t0
             val = iou_of(model, vx, vy, cfg, device)
-            state["history"].append(
-                {
-                    "phase": phase,
-                    "epoch": state["epoch"],
-                    "loss": float(np.mean(losses)),
-                    "synth_val_iou": val,
-                }
-            )
+            row = {
+                "phase": phase,
+                "epoch": state["epoch"],
+                "loss": float(np.mean(losses)),
+                "synth_val_iou": val,
+            }
+            if phase == "finetune" and cfg.real_holdout:
+                row["real_holdout"] = real_holdout_metrics(model, cfg, device)
+            state["history"].append(row)
             torch.save(
                 {
                     "model": model.state_dict(),
@@ -191,6 +227,7 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
         "synth_train_images": int(len(sx)),
         "synth_val_images": int(len(vx)),
         "real_images": real_names,
+        "real_holdout_images": real_split_names(cfg)[1] if real_names else [],
         "device": str(device),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
