@@ -247,6 +247,26 @@ def cmd_reconstruct_points(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_pipeline(a: argparse.Namespace) -> int:
+    from offline_geometry.common.io import GeometryInputError
+    from offline_geometry.pipeline import PipelineConfig, run_pipeline
+    from offline_geometry.reconstruction.tsdf import ReconstructionError
+
+    cfg = PipelineConfig(
+        poses=a.poses, voxel_m=a.voxel, every=a.every, holdout_every=a.holdout_every
+    )
+    try:
+        rep = run_pipeline(a.input_dir, a.out, cfg, gt_mesh=a.gt_mesh, progress=not a.json)
+    except (GeometryInputError, ReconstructionError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_INPUT
+    rep.pop("config")
+    if "ate" in rep:
+        rep["ate"].pop("alignment")
+    print(json.dumps(rep, default=float) if a.json else json.dumps(rep, indent=1, default=float))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m offline_geometry")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -287,6 +307,16 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--seed", type=int, default=0)
     rp.add_argument("--json", action="store_true", help="one JSON line")
     rp.set_defaults(func=cmd_reconstruct_points)
+    pl = sub.add_parser("pipeline", help="RGB-D frames → poses → fused mesh, trajectory, report")
+    pl.add_argument("input_dir", help="7-Scenes-style frames (frame-*.color.jpg, .depth.png)")
+    pl.add_argument("--out", required=True, help="folder for mesh.ply, trajectory.txt, report.json")
+    pl.add_argument("--poses", choices=("files", "estimate"), default="files")
+    pl.add_argument("--voxel", type=float, default=0.02, help="TSDF voxel (m)")
+    pl.add_argument("--every", type=int, default=1, help="use every K-th frame")
+    pl.add_argument("--holdout-every", type=int, default=0, help="withhold every K-th frame")
+    pl.add_argument("--gt-mesh", help="a ground-truth OBJ mesh for mesh metrics")
+    pl.add_argument("--json", action="store_true", help="one JSON line")
+    pl.set_defaults(func=cmd_pipeline)
     for name, (_, what) in BENCHES.items():  # options: the benchmark's own parser
         sub.add_parser(name, help=what, add_help=False)
     return p

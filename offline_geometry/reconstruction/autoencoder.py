@@ -226,12 +226,9 @@ def _sphere(c, r, n_lat: int = 10, n_lon: int = 16):
     return np.asarray(c) + r * v, np.array(f)
 
 
-def procedural_depth(rng: np.random.Generator, hw: tuple[int, int]) -> np.ndarray:
-    """Depth (m) of a random room (z up): walls, floor and ceiling, 3-9 boxes, spheres and
-    slabs on the floor or in the air, seen from a random pose inside it (Kinect-like field
-    of view)."""
-    from offline_geometry.reconstruction.render import look_at, render_depth
-
+def procedural_room(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, tuple]:
+    """A random room mesh (z up): walls, floor and ceiling, 3-9 boxes, spheres and slabs on
+    the floor or in the air. Returns vertices, faces and the room's size (W, D, H)."""
     W, D, Hh = rng.uniform(2.5, 7.0), rng.uniform(2.5, 7.0), rng.uniform(2.3, 3.2)
     parts = [_box((-W / 2, -D / 2, 0), (W / 2, D / 2, Hh), cell=0.2)]
     for _ in range(int(rng.integers(3, 10))):
@@ -250,7 +247,21 @@ def procedural_depth(rng: np.random.Generator, hw: tuple[int, int]) -> np.ndarra
         vs.append(v)
         fs.append(f + off)
         off += len(v)
-    v, f = np.concatenate(vs), np.concatenate(fs)
+    return np.concatenate(vs), np.concatenate(fs), (W, D, Hh)
+
+
+def kinect_intrinsics(hw: tuple[int, int]) -> np.ndarray:
+    h, w = hw
+    fx = 0.914 * w  # 585 px at 640 (7-Scenes' Kinect)
+    return np.array([[fx, 0, w / 2], [0, fx, h / 2], [0, 0, 1.0]])
+
+
+def procedural_depth(rng: np.random.Generator, hw: tuple[int, int]) -> np.ndarray:
+    """Depth (m) of a random room (`procedural_room`) seen from a random pose inside it
+    (Kinect-like field of view)."""
+    from offline_geometry.reconstruction.render import look_at, render_depth
+
+    v, f, (W, D, Hh) = procedural_room(rng)
     eye = np.array(
         [
             rng.uniform(-W / 2 + 0.4, W / 2 - 0.4),
@@ -263,10 +274,7 @@ def procedural_depth(rng: np.random.Generator, hw: tuple[int, int]) -> np.ndarra
         [np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)]
     )
     pose = look_at(eye, target, up=(0.0, 0.0, 1.0))
-    h, w = hw
-    fx = 0.914 * w  # 585 px at 640 (7-Scenes' Kinect)
-    K = np.array([[fx, 0, w / 2], [0, fx, h / 2], [0, 0, 1.0]])
-    return render_depth(v, f, K, pose, hw, near=0.02)
+    return render_depth(v, f, kinect_intrinsics(hw), pose, hw, near=0.02)
 
 
 def render_maps(n: int, hw: tuple[int, int], seed: int, progress: bool = False) -> np.ndarray:

@@ -12,6 +12,10 @@
   an SDF fitted to their oriented points (`points_sdf.py`), scored against the
   reconstructed bunny mesh, with Open3D's screened Poisson on the same points as the peer.
 
+- real 7-Scenes, the pipeline: poses estimated by chained ICP on the 200 frames' depth
+  (every tenth withheld from fusion), ATE against the files' poses; the peer is Open3D's
+  point-to-plane ICP chained on the same points.
+
 - the bunny, colour views (the same poses, a procedural per-vertex texture): the triplane
   SDF with NeuS rendering, with the wavelet prior's planes (`wavelet_sdf`) and without
   (`sdf`), scored like the TSDF mesh.
@@ -249,8 +253,76 @@ def seven_scenes(out: Path, voxel: float = 0.02) -> dict:
             "time_s": (perf_ns() - t0) * 1e-9,
         }
     res["wavelet_sdf"] = NOT_BUILT
-    res["pipeline_ate_m"] = "not built yet (issue 10 open): no pipeline with estimated poses"
+    res.update(seven_scenes_pipeline(root, out))
     return res
+
+
+def seven_scenes_pipeline(root: Path, out: Path) -> dict:
+    """The pipeline with estimated poses (chained point-to-plane ICP on the depth, every
+    tenth frame withheld from fusion) against the files' poses; the peer is Open3D's
+    point-to-plane ICP chained frame to frame on the same points."""
+    from offline_geometry.pipeline import PipelineConfig, absolute_trajectory_error, run_pipeline
+
+    cfg = PipelineConfig(poses="estimate", holdout_every=10)
+    rep = run_pipeline(root, out / "7scenes_pipeline", cfg, progress=False)
+    res = {
+        "pipeline_ate_m": rep["ate"]["rmse_m"],
+        "pipeline": {
+            "ate": {k: v for k, v in rep["ate"].items() if k != "alignment"},
+            "registration": rep["registration"],
+            "withheld_depth_err_median_m": rep["withheld"]["depth_err_median_m"],
+            "mesh": rep["mesh"],
+            "trajectory": rep["trajectory"],
+            "stages": rep["stages"],
+        },
+    }
+    t0 = perf_ns()
+    frames = [read_rgbd(p.with_name(p.name[: -len(".depth.png")])) for p in sorted(
+        root.glob("frame-*.depth.png"))]  # fmt: skip
+    o3 = open3d_trajectory(frames, cfg)
+    if o3 is not None:
+        ate = absolute_trajectory_error(o3, [f.pose for f in frames])
+        res["open3d_icp"] = {
+            "ate_rmse_m": ate["rmse_m"],
+            "ate_median_m": ate["median_m"],
+            "time_s": (perf_ns() - t0) * 1e-9,
+        }
+    return res
+
+
+def open3d_trajectory(frames, cfg) -> list[np.ndarray] | None:
+    """Open3D's pairwise point-to-plane ICP chained frame to frame (its multiway-registration
+    tutorial's odometry), coarse to fine on the same voxel schedule and the same points."""
+    try:
+        import open3d as o3d
+    except ImportError:
+        return None
+    from offline_geometry.pipeline import frame_points
+
+    reg = o3d.pipelines.registration
+
+    def cloud(f, v):
+        pc = o3d.geometry.PointCloud(
+            o3d.utility.Vector3dVector(frame_points(f, v, cfg.max_depth_m))
+        )
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * v, max_nn=30))
+        pc.orient_normals_towards_camera_location(np.zeros(3))
+        return pc
+
+    poses, vel = [np.eye(4)], np.eye(4)
+    prev = {v: cloud(frames[0], v) for v in cfg.icp_voxels_m}
+    for f in frames[1:]:
+        cur = {v: cloud(f, v) for v in cfg.icp_voxels_m}
+        rel = vel
+        for v, md in zip(cfg.icp_voxels_m, cfg.icp_max_dist_m):
+            r = reg.registration_icp(
+                cur[v], prev[v], md, rel, reg.TransformationEstimationPointToPlane(),
+                reg.ICPConvergenceCriteria(max_iteration=cfg.icp_iters),
+            )  # fmt: skip
+            rel = np.asarray(r.transformation)
+        poses.append(poses[-1] @ rel)
+        vel, prev = rel, cur
+    return poses
 
 
 def withheld_depth_error(mesh: Mesh, frames, K, hw) -> float:
@@ -312,6 +384,17 @@ def main(argv: list[str] | None = None) -> int:
         o = s["open3d_tsdf"]
         line += f" | Open3D {o['depth_err_median_m'] * 100:.2f} cm"
         line += f" (ratio {t['depth_err_median_m'] / o['depth_err_median_m']:.2f})"
+    print(line)
+    pl = s["pipeline"]
+    line = (
+        f"7-Scenes pipeline, estimated poses: ATE {s['pipeline_ate_m'] * 100:.2f} cm RMSE,"
+        f" withheld depth error {pl['withheld_depth_err_median_m'] * 100:.2f} cm,"
+        f" {pl['stages']['poses']['s']:.0f} s for poses"
+    )
+    if "open3d_icp" in s:
+        o = s["open3d_icp"]
+        line += f" | Open3D chained ICP ATE {o['ate_rmse_m'] * 100:.2f} cm"
+        line += f" (ratio ours/Open3D {s['pipeline_ate_m'] / o['ate_rmse_m']:.2f})"
     print(line)
     print(text)
     return 0

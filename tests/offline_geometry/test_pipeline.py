@@ -1,0 +1,99 @@
+"""The issue-10 pipeline: posed or unposed RGB-D frames in, trajectory, mesh and report out."""
+
+import json
+
+import numpy as np
+import pytest
+
+from offline_geometry.common.io import GeometryInputError
+from offline_geometry.common.se3 import make_T, random_rotation
+from offline_geometry.pipeline import (
+    PipelineConfig,
+    absolute_trajectory_error,
+    run_pipeline,
+    umeyama_rigid,
+)
+from offline_geometry.reconstruction.tsdf import ReconstructionError
+
+HW = (96, 128)
+
+
+def _write_sequence(root, n=10, seed=3, poses=True):
+    """A camera walking and turning inside a procedural room, written in the 7-Scenes
+    layout (16-bit mm depth, colour, camera-to-world pose, intrinsics)."""
+    import cv2
+
+    from offline_geometry.reconstruction.autoencoder import kinect_intrinsics, procedural_room
+    from offline_geometry.reconstruction.render import look_at, render_depth
+
+    rng = np.random.default_rng(seed)
+    v, f, (W, D, H) = procedural_room(rng)
+    K = kinect_intrinsics(HW)
+    root.mkdir(parents=True, exist_ok=True)
+    np.savetxt(root / "camera-intrinsics.txt", K)
+    gt = []
+    for i in range(n):
+        eye = np.array([-0.3 + 0.05 * i, -0.2 + 0.02 * i, 1.3 + 0.01 * i])
+        yaw = 0.4 + 0.05 * i
+        T = look_at(eye, eye + [np.cos(yaw), np.sin(yaw), -0.25], up=(0.0, 0.0, 1.0))
+        d = render_depth(v, f, K, T, HW, near=0.02)
+        pre = root / f"frame-{i:06d}"
+        cv2.imwrite(str(pre) + ".depth.png", np.round(d * 1000).astype(np.uint16))
+        cv2.imwrite(str(pre) + ".color.png", np.full(HW + (3,), 128, np.uint8))
+        if poses:
+            np.savetxt(str(pre) + ".pose.txt", T)
+        gt.append(T)
+    return gt
+
+
+def test_umeyama_and_ate_undo_a_rigid_offset():
+    rng = np.random.default_rng(0)
+    gt = [make_T(random_rotation(rng), rng.normal(size=3)) for _ in range(12)]
+    A = make_T(random_rotation(rng), np.array([1.0, -2.0, 0.5]))
+    est = [A @ T for T in gt]
+    pts = np.array([T[:3, 3] for T in est])
+    B = umeyama_rigid(pts, np.array([T[:3, 3] for T in gt]))
+    assert np.allclose(B, np.linalg.inv(A), atol=1e-9)
+    assert absolute_trajectory_error(est, gt)["rmse_m"] < 1e-9
+    noisy = [T.copy() for T in est]
+    noisy[3][:3, 3] += [0.1, 0, 0]
+    assert 0.0 < absolute_trajectory_error(noisy, gt)["rmse_m"] < 0.1
+
+
+def test_estimated_poses_track_a_rendered_walk(tmp_path):
+    """Chained point-to-plane ICP on the depth alone recovers the walk to about a
+    centimetre (ATE after rigid alignment), and the outputs are on disk."""
+    _write_sequence(tmp_path / "seq")
+    cfg = PipelineConfig(poses="estimate", voxel_m=0.04, holdout_every=5)
+    rep = run_pipeline(tmp_path / "seq", tmp_path / "out", cfg, progress=False)
+    assert rep["registration"]["frames_failed"] == []
+    assert rep["ate"]["rmse_m"] < 0.02, rep["ate"]
+    for key in ("mesh", "trajectory", "report"):
+        assert (tmp_path / "out" / rep[key].split("/")[-1]).exists()
+    saved = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert saved["withheld"]["frames"] == 2 and saved["withheld"]["depth_err_median_m"] < 0.03
+    assert {"read", "poses", "fuse", "mesh"} <= set(saved["stages"])
+    rows = (tmp_path / "out" / "trajectory.txt").read_text().splitlines()
+    assert len(rows) == 1 + 10 and len(rows[1].split()) == 8
+
+
+def test_bad_pipeline_input_is_refused_with_a_reason(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(GeometryInputError, match="no \\*.depth.png"):
+        run_pipeline(tmp_path / "empty", tmp_path / "o1", progress=False)
+    _write_sequence(tmp_path / "nopose", n=3, poses=False)
+    with pytest.raises(GeometryInputError, match="no .pose.txt"):
+        run_pipeline(tmp_path / "nopose", tmp_path / "o2", progress=False)
+    gt = _write_sequence(tmp_path / "bad", n=3)
+    np.savetxt(tmp_path / "bad" / "frame-000001.pose.txt", 2 * gt[1])  # not a rotation
+    with pytest.raises(ReconstructionError, match="not a rotation"):
+        run_pipeline(tmp_path / "bad", tmp_path / "o3", progress=False)
+    import cv2
+
+    for p in (tmp_path / "nopose").glob("*.depth.png"):
+        cv2.imwrite(str(p), np.zeros(HW, np.uint16))
+    with pytest.raises(ReconstructionError, match="no valid depth"):
+        run_pipeline(tmp_path / "nopose", tmp_path / "o4", PipelineConfig(poses="estimate"),
+                     progress=False)  # fmt: skip
+    with pytest.raises(ValueError, match="poses must be"):
+        run_pipeline(tmp_path / "bad", tmp_path / "o5", PipelineConfig(poses="guess"))
