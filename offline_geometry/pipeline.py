@@ -265,13 +265,13 @@ def run_pipeline(
     stages["mesh"] = {"s": (perf_ns() - t0) * 1e-9, "triangles": len(mesh.faces)}
     report["mesh"] = write_mesh(mesh, out / "mesh.ply")
     if held:
-        from offline_geometry.reconstruction.bench import withheld_depth_error
+        from offline_geometry.reconstruction.bench import withheld_depth
 
         t0 = perf_ns()
         hf = [RgbdFrame(frames[i].color, frames[i].depth_m, K, poses[i]) for i in held]
         report["withheld"] = {
             "frames": len(held),
-            "depth_err_median_m": withheld_depth_error(mesh, hf, K, frames[0].depth_m.shape),
+            **withheld_depth(mesh, hf, K, frames[0].depth_m.shape),
         }
         stages["withheld_depth"] = {"s": (perf_ns() - t0) * 1e-9}
     if gt_mesh:

@@ -41,9 +41,6 @@ from offline_geometry.reconstruction.tsdf import Mesh, TSDFVolume, frustum_bound
 
 REPO = Path(__file__).resolve().parents[2]
 SHARED = REPO.parent / "shared" / "data"
-NOT_BUILT = (
-    "not run yet (issue 10 open): the triplane SDF is not wired to 7-Scenes in the benchmark"
-)
 
 
 def _rss_mb() -> float:
@@ -218,7 +215,7 @@ def bunny_points(out: Path, iters: int = 1500) -> dict:
     return res
 
 
-def seven_scenes(out: Path, voxel: float = 0.02) -> dict:
+def seven_scenes(out: Path, voxel: float = 0.02, sdf_iters: int = 1000) -> dict:
     root = SHARED / "rgbd_7scenes"
     frames = [read_rgbd(root / f"frame-{i:06d}") for i in range(200)]
     held = [f for i, f in enumerate(frames) if i % 10 == 0]
@@ -236,7 +233,7 @@ def seven_scenes(out: Path, voxel: float = 0.02) -> dict:
     mesh = vol.extract()
     t_mc = (perf_ns() - t0) * 1e-9
     res["tsdf"] = {
-        "depth_err_median_m": withheld_depth_error(mesh, held, K, hw),
+        **withheld_depth(mesh, held, K, hw),
         "mesh": write_mesh(mesh, out / "7scenes_tsdf.ply"),
         "fuse_s": t_fuse,
         "fuse_ms_per_frame": 1e3 * t_fuse / len(fuse),
@@ -248,12 +245,65 @@ def seven_scenes(out: Path, voxel: float = 0.02) -> dict:
     o3 = open3d_tsdf([f.depth_m for f in fuse], [f.pose for f in fuse], K, voxel, 4 * voxel, hw)
     if o3 is not None:
         res["open3d_tsdf"] = {
-            "depth_err_median_m": withheld_depth_error(o3, held, K, hw),
+            **withheld_depth(o3, held, K, hw),
             "mesh": write_mesh(o3, out / "7scenes_open3d_tsdf.ply"),
             "time_s": (perf_ns() - t0) * 1e-9,
         }
-    res["wavelet_sdf"] = NOT_BUILT
+    if sdf_iters:
+        res.update(seven_scenes_learned(out, fuse, held, lo, hi, sdf_iters))
+    else:
+        res["wavelet_sdf"] = res["sdf"] = "not run (--sdf-iters 0)"
     res.update(seven_scenes_pipeline(root, out))
+    return res
+
+
+def seven_scenes_learned(out: Path, fuse, held, lo, hi, iters: int, scale: int = 4) -> dict:
+    """The triplane SDF (with and without the wavelet prior) on the 180 fused frames at 1/4
+    resolution (160×120, K scaled), started inside out (a room seen from within), its mesh
+    scored like the TSDF's: depth rendered at the 20 withheld poses (full resolution) against
+    the real depth."""
+    import cv2
+
+    from offline_geometry.reconstruction.triplane_sdf import (
+        SceneBox,
+        TriplaneSDFConfig,
+        reconstruct_views,
+    )
+    from offline_geometry.reconstruction.views import Views
+
+    H, W = fuse[0].depth_m.shape
+    hw = (H // scale, W // scale)
+    Ks = []
+    for f in fuse:
+        k = f.K.copy()
+        k[:2] /= scale
+        Ks.append(k)
+    V = Views(
+        [cv2.resize(f.color, hw[::-1], interpolation=cv2.INTER_AREA) / 255.0 for f in fuse],
+        [cv2.resize(f.depth_m, hw[::-1], interpolation=cv2.INTER_NEAREST) for f in fuse],
+        Ks,
+        [f.pose for f in fuse],
+        hw,
+    )
+    box = SceneBox(0.5 * (lo + hi), float(np.max(hi - lo)) / 2 * 1.05)
+    res = {}
+    for key, use_w in (("wavelet_sdf", True), ("sdf", False)):
+        cfg = TriplaneSDFConfig(
+            iters=iters, use_wavelet=use_w, inside_out=True, r0=0.9, background=0.5
+        )
+        t0 = perf_ns()
+        mesh, info = reconstruct_views(V, box, cfg, progress=True)
+        res[key] = {
+            **withheld_depth(mesh, held, held[0].K, (H, W)),
+            "mesh": write_mesh(mesh, out / f"7scenes_{key}.ply"),
+            "time_s": (perf_ns() - t0) * 1e-9,
+            "fit_s": info["fit_s"],
+            "iters": iters,
+            "views": len(fuse),
+            "resolution": f"{hw[1]}x{hw[0]}",
+            "final": info["history"][-1],
+            "peak_rss_mb": _rss_mb(),
+        }
     return res
 
 
@@ -325,13 +375,24 @@ def open3d_trajectory(frames, cfg) -> list[np.ndarray] | None:
     return poses
 
 
-def withheld_depth_error(mesh: Mesh, frames, K, hw) -> float:
-    errs = []
+def withheld_depth(mesh: Mesh, frames, K, hw) -> dict:
+    """The mesh's depth rendered at the withheld poses against the real depth: the median
+    absolute error over pixels valid in both, and the coverage (the share of the real
+    depth's valid pixels where the mesh has a surface; a mesh that covers little could
+    otherwise score a small error)."""
+    errs, n_real, n_both = [], 0, 0
     for f in frames:
         d = render_depth(mesh.vertices, mesh.faces, K, f.pose, hw)
-        both = (d > 0) & (f.depth_m > 0)
+        real = f.depth_m > 0
+        both = (d > 0) & real
+        n_real += int(real.sum())
+        n_both += int(both.sum())
         errs.append(np.abs(d[both] - f.depth_m[both]))
-    return float(np.median(np.concatenate(errs)))
+    e = np.concatenate(errs)
+    return {
+        "depth_err_median_m": float(np.median(e)) if len(e) else float("nan"),
+        "depth_coverage": n_both / max(n_real, 1),
+    }
 
 
 def _mesh_line(head: str, ours: dict, peer_name: str, peer: dict | None) -> str:
@@ -357,7 +418,7 @@ def main(argv: list[str] | None = None) -> int:
     res = {
         "bunny_views": bunny_views(out, a.views, sdf_iters=a.sdf_iters),
         "bunny_points": bunny_points(out, a.points_iters),
-        "7scenes": seven_scenes(out),
+        "7scenes": seven_scenes(out, sdf_iters=a.sdf_iters),
     }
     text = json.dumps(res, indent=1, default=float)
     if a.json:

@@ -9,8 +9,8 @@ Model (seed lines 2190-2290):
   themselves (a residual, so the planes keep their own gradient path);
 - an MLP SDF decoder g on the three bilinear samples and the position, written as a
   correction to a sphere, f(x) = ‖x‖ − r0 + g(·) with g's last layer starting near zero
-  (the geometric initialisation NeuS uses), and a colour head on g's feature, the normal
-  and the view direction.
+  (the geometric initialisation NeuS uses; for a room seen from inside, r0 − ‖x‖), and a
+  colour head on g's feature, the normal and the view direction.
 
 The "sdf" ablation is the same model with the wavelet planes set to zero, so the two differ
 only in the prior's input.
@@ -56,6 +56,9 @@ class TriplaneSDFConfig:
     lam_eikonal: float = 0.1
     init_var: float = 0.3  # s = exp(10·v): 20 at the start
     r0: float = 0.5  # the sphere the SDF starts from (normalised units)
+    # a scene seen from inside (a room): start from the inside of the sphere, f = r0 − ‖x‖,
+    # so the cameras sit in free space (MonoSDF's inverted initialisation for indoor scenes)
+    inside_out: bool = False
     background: float = 0.0
     mc_resolution: int = 128
     seed: int = 0
@@ -129,7 +132,8 @@ class TriplaneSDF(nn.Module):
 
     def sdf(self, q: torch.Tensor, planes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         hfeat = self.sdf_net(torch.cat([sample_planes(planes, q), q], 1))
-        f = q.norm(dim=1) - self.cfg.r0 + self.sdf_out(hfeat)[:, 0]
+        base = q.norm(dim=1) - self.cfg.r0
+        f = (-base if self.cfg.inside_out else base) + self.sdf_out(hfeat)[:, 0]
         return f, hfeat
 
     @property

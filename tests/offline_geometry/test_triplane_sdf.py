@@ -48,8 +48,10 @@ def test_ray_box_bounds():
     assert far[1] <= near[1]  # a miss
 
 
-def _sphere_model(r0=0.5):
-    cfg = TriplaneSDFConfig(use_wavelet=False, r0=r0, n_samples=64, n_importance=32, res=16)
+def _sphere_model(r0=0.5, inside_out=False):
+    cfg = TriplaneSDFConfig(
+        use_wavelet=False, r0=r0, n_samples=64, n_importance=32, res=16, inside_out=inside_out
+    )
     m = TriplaneSDF(cfg)
     with torch.no_grad():
         m.planes.zero_()
@@ -70,6 +72,21 @@ def test_neus_rendering_of_an_exact_sphere():
     assert acc[0] > 0.98 and acc[1] < 0.02
     assert depth[0] / acc[0] == pytest.approx(2.5, abs=0.02)
     assert float(eik) < 1e-6  # an exact distance field
+
+
+def test_inside_out_start_puts_the_cameras_in_free_space():
+    """A room seen from within: f = r0 − ‖x‖, so a camera at the centre is outside the
+    surface (f > 0) and every ray meets the wall at r0, whatever its direction."""
+    m = _sphere_model(r0=0.9, inside_out=True)
+    o = torch.zeros(3, 3)
+    d = torch.nn.functional.normalize(torch.tensor([[1.0, 0, 0], [0, -1.0, 0], [1.0, 1.0, 1.0]]))
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        f, _ = m.sdf(o[:1], m.fused_planes())
+        c, acc, eik, depth = render_rays(m, o, d, m.fused_planes(), gen, train=False)
+    assert float(f[0]) == pytest.approx(0.9)
+    assert (acc > 0.98).all()
+    assert torch.allclose(depth / acc, torch.full((3,), 0.9), atol=0.02)
 
 
 def test_a_short_fit_lowers_the_photometric_loss():
