@@ -275,13 +275,11 @@ def test_shipped_model_falls_back_when_providers_are_restricted():
         Segmenter(params=SegmenterParams(provider=1), available_providers=["CPUExecutionProvider"])
 
 
-def test_a_held_out_video_is_never_trained_on_and_is_scored(tiny_synth, tmp_path):
-    """`real_holdout` removes whole source videos from the real split's training images and
-    scores them after each fine-tune epoch with the evaluator's metrics; an unknown video
-    name is a clear error, not a silently empty hold-out."""
+def _fake_real(tiny_synth, root):
+    """A Horizon-UAV-style folder of two "videos" (v1: 8 frames, v2: 4) made from renders,
+    with label.csv lines fitted to their masks."""
     import cv2
 
-    root = tmp_path / "real"
     (root / "images").mkdir(parents=True)
     (root / "masks" / "sky").mkdir(parents=True)
     names, rows = [], ["filename,slope,offset"]
@@ -298,6 +296,14 @@ def test_a_held_out_video_is_never_trained_on_and_is_scored(tiny_synth, tmp_path
     (Path(tiny_synth) / "spec.json").write_text(
         json.dumps({**SynthSpec(n_images=24, seed=1).__dict__, "render_hw": [240, 320]})
     )
+    return root, names
+
+
+def test_a_held_out_video_is_never_trained_on_and_is_scored(tiny_synth, tmp_path):
+    """`real_holdout` removes whole source videos from the real split's training images and
+    scores them after each fine-tune epoch with the evaluator's metrics; an unknown video
+    name is a clear error, not a silently empty hold-out."""
+    root, names = _fake_real(tiny_synth, tmp_path / "real")
     cfg = TrainConfig(
         out_dir=str(tmp_path / "run"),
         input_hw=(64, 96),
@@ -329,3 +335,33 @@ def test_a_spec_written_before_p_snow_reads_as_the_default():
     assert SynthSpec.from_json(json.dumps(old)) == SynthSpec(n_images=300, seed=7)
     p = 0.1
     assert [(1 - p) * 7 / 9, (1 - p) * 2 / 9, p] == [0.7, 0.2, 0.1]
+
+
+def test_cross_validation_scores_every_video_with_a_model_that_never_saw_it(tiny_synth, tmp_path):
+    from tools.train_seg.cv import cross_validate
+
+    root, names = _fake_real(tiny_synth, tmp_path / "real")
+    cfg = TrainConfig(
+        out_dir=str(tmp_path / "cv"),
+        input_hw=(64, 96),
+        synth_dir=str(tiny_synth),
+        synth_images=24,
+        synth_seed=1,
+        synth_val_frac=0.25,
+        real_root=str(root),
+        init_weights=str(tmp_path / "w.pt"),
+        epochs_synth=0,
+        epochs_finetune=1,
+        batch_size=4,
+    )
+    torch.save(SkySegNet().state_dict(), tmp_path / "w.pt")
+    res = cross_validate(cfg, select=[str(tiny_synth)])
+    assert res["videos"] == ["v1", "v2"] and res["aggregate"]["images"] == 12
+    assert {f["holdout"]["n"] for f in res["folds"].values()} == {8, 4}
+    for v in ("v1", "v2"):
+        summ = json.loads((tmp_path / "cv" / f"holdout_{v}" / "summary.json").read_text())
+        assert not any(n.startswith(v + "-") for n in summ["real_images"])
+    assert 0.0 <= res["aggregate"][f"select_iou_mean[{tiny_synth}]"] <= 1.0
+    assert (tmp_path / "cv" / "cv.json").exists()
+    with pytest.raises(ValueError, match="no real_holdout"):
+        cross_validate(TrainConfig(real_root=str(root), real_holdout=["v1"]))

@@ -22,6 +22,11 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--config", help="TOML config")
     t.add_argument("--out", help="override out_dir")
     t.add_argument("--no-resume", action="store_true")
+    c = sub.add_parser("cv", help="leave-one-video-out cross-validation on the real split")
+    c.add_argument("--config", required=True, help="TOML config of the recipe (no real_holdout)")
+    c.add_argument("--out", help="override out_dir (folds go to OUT/holdout_VIDEO)")
+    c.add_argument("--select", nargs="*", default=[], help="rendered selection sets to score")
+    c.add_argument("--json", action="store_true")
     e = sub.add_parser("export", help="export a run to FP16 ONNX + manifest")
     e.add_argument("--run", required=True)
     e.add_argument("--weights", default="final.pt")
@@ -55,6 +60,16 @@ def main(argv: list[str] | None = None) -> int:
             if a.out:
                 cfg.out_dir = a.out
             print(json.dumps(train(cfg, resume=not a.no_resume)["history"][-1]))
+        elif a.cmd == "cv":
+            from tools.train_seg.config import TrainConfig
+            from tools.train_seg.cv import cross_validate
+
+            cfg = TrainConfig.from_toml(a.config)
+            if a.out:
+                cfg.out_dir = a.out
+            res = cross_validate(cfg, a.select, progress=not a.json)
+            out = {"aggregate": res["aggregate"], "folds": res["folds"]}
+            print(json.dumps(out, indent=None if a.json else 2))
         elif a.cmd == "export":
             from pathlib import Path
 
