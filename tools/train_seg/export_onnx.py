@@ -130,7 +130,7 @@ def export_run(
     weights: str = "final.pt",
     extra: dict[str, Any] | None = None,
 ) -> dict:
-    from tools.train_seg.train import synth_arrays
+    from tools.train_seg.train import synth_val_arrays
 
     run = Path(run_dir)
     cfg = TrainConfig(**json.loads((run / "config.json").read_text()))
@@ -139,7 +139,7 @@ def export_run(
     out_path = out_path or MODELS / "skyseg_fp16.onnx"
     out_path.parent.mkdir(parents=True, exist_ok=True)
     export_fp16(model, cfg.input_hw, out_path)
-    _, (vx, _vy) = synth_arrays(cfg)
+    vx, _vy = synth_val_arrays(cfg)
     par = parity(model, out_path, vx[:200], cfg)
     if par["iou_mean"] < PARITY_MIN_IOU:
         out_path.unlink()

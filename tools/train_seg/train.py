@@ -85,12 +85,23 @@ def synth_arrays(cfg: TrainConfig):
     if not (d / "spec.json").exists() or SynthSpec.from_json((d / "spec.json").read_text()) != spec:
         render_synthetic(d, spec)
     x, y = load_arrays(list_pairs(d), cfg.input_hw)
-    n_val = max(1, int(len(x) * cfg.synth_val_frac))
+    n_val = _n_val(len(x), cfg)
     tx, ty = x[:-n_val], y[:-n_val]
     for extra in cfg.extra_synth_dirs:
         ex, ey = load_arrays(list_pairs(extra), cfg.input_hw)
         tx, ty = np.concatenate([tx, ex]), np.concatenate([ty, ey])
     return (tx, ty), (x[-n_val:], y[-n_val:])
+
+
+def _n_val(n: int, cfg: TrainConfig) -> int:
+    return max(1, int(n * cfg.synth_val_frac))
+
+
+def synth_val_arrays(cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The synthetic validation images only (the main set's last `synth_val_frac`), without
+    loading the training pool: what the export's parity check needs."""
+    pairs = list_pairs(cfg.synth_dir)
+    return load_arrays(pairs[-_n_val(len(pairs), cfg) :], cfg.input_hw)
 
 
 def to_tensor(x: np.ndarray, cfg: TrainConfig) -> torch.Tensor:
@@ -193,7 +204,7 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
-                losses.append(float(loss))
+                losses.append(float(loss.detach()))
                 bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}")
             state["epoch"] += 1
             state["train_s"] += time.perf_counter() - t0
