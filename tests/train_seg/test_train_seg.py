@@ -299,24 +299,29 @@ def _fake_real(tiny_synth, root):
     return root, names
 
 
-def test_a_held_out_video_is_never_trained_on_and_is_scored(tiny_synth, tmp_path):
-    """`real_holdout` removes whole source videos from the real split's training images and
-    scores them after each fine-tune epoch with the evaluator's metrics; an unknown video
-    name is a clear error, not a silently empty hold-out."""
-    root, names = _fake_real(tiny_synth, tmp_path / "real")
-    cfg = TrainConfig(
-        out_dir=str(tmp_path / "run"),
+def _fine_tune_cfg(tiny_synth, root, out, **kw) -> TrainConfig:
+    """One quick fine-tune epoch on the fake real folder (no synthetic phase)."""
+    return TrainConfig(
+        out_dir=str(out),
         input_hw=(64, 96),
         synth_dir=str(tiny_synth),
         synth_images=24,
         synth_seed=1,
         synth_val_frac=0.25,
         real_root=str(root),
-        real_holdout=["v2"],
         epochs_synth=0,
         epochs_finetune=1,
         batch_size=4,
+        **kw,
     )
+
+
+def test_a_held_out_video_is_never_trained_on_and_is_scored(tiny_synth, tmp_path):
+    """`real_holdout` removes whole source videos from the real split's training images and
+    scores them after each fine-tune epoch with the evaluator's metrics; an unknown video
+    name is a clear error, not a silently empty hold-out."""
+    root, names = _fake_real(tiny_synth, tmp_path / "real")
+    cfg = _fine_tune_cfg(tiny_synth, root, tmp_path / "run", real_holdout=["v2"])
     summ = train(cfg, progress=False)
     assert sorted(summ["real_images"]) == sorted(names[:8])
     assert sorted(summ["real_holdout_images"]) == sorted(names[8:])
@@ -341,19 +346,7 @@ def test_cross_validation_scores_every_video_with_a_model_that_never_saw_it(tiny
     from tools.train_seg.cv import cross_validate
 
     root, names = _fake_real(tiny_synth, tmp_path / "real")
-    cfg = TrainConfig(
-        out_dir=str(tmp_path / "cv"),
-        input_hw=(64, 96),
-        synth_dir=str(tiny_synth),
-        synth_images=24,
-        synth_seed=1,
-        synth_val_frac=0.25,
-        real_root=str(root),
-        init_weights=str(tmp_path / "w.pt"),
-        epochs_synth=0,
-        epochs_finetune=1,
-        batch_size=4,
-    )
+    cfg = _fine_tune_cfg(tiny_synth, root, tmp_path / "cv", init_weights=str(tmp_path / "w.pt"))
     torch.save(SkySegNet().state_dict(), tmp_path / "w.pt")
     res = cross_validate(cfg, select=[str(tiny_synth)])
     assert res["videos"] == ["v1", "v2"] and res["aggregate"]["images"] == 12
