@@ -14,6 +14,7 @@ dataset IoU (Σ∩ / Σ∪), so the real and the synthetic sides of a recipe are
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import replace
 from pathlib import Path
 
@@ -56,7 +57,7 @@ def cross_validate(
     if cfg.real_holdout:
         raise ValueError("cross-validation chooses the held-out video itself: no real_holdout")
     if not cfg.init_weights:
-        print("warning: no init_weights: each fold trains from scratch (slow)")
+        warnings.warn("no init_weights: each fold trains from scratch (slow)", stacklevel=2)
     names = json.loads((Path(cfg.real_root) / "split.json").read_text())[cfg.real_split]
     videos = sorted({video_of(n) for n in names})
     if len(videos) < 2:
