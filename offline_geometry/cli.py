@@ -253,7 +253,12 @@ def cmd_pipeline(a: argparse.Namespace) -> int:
     from offline_geometry.reconstruction.tsdf import ReconstructionError
 
     cfg = PipelineConfig(
-        poses=a.poses, voxel_m=a.voxel, every=a.every, holdout_every=a.holdout_every
+        poses=a.poses,
+        method=a.method,
+        sdf_iters=a.iters,
+        voxel_m=a.voxel,
+        every=a.every,
+        holdout_every=a.holdout_every,
     )
     try:
         rep = run_pipeline(a.input_dir, a.out, cfg, gt_mesh=a.gt_mesh, progress=not a.json)
@@ -311,6 +316,8 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("input_dir", help="7-Scenes-style frames (frame-*.color.jpg, .depth.png)")
     pl.add_argument("--out", required=True, help="folder for mesh.ply, trajectory.txt, report.json")
     pl.add_argument("--poses", choices=("files", "estimate"), default="files")
+    pl.add_argument("--method", choices=("tsdf", "sdf", "wavelet-sdf"), default="tsdf")
+    pl.add_argument("--iters", type=int, default=1000, help="SDF fitting steps (sdf methods)")
     pl.add_argument("--voxel", type=float, default=0.02, help="TSDF voxel (m)")
     pl.add_argument("--every", type=int, default=1, help="use every K-th frame")
     pl.add_argument("--holdout-every", type=int, default=0, help="withhold every K-th frame")

@@ -11,7 +11,8 @@ RGB-D frames in the 7-Scenes layout go in (`frame-NNNNNN.color.jpg|png`, `.depth
    the same reason: one frame's noise then does not become the next frame's reference). A
    frame whose registration fails (too few matches, a jump beyond the motion limit) keeps
    the constant-velocity pose and is counted in the report, not silently accepted.
-2. Depth is fused by our TSDF (`reconstruction.tsdf`); `every` thins the frames and
+2. Depth is fused by our TSDF (`reconstruction.tsdf`), or the frames are fitted by the
+   triplane SDF (`method` sdf / wavelet-sdf, `sdf_mesh`); `every` thins the frames and
    `holdout_every` withholds every k-th frame from fusion to score the mesh against it.
 3. Out come `mesh.ply`, `trajectory.txt` (TUM format: `index tx ty tz qx qy qz qw`, the
    frame index standing in for a time stamp) and `report.json`: ATE against the files' poses
@@ -51,6 +52,9 @@ class PipelineConfig:
     poses: str = "files"  # files | estimate
     voxel_m: float = 0.02  # TSDF voxel
     trunc_voxels: float = 4.0
+    method: str = "tsdf"  # tsdf | sdf | wavelet-sdf (the triplane SDF, with the prior or not)
+    sdf_iters: int = 1000
+    sdf_scale: int = 4  # the SDF fits colour at 1/sdf_scale of the frames' resolution
     every: int = 1  # use every k-th frame
     holdout_every: int = 0  # withhold every k-th used frame from fusion (0: none)
     max_depth_m: float = 4.0  # depth beyond this is ignored (sensor noise grows as z²)
@@ -195,6 +199,51 @@ def write_trajectory(poses: list[np.ndarray], indices: list[int], path: Path) ->
     return str(path)
 
 
+def sdf_mesh(
+    frames: list[RgbdFrame],
+    poses: list[np.ndarray],
+    lo: np.ndarray,
+    hi: np.ndarray,
+    use_wavelet: bool,
+    iters: int,
+    scale: int = 4,
+    progress: bool = True,
+):
+    """The triplane SDF (NeuS) fitted to posed frames of a room, colour and depth at
+    1/scale resolution (K scaled), started inside out (f = r0 − ‖x‖: the cameras in free
+    space). Returns (mesh, fit info)."""
+    import cv2
+
+    from offline_geometry.reconstruction.triplane_sdf import (
+        SceneBox,
+        TriplaneSDFConfig,
+        reconstruct_views,
+    )
+    from offline_geometry.reconstruction.views import Views
+
+    H, W = frames[0].depth_m.shape
+    hw = (H // scale, W // scale)
+    Ks = []
+    for f in frames:
+        k = f.K.copy()
+        k[:2] /= scale
+        Ks.append(k)
+    V = Views(
+        [cv2.resize(f.color, hw[::-1], interpolation=cv2.INTER_AREA) / 255.0 for f in frames],
+        [cv2.resize(f.depth_m, hw[::-1], interpolation=cv2.INTER_NEAREST) for f in frames],
+        Ks,
+        list(poses),
+        hw,
+    )
+    box = SceneBox(0.5 * (lo + hi), float(np.max(hi - lo)) / 2 * 1.05)
+    cfg = TriplaneSDFConfig(
+        iters=iters, use_wavelet=use_wavelet, inside_out=True, r0=0.9, background=0.5
+    )
+    mesh, info = reconstruct_views(V, box, cfg, progress=progress)
+    info["resolution"] = f"{hw[1]}x{hw[0]}"
+    return mesh, info
+
+
 def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
@@ -211,6 +260,8 @@ def run_pipeline(
     cfg = cfg or PipelineConfig()
     if cfg.poses not in ("files", "estimate"):
         raise ValueError(f"poses must be 'files' or 'estimate', not {cfg.poses!r}")
+    if cfg.method not in ("tsdf", "sdf", "wavelet-sdf"):
+        raise ValueError(f"method must be tsdf, sdf or wavelet-sdf, not {cfg.method!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     stages: dict[str, dict] = {}
@@ -249,19 +300,40 @@ def run_pipeline(
     K = frames[0].K
     depths = [np.where(frames[i].depth_m < cfg.max_depth_m, frames[i].depth_m, 0.0) for i in fuse]
     lo, hi = frustum_bounds(depths, [poses[i] for i in fuse], K, cfg.trunc_voxels * cfg.voxel_m)
-    vol = TSDFVolume(lo, hi, cfg.voxel_m, trunc=cfg.trunc_voxels * cfg.voxel_m)
-    for d, i in tqdm(
-        list(zip(depths, fuse)), desc="fuse (TSDF)", unit="frame", disable=not progress
-    ):
-        vol.integrate(d, K, poses[i])
-    stages["fuse"] = {
-        "s": (perf_ns() - t0) * 1e-9,
-        "frames": len(fuse),
-        "voxels": int(np.prod(vol.dims)),
-        "peak_rss_mb": _rss_mb(),
-    }
-    t0 = perf_ns()
-    mesh = vol.extract()
+    if cfg.method == "tsdf":
+        vol = TSDFVolume(lo, hi, cfg.voxel_m, trunc=cfg.trunc_voxels * cfg.voxel_m)
+        for d, i in tqdm(
+            list(zip(depths, fuse)), desc="fuse (TSDF)", unit="frame", disable=not progress
+        ):
+            vol.integrate(d, K, poses[i])
+        stages["fuse"] = {
+            "s": (perf_ns() - t0) * 1e-9,
+            "frames": len(fuse),
+            "voxels": int(np.prod(vol.dims)),
+            "peak_rss_mb": _rss_mb(),
+        }
+        t0 = perf_ns()
+        mesh = vol.extract()
+    else:
+        mesh, info = sdf_mesh(
+            [frames[i] for i in fuse],
+            [poses[i] for i in fuse],
+            lo,
+            hi,
+            cfg.method == "wavelet-sdf",
+            cfg.sdf_iters,
+            cfg.sdf_scale,
+            progress,
+        )
+        stages["fuse"] = {
+            "s": info["fit_s"],
+            "frames": len(fuse),
+            "method": cfg.method,
+            "resolution": info["resolution"],
+            "final": info["history"][-1],
+            "peak_rss_mb": _rss_mb(),
+        }
+        t0 = perf_ns()
     stages["mesh"] = {"s": (perf_ns() - t0) * 1e-9, "triangles": len(mesh.faces)}
     report["mesh"] = write_mesh(mesh, out / "mesh.ply")
     if held:

@@ -259,40 +259,16 @@ def seven_scenes(out: Path, voxel: float = 0.02, sdf_iters: int = 1000) -> dict:
 
 def seven_scenes_learned(out: Path, fuse, held, lo, hi, iters: int, scale: int = 4) -> dict:
     """The triplane SDF (with and without the wavelet prior) on the 180 fused frames at 1/4
-    resolution (160×120, K scaled), started inside out (a room seen from within), its mesh
-    scored like the TSDF's: depth rendered at the 20 withheld poses (full resolution) against
-    the real depth."""
-    import cv2
-
-    from offline_geometry.reconstruction.triplane_sdf import (
-        SceneBox,
-        TriplaneSDFConfig,
-        reconstruct_views,
-    )
-    from offline_geometry.reconstruction.views import Views
+    resolution (160×120; `pipeline.sdf_mesh`: started inside out, a room seen from within),
+    its mesh scored like the TSDF's: depth rendered at the 20 withheld poses (full
+    resolution) against the real depth."""
+    from offline_geometry.pipeline import sdf_mesh
 
     H, W = fuse[0].depth_m.shape
-    hw = (H // scale, W // scale)
-    Ks = []
-    for f in fuse:
-        k = f.K.copy()
-        k[:2] /= scale
-        Ks.append(k)
-    V = Views(
-        [cv2.resize(f.color, hw[::-1], interpolation=cv2.INTER_AREA) / 255.0 for f in fuse],
-        [cv2.resize(f.depth_m, hw[::-1], interpolation=cv2.INTER_NEAREST) for f in fuse],
-        Ks,
-        [f.pose for f in fuse],
-        hw,
-    )
-    box = SceneBox(0.5 * (lo + hi), float(np.max(hi - lo)) / 2 * 1.05)
     res = {}
     for key, use_w in (("wavelet_sdf", True), ("sdf", False)):
-        cfg = TriplaneSDFConfig(
-            iters=iters, use_wavelet=use_w, inside_out=True, r0=0.9, background=0.5
-        )
         t0 = perf_ns()
-        mesh, info = reconstruct_views(V, box, cfg, progress=True)
+        mesh, info = sdf_mesh(fuse, [f.pose for f in fuse], lo, hi, use_w, iters, scale)
         res[key] = {
             **withheld_depth(mesh, held, held[0].K, (H, W)),
             "mesh": write_mesh(mesh, out / f"7scenes_{key}.ply"),
@@ -300,7 +276,7 @@ def seven_scenes_learned(out: Path, fuse, held, lo, hi, iters: int, scale: int =
             "fit_s": info["fit_s"],
             "iters": iters,
             "views": len(fuse),
-            "resolution": f"{hw[1]}x{hw[0]}",
+            "resolution": info["resolution"],
             "final": info["history"][-1],
             "peak_rss_mb": _rss_mb(),
         }

@@ -77,6 +77,17 @@ def test_estimated_poses_track_a_rendered_walk(tmp_path):
     assert len(rows) == 1 + 10 and len(rows[1].split()) == 8
 
 
+def test_the_pipeline_can_fit_the_triplane_sdf_instead_of_fusing(tmp_path):
+    """`method` sdf: the frames (at 1/sdf_scale) go to the triplane SDF, started inside out,
+    and its mesh is what comes out; the report says which method made it."""
+    _write_sequence(tmp_path / "seq", n=4)
+    cfg = PipelineConfig(method="sdf", sdf_iters=5, sdf_scale=2)
+    rep = run_pipeline(tmp_path / "seq", tmp_path / "out", cfg, progress=False)
+    fuse = rep["stages"]["fuse"]
+    assert fuse["method"] == "sdf" and fuse["resolution"] == "64x48" and fuse["frames"] == 4
+    assert rep["stages"]["mesh"]["triangles"] > 0 and (tmp_path / "out" / "mesh.ply").exists()
+
+
 def test_bad_pipeline_input_is_refused_with_a_reason(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(GeometryInputError, match="no \\*.depth.png"):
@@ -95,5 +106,7 @@ def test_bad_pipeline_input_is_refused_with_a_reason(tmp_path):
     with pytest.raises(ReconstructionError, match="no valid depth"):
         run_pipeline(tmp_path / "nopose", tmp_path / "o4", PipelineConfig(poses="estimate"),
                      progress=False)  # fmt: skip
+    with pytest.raises(ValueError, match="method must be"):
+        run_pipeline(tmp_path / "bad", tmp_path / "o6", PipelineConfig(method="poisson"))
     with pytest.raises(ValueError, match="poses must be"):
         run_pipeline(tmp_path / "bad", tmp_path / "o5", PipelineConfig(poses="guess"))
