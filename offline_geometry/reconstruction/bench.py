@@ -381,24 +381,8 @@ def _mesh_line(head: str, ours: dict, peer_name: str, peer: dict | None) -> str:
     return line
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m offline_geometry bench-recon")
-    ap.add_argument("--out", default="runs/bench_recon")
-    ap.add_argument("--views", type=int, default=24, help="rendered bunny views")
-    ap.add_argument("--points-iters", type=int, default=1500, help="point-path SDF steps")
-    ap.add_argument("--sdf-iters", type=int, default=1000, help="triplane SDF steps per method")
-    ap.add_argument("--json", help="also write the results to this file")
-    a = ap.parse_args(argv)
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    res = {
-        "bunny_views": bunny_views(out, a.views, sdf_iters=a.sdf_iters),
-        "bunny_points": bunny_points(out, a.points_iters),
-        "7scenes": seven_scenes(out, sdf_iters=a.sdf_iters),
-    }
-    text = json.dumps(res, indent=1, default=float)
-    if a.json:
-        Path(a.json).write_text(text)
+def print_summary(res: dict) -> None:
+    """The benchmark's figures, one line per comparison, each with its ratio to the peer."""
     b = res["bunny_views"]
     print(_mesh_line(f"bunny ({b['views']} views, {b['resolution']}): ours TSDF", b["tsdf"],
                      "Open3D", b.get("open3d_tsdf")))  # fmt: skip
@@ -422,6 +406,15 @@ def main(argv: list[str] | None = None) -> int:
         line += f" | Open3D {o['depth_err_median_m'] * 100:.2f} cm"
         line += f" (ratio {t['depth_err_median_m'] / o['depth_err_median_m']:.2f})"
     print(line)
+    for key in ("wavelet_sdf", "sdf"):
+        m = s[key]
+        if isinstance(m, dict):
+            print(
+                f"7-Scenes withheld depth error (median), {key} ({m['resolution']},"
+                f" {m['iters']} steps): {m['depth_err_median_m'] * 100:.2f} cm"
+                f" ({m['time_s']:.0f} s) | ratio to our TSDF"
+                f" {m['depth_err_median_m'] / t['depth_err_median_m']:.1f}"
+            )
     pl = s["pipeline"]
     line = (
         f"7-Scenes pipeline, estimated poses: ATE {s['pipeline_ate_m'] * 100:.2f} cm RMSE,"
@@ -433,6 +426,27 @@ def main(argv: list[str] | None = None) -> int:
         line += f" | Open3D chained ICP ATE {o['ate_rmse_m'] * 100:.2f} cm"
         line += f" (ratio ours/Open3D {s['pipeline_ate_m'] / o['ate_rmse_m']:.2f})"
     print(line)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m offline_geometry bench-recon")
+    ap.add_argument("--out", default="runs/bench_recon")
+    ap.add_argument("--views", type=int, default=24, help="rendered bunny views")
+    ap.add_argument("--points-iters", type=int, default=1500, help="point-path SDF steps")
+    ap.add_argument("--sdf-iters", type=int, default=1000, help="triplane SDF steps per method")
+    ap.add_argument("--json", help="also write the results to this file")
+    a = ap.parse_args(argv)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    res = {
+        "bunny_views": bunny_views(out, a.views, sdf_iters=a.sdf_iters),
+        "bunny_points": bunny_points(out, a.points_iters),
+        "7scenes": seven_scenes(out, sdf_iters=a.sdf_iters),
+    }
+    text = json.dumps(res, indent=1, default=float)
+    if a.json:
+        Path(a.json).write_text(text)
+    print_summary(res)
     print(text)
     return 0
 
