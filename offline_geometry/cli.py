@@ -176,13 +176,9 @@ def cmd_reconstruct(a: argparse.Namespace) -> int:
 
     t0 = perf_ns()
     try:
-        root = Path(a.views_dir)
-        prefixes = sorted(
-            p.with_name(p.name[: -len(".depth.png")]) for p in root.glob("*.depth.png")
-        )
-        prefixes = prefixes[:: max(1, a.every)]
-        if not prefixes:
-            raise GeometryInputError(f"{root}: no *.depth.png frames")
+        from offline_geometry.pipeline import list_frames
+
+        prefixes = list_frames(a.views_dir)[:: max(1, a.every)]
         frames = [read_rgbd(p) for p in prefixes]
         missing = [str(f.source) for f in frames if f.pose is None]
         if missing:

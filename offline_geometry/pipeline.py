@@ -244,7 +244,8 @@ def sdf_mesh(
     return mesh, info
 
 
-def _rss_mb() -> float:
+def peak_rss_mb() -> float:
+    """This process's peak resident memory so far (MB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
@@ -310,7 +311,7 @@ def run_pipeline(
             "s": (perf_ns() - t0) * 1e-9,
             "frames": len(fuse),
             "voxels": int(np.prod(vol.dims)),
-            "peak_rss_mb": _rss_mb(),
+            "peak_rss_mb": peak_rss_mb(),
         }
         t0 = perf_ns()
         mesh = vol.extract()
@@ -331,7 +332,7 @@ def run_pipeline(
             "method": cfg.method,
             "resolution": info["resolution"],
             "final": info["history"][-1],
-            "peak_rss_mb": _rss_mb(),
+            "peak_rss_mb": peak_rss_mb(),
         }
         t0 = perf_ns()
     stages["mesh"] = {"s": (perf_ns() - t0) * 1e-9, "triangles": len(mesh.faces)}
@@ -353,7 +354,7 @@ def run_pipeline(
         gv, gf = read_obj(gt_mesh)
         report["mesh_metrics"] = mesh_scores(mesh, gv, gf, tau=2 * cfg.voxel_m)
     report["stages"] = stages
-    report["peak_rss_mb"] = _rss_mb()
+    report["peak_rss_mb"] = peak_rss_mb()
     (out / "report.json").write_text(json.dumps(report, indent=1, default=float) + "\n")
     report["report"] = str(out / "report.json")
     return report

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import sys
 from pathlib import Path
 
@@ -36,15 +35,12 @@ import numpy as np
 from firmware_app.clock import perf_ns
 from offline_geometry.common.io import read_obj, read_rgbd
 from offline_geometry.common.metrics import sample_surface, surface_metrics
+from offline_geometry.pipeline import list_frames, peak_rss_mb
 from offline_geometry.reconstruction.render import render_depth, sphere_poses
 from offline_geometry.reconstruction.tsdf import Mesh, TSDFVolume, frustum_bounds, write_mesh
 
 REPO = Path(__file__).resolve().parents[2]
 SHARED = REPO.parent / "shared" / "data"
-
-
-def _rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def mesh_scores(mesh: Mesh, gt_v, gt_f, tau: float, n: int = 200_000) -> dict:
@@ -150,7 +146,7 @@ def learned_views(out: Path, gt_v, gt_f, n_views: int, hw, tau: float, iters: in
             fit_s=info["fit_s"],
             iters=iters,
             final=info["history"][-1],
-            peak_rss_mb=_rss_mb(),
+            peak_rss_mb=peak_rss_mb(),
         )
         res[key] = m
     return res
@@ -202,7 +198,7 @@ def bunny_points(out: Path, iters: int = 1500) -> dict:
         points=len(cloud),
         scans=cloud.source,
         iters=iters,
-        peak_rss_mb=_rss_mb(),
+        peak_rss_mb=peak_rss_mb(),
     )
     t0 = perf_ns()
     po = open3d_poisson(cloud)
@@ -239,7 +235,7 @@ def seven_scenes(out: Path, voxel: float = 0.02, sdf_iters: int = 1000) -> dict:
         "fuse_ms_per_frame": 1e3 * t_fuse / len(fuse),
         "marching_cubes_s": t_mc,
         "voxels": int(np.prod(vol.dims)),
-        "peak_rss_mb": _rss_mb(),
+        "peak_rss_mb": peak_rss_mb(),
     }
     t0 = perf_ns()
     o3 = open3d_tsdf([f.depth_m for f in fuse], [f.pose for f in fuse], K, voxel, 4 * voxel, hw)
@@ -278,7 +274,7 @@ def seven_scenes_learned(out: Path, fuse, held, lo, hi, iters: int, scale: int =
             "views": len(fuse),
             "resolution": info["resolution"],
             "final": info["history"][-1],
-            "peak_rss_mb": _rss_mb(),
+            "peak_rss_mb": peak_rss_mb(),
         }
     return res
 
@@ -303,8 +299,7 @@ def seven_scenes_pipeline(root: Path, out: Path) -> dict:
         },
     }
     t0 = perf_ns()
-    frames = [read_rgbd(p.with_name(p.name[: -len(".depth.png")])) for p in sorted(
-        root.glob("frame-*.depth.png"))]  # fmt: skip
+    frames = [read_rgbd(p) for p in list_frames(root)]
     o3 = open3d_trajectory(frames, cfg)
     if o3 is not None:
         ate = absolute_trajectory_error(o3, [f.pose for f in frames])
