@@ -46,6 +46,8 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
+	@# Open3D 0.19 is the registration and reconstruction benchmarks' peer (not a runtime need)
+	$(PY) -m pip install --quiet -e ".[geometry-bench]"
 	SOAK_MINUTES=$(SOAK_MINUTES) $(PY) bench/run_all.py
 
 lint: $(STAMP)

@@ -17,6 +17,7 @@ BENCHES = [
     "mavlink_flood.py",
     "servo_port.py",
     "focal_depth.py",
+    "registration.py",
     f"soak.py --minutes {os.environ.get('SOAK_MINUTES') or 1}",
 ]
 

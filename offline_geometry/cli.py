@@ -29,8 +29,11 @@ normals estimated when absent, or a Stanford .conf listing range scans), marchin
 python -m offline_geometry bench-recon [--json FILE]: the parts of the issue-10 benchmark
 that exist (TSDF, ours and Open3D's).
 
-Status (issue 8): `icp` works; the learned surfel model (`surfel`, `surfel+icp`) is not
-trained yet and is refused with that reason.
+`--method surfel` is the learned model alone (the best of the 60 icosahedral group
+hypotheses with the decoder's residual); `surfel+icp` checks its 8 best hypotheses
+(`--hypotheses K`) with a coarse ICP and refines the best (registration/register.py).
+The model was trained on indoor RGB-D surfels in metres (7-Scenes); `--weights W.pt`
+takes another one (its manifest's sha256 is checked).
 """
 
 from __future__ import annotations
@@ -57,26 +60,39 @@ def _load_points(arg: str) -> np.ndarray:
     return check_cloud(Cloud(pts, source=str(p))).points
 
 
+def _load_surfels(arg: str, n: int, voxel: float):
+    """The model's input: SLIC surfels of an RGB-D prefix, or surfels of a cloud file
+    (register.cloud_surfels)."""
+    from offline_geometry.common.io import read_rgbd
+    from offline_geometry.registration.register import cloud_surfels
+    from offline_geometry.registration.surfels import downsample, surfels_from_rgbd
+
+    p = Path(arg)
+    if p.suffix.lower() in (".ply", ".pcd", ".npy"):
+        return cloud_surfels(_load_points(arg), n, voxel)
+    return downsample(surfels_from_rgbd(read_rgbd(p), n_segments=max(2 * n, 1500)), n)
+
+
 def cmd_register(a: argparse.Namespace) -> int:
     from firmware_app.clock import perf_ns
     from offline_geometry.common.io import GeometryInputError
     from offline_geometry.common.points import voxel_down
     from offline_geometry.registration.icp import estimate_normals, icp_point_to_plane
 
-    if a.method != "icp":
-        print(
-            f"error: --method {a.method}: the learned surfel registration model is not trained "
-            "yet (issue 8 open); use --method icp",
-            file=sys.stderr,
-        )
-        return EXIT_INPUT
+    learned = a.method != "icp"
     try:
+        if learned and a.init:
+            raise GeometryInputError("--init applies to --method icp only")
         src, tgt = _load_points(a.src), _load_points(a.tgt)
         init = np.eye(4)
         if a.init:
             init = np.loadtxt(a.init)
             if init.shape != (4, 4) or not np.isfinite(init).all():
                 raise GeometryInputError(f"{a.init}: --init must hold a finite 4×4 matrix")
+        if learned:
+            from offline_geometry.registration.register import SHIPPED, LearnedRegistration
+
+            reg = LearnedRegistration(a.weights or SHIPPED)
     except (GeometryInputError, OSError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_INPUT
@@ -91,16 +107,37 @@ def cmd_register(a: argparse.Namespace) -> int:
     t0 = perf_ns()
     voxel = a.voxel or float(max(ext_s, ext_t)) / 100.0
     s, t = voxel_down(src, voxel), voxel_down(tgt, voxel)
-    res = icp_point_to_plane(
-        s, t, estimate_normals(t), init, max_dist=a.max_dist or 2.0 * voxel, max_iter=60
-    )
+    out = {"method": a.method}
+    if learned:
+        try:
+            n = reg.n_surfels
+            ss, st = _load_surfels(a.src, n, voxel), _load_surfels(a.tgt, n, voxel)
+        except GeometryInputError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return EXIT_INPUT
+        r = reg.register(
+            ss, st, s, t, voxel=voxel, refine=a.method == "surfel+icp", top_k=a.hypotheses
+        )
+        T, fitness, rmse = r.T, r.fitness, r.inlier_rmse
+        if a.method == "surfel":  # scored like ICP's result, on the same clouds
+            from scipy.spatial import cKDTree
+
+            from offline_geometry.registration.icp import evaluate
+
+            fitness, rmse = evaluate(s, cKDTree(t), T, a.max_dist or 2.0 * voxel)
+        out.update(hypothesis=r.hypothesis, group_scores=r.scores)
+    else:
+        res = icp_point_to_plane(
+            s, t, estimate_normals(t), init, max_dist=a.max_dist or 2.0 * voxel, max_iter=60
+        )
+        T, fitness, rmse = res.T, res.fitness, res.inlier_rmse
+        out["iterations"] = res.iterations
     out = {
-        "T": res.T.tolist(),
+        "T": T.tolist(),
         "time_s": (perf_ns() - t0) * 1e-9,
-        "fitness": res.fitness,
-        "inlier_rmse": res.inlier_rmse,
-        "method": a.method,
-        "iterations": res.iterations,
+        "fitness": fitness,
+        "inlier_rmse": rmse,
+        **out,
     }
     print(json.dumps(out) if a.json else json.dumps(out, indent=1))
     return 0
@@ -278,6 +315,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--init", help="a 4×4 initial transform (text)")
     r.add_argument("--voxel", type=float, help="downsampling voxel (default: extent/100)")
     r.add_argument("--max-dist", type=float, help="ICP correspondence distance (2 voxels)")
+    r.add_argument("--weights", help="surfel model weights (default: the shipped ones)")
+    r.add_argument("--hypotheses", type=int, default=8, help="surfel+icp: group hypotheses checked")
     r.add_argument("--json", action="store_true", help="one JSON line")
     r.set_defaults(func=cmd_register)
     f = sub.add_parser("focal-depth", help="depth from a focal stack")

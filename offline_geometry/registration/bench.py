@@ -9,7 +9,14 @@ Measures, in one run, on the same pairs:
   pair;
 - on real 3DMatch redkitchen fragments 0↔4: success under the 3DMatch-style rule and the
   official one (RMSE under gt.info < 0.2 m), RE, TE;
-- on the real Stanford bunny scans, each → bun000.
+- on the real Stanford bunny scans, each → bun000;
+- the robustness table (thesis seed line 1357): held-out pairs with the source perturbed
+  by exactly 5°/10 cm … 100°/200 cm (`--robust-pairs` per level);
+- the sparse-input table (seed line 1287): ours by the number of surfels (256–2048).
+
+`ours` is the learned model alone (the best group hypothesis with its residual);
+`ours+icp` checks its 8 best hypotheses by coarse ICP and refines the best
+(registration/register.py).
 
 Each method sees the same clouds: the learned model the frame's surfels, the others the
 frame's depth points on a 5 cm voxel grid (7-Scenes) or the scans on a grid of 1/50 of
@@ -30,6 +37,7 @@ from offline_geometry.common import se3
 from offline_geometry.common.io import backproject, read_cloud, read_rgbd
 from offline_geometry.common.points import voxel_down
 from offline_geometry.registration.icp import estimate_normals, icp_point_to_plane
+from offline_geometry.registration.register import SHIPPED, LearnedRegistration
 
 SHARED = Path(__file__).resolve().parents[3] / "shared" / "data"
 
@@ -72,43 +80,6 @@ def open3d_pipeline(src: np.ndarray, tgt: np.ndarray, voxel: float, seed: int = 
     return np.asarray(icp.transformation)
 
 
-class Ours:
-    def __init__(self, weights: Path | None) -> None:
-        self.model = None
-        self.why = "no weights"
-        if weights is not None and Path(weights).exists():
-            import torch
-
-            from offline_geometry.registration.train import RegTrainConfig, build_model
-
-            man = json.loads(Path(weights).with_suffix(".json").read_text())
-            cfg = RegTrainConfig(
-                **{
-                    k: v
-                    for k, v in man["config"].items()
-                    if k in RegTrainConfig.__dataclass_fields__
-                }
-            )
-            self.cfg = cfg
-            self.model = build_model(cfg)
-            self.model.load_state_dict(torch.load(weights, map_location="cpu"))
-            self.model.eval()
-            self.why = ""
-
-    def __call__(self, src_s, tgt_s) -> np.ndarray:
-        import torch
-
-        def d(s):
-            return {
-                k: torch.tensor(v[None], dtype=torch.float32)
-                for k, v in (("pos", s.pos), ("normal", s.normal), ("eps", s.eps))
-            }
-
-        with torch.no_grad():
-            R, t, _ = self.model(d(src_s), d(tgt_s))
-        return se3.make_T(R[0].numpy().astype(np.float64), t[0].numpy().astype(np.float64))
-
-
 def _score(T_gt: np.ndarray, T: np.ndarray) -> tuple[bool, float, float]:
     re = se3.rotation_error_deg(T_gt[:3, :3], T[:3, :3])
     te = se3.translation_error(T_gt[:3, 3], T[:3, 3])
@@ -128,20 +99,35 @@ def _summarise(rows: list[tuple[bool, float, float, float]]) -> dict:
 
 def bench_7scenes(
     n_pairs: int,
-    ours: Ours,
+    ours: LearnedRegistration | None,
     seed: int = 0,
     max_angle_deg: float = 180.0,
     have_o3d: bool = True,
     progress=None,
+    max_shift_m: float = 0.5,
+    exact: bool = False,
+    n_surfels: int | None = None,
+    baselines: bool = True,
 ) -> dict:
+    """`exact`: every source perturbed by exactly max_angle_deg and max_shift_m (the
+    robustness table); `n_surfels`: the model's input size (default: as trained);
+    `baselines=False` runs ours only."""
     from offline_geometry.registration import data as D
+    from offline_geometry.registration.surfels import downsample, surfels_from_rgbd
     from offline_geometry.registration.train import RegTrainConfig
 
-    cfg = ours.cfg if ours.model is not None else RegTrainConfig()
+    cfg = ours.cfg if ours is not None else RegTrainConfig()
+    n_surf = n_surfels or cfg.n_surfels
     root = Path(cfg.data_root)
     frames = [
         D.frame_surfels(root, i, cfg.n_surfels, Path(cfg.cache_dir)) for i in D.HELD_OUT_FRAMES
     ]
+    # the pairs and perturbations come from the trained count, so every n sees the same ones
+    model_frames = frames
+    if n_surf != cfg.n_surfels:
+        model_frames = [
+            D.frame_surfels(root, i, n_surf, Path(cfg.cache_dir)) for i in D.HELD_OUT_FRAMES
+        ]
     pairs = D.pairs_in_overlap(frames, *cfg.overlap, radius=cfg.corr_radius_m)
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(pairs), min(n_pairs, len(pairs)), replace=False)
@@ -157,29 +143,33 @@ def bench_7scenes(
     res = {m: [] for m in ("ours", "ours+icp", "open3d", "icp")}
     for n, k in enumerate(pick):
         a, b, _ = pairs[k]
-        s = D.make_sample(frames[a], frames[b], rng, math.radians(max_angle_deg))
+        s = D.make_sample(
+            frames[a], frames[b], rng, math.radians(max_angle_deg), max_shift_m, exact=exact
+        )
         T_gt = s.T
         # the dense source moves with the same perturbation P = T_gt⁻¹·T_ab as its surfels
         src_dense = se3.transform(
             np.linalg.inv(T_gt) @ (np.linalg.inv(frames[b].pose) @ frames[a].pose), cloud(a)
         )
         tgt_dense = cloud(b)
-        nt = estimate_normals(tgt_dense)
-        if ours.model is not None:
+        P = np.linalg.inv(T_gt) @ (np.linalg.inv(frames[b].pose) @ frames[a].pose)
+        m_src, m_tgt = model_frames[a].surfels.transformed(P), model_frames[b].surfels
+        nt = estimate_normals(tgt_dense) if baselines else None
+        if ours is not None:
             t0 = perf_ns()
-            T0 = ours(s.src, s.tgt)
-            dt = (perf_ns() - t0) * 1e-9
-            res["ours"].append((*_score(T_gt, T0), dt))
+            T0 = ours.register(m_src, m_tgt, refine=False).T
+            res["ours"].append((*_score(T_gt, T0), (perf_ns() - t0) * 1e-9))
             t1 = perf_ns()
-            T1 = icp_point_to_plane(src_dense, tgt_dense, nt, T0, max_dist=0.1).T
-            res["ours+icp"].append((*_score(T_gt, T1), dt + (perf_ns() - t1) * 1e-9))
-        if have_o3d:
+            T1 = ours.register(m_src, m_tgt, src_dense, tgt_dense, voxel=0.05).T
+            res["ours+icp"].append((*_score(T_gt, T1), (perf_ns() - t1) * 1e-9))
+        if baselines and have_o3d:
             t0 = perf_ns()
             T2 = open3d_pipeline(src_dense, tgt_dense, 0.05, seed=int(k))
             res["open3d"].append((*_score(T_gt, T2), (perf_ns() - t0) * 1e-9))
-        t0 = perf_ns()
-        T3 = icp_point_to_plane(src_dense, tgt_dense, nt, np.eye(4), max_dist=0.1).T
-        res["icp"].append((*_score(T_gt, T3), (perf_ns() - t0) * 1e-9))
+        if baselines:
+            t0 = perf_ns()
+            T3 = icp_point_to_plane(src_dense, tgt_dense, nt, np.eye(4), max_dist=0.1).T
+            res["icp"].append((*_score(T_gt, T3), (perf_ns() - t0) * 1e-9))
         if progress:
             progress(n + 1, len(pick))
     out = {m: _summarise(r) for m, r in res.items() if r}
@@ -189,15 +179,72 @@ def bench_7scenes(
             if m != "open3d" and "RR" in r:
                 r["RR_vs_open3d"] = r["RR"] / peer["RR"] if peer["RR"] else None
                 r["time_vs_open3d"] = r["time_s_per_pair_median"] / peer["time_s_per_pair_median"]
-    if ours.model is None:
-        out["ours"] = out["ours+icp"] = {"unavailable": ours.why}
-    if not have_o3d:
+    if ours is None:
+        out["ours"] = out["ours+icp"] = {"unavailable": "no weights"}
+    if not have_o3d and baselines:
         out["open3d"] = {"unavailable": "open3d not installed (pip install open3d-cpu==0.19.0)"}
-    out["max_angle_deg"] = max_angle_deg
+    if ours is not None and not exact and n_surfels is None:
+        # the surfels are cached above; what making them costs (SLIC on the colour image,
+        # uncached), per frame, for the time comparison that includes it
+        ts = []
+        for i in list(D.HELD_OUT_FRAMES)[:3]:
+            t0 = perf_ns()
+            f = read_rgbd(root / f"frame-{i:06d}")
+            downsample(surfels_from_rgbd(f, n_segments=max(2 * n_surf, 1500), seed=i), n_surf)
+            ts.append((perf_ns() - t0) * 1e-9)
+        sf = float(np.median(ts))
+        out["surfels_s_per_frame_median"] = sf
+        if peer and peer.get("time_s_per_pair_median") and "ours+icp" in out:
+            r = out["ours+icp"]
+            r["time_vs_open3d_with_surfels"] = (r["time_s_per_pair_median"] + 2 * sf) / peer[
+                "time_s_per_pair_median"
+            ]
+    out.update(max_angle_deg=max_angle_deg, max_shift_m=max_shift_m, exact=exact)
+    out["n_surfels"] = n_surf
     return out
 
 
-def bench_3dmatch(have_o3d: bool) -> dict:
+ROBUSTNESS_LEVELS = ((5, 0.10), (25, 0.50), (50, 1.00), (75, 1.50), (100, 2.00))
+
+
+def bench_robustness(n_pairs: int, ours, have_o3d: bool, progress=None) -> dict:
+    """The thesis's robustness table (seed line 1357): each source perturbed by exactly
+    the level's angle and shift, on held-out 7-Scenes pairs (overlap 0.3–0.7) — so on top
+    of the pair's own motion, which the thesis's same-scan pairs do not have."""
+    out = {}
+    for deg, m in ROBUSTNESS_LEVELS:
+        r = bench_7scenes(
+            n_pairs,
+            ours,
+            seed=deg,
+            max_angle_deg=deg,
+            have_o3d=have_o3d,
+            max_shift_m=m,
+            exact=True,
+            progress=progress,
+        )
+        out[f"{deg}deg_{int(round(m * 100))}cm"] = {
+            k: r[k] for k in ("ours", "ours+icp", "open3d", "icp") if k in r
+        }
+    return out
+
+
+def bench_sparse(n_pairs: int, ours, counts=(256, 512, 1024, 2048), progress=None) -> dict:
+    """RR of ours / ours+ICP by the number of surfels the model sees (the thesis's table
+    at seed line 1287); the ICP check always uses the same dense clouds."""
+    return {
+        str(n): {
+            k: v
+            for k, v in bench_7scenes(
+                n_pairs, ours, seed=1, n_surfels=n, baselines=False, progress=progress
+            ).items()
+            if k in ("ours", "ours+icp")
+        }
+        for n in counts
+    }
+
+
+def bench_3dmatch(have_o3d: bool, ours: LearnedRegistration | None = None) -> dict:
     from offline_geometry.common.io import read_3dmatch_info, read_3dmatch_log
 
     d = SHARED / "registration" / "3dmatch_redkitchen"
@@ -212,6 +259,17 @@ def bench_3dmatch(have_o3d: bool) -> dict:
     methods = {"icp": lambda: icp_point_to_plane(s, t, estimate_normals(t), np.eye(4), 0.1).T}
     if have_o3d:
         methods["open3d"] = lambda: open3d_pipeline(s, t, 0.05)
+    if ours is not None:
+        from offline_geometry.registration.register import cloud_surfels
+
+        n = ours.n_surfels
+
+        def learned(refine: bool):
+            ss, st = cloud_surfels(src, n, 0.05), cloud_surfels(tgt, n, 0.05)
+            return ours.register(ss, st, s, t, voxel=0.05, refine=refine).T
+
+        methods["ours"] = lambda: learned(False)
+        methods["ours+icp"] = lambda: learned(True)
     for name, f in methods.items():
         t0 = perf_ns()
         T = f()
@@ -228,56 +286,89 @@ def bench_3dmatch(have_o3d: bool) -> dict:
     return out
 
 
-def bench_bunny(have_o3d: bool) -> dict:
+def _methods(src_full, src, tgt_full, t, nt, vox, ext, have_o3d, ours) -> dict:
+    """The bunny's methods for one scan, as callables returning T."""
+    methods = {"icp": lambda: icp_point_to_plane(src, t, nt, np.eye(4), 2 * vox).T}
+    if have_o3d:
+        methods["open3d"] = lambda: open3d_pipeline(src, t, vox)
+    if ours is not None:
+        from offline_geometry.registration.register import cloud_surfels
+
+        def learned(refine: bool):
+            n = ours.n_surfels
+            ss, st = cloud_surfels(src_full, n, vox), cloud_surfels(tgt_full, n, vox)
+            return ours.register(ss, st, src, t, vox, refine, scale=2.0 / ext).T
+
+        methods["ours"] = lambda: learned(False)
+        methods["ours+icp"] = lambda: learned(True)
+    return methods
+
+
+def bench_bunny(have_o3d: bool, ours: LearnedRegistration | None = None) -> dict:
+    """Each real scan → bun000 (ground truth from bun.conf). The learned model sees the
+    scans scaled to 2 m (it was trained on rooms), the ICP stages work in the scans' units.
+    Success: RE < 15° and TE < 10 % of the bunny's extent."""
     from offline_geometry.common.io import read_bun_conf
 
     d = SHARED / "registration" / "bunny"
     if not d.exists():
         return {"unavailable": f"{d} missing"}
     conf = read_bun_conf(d / "bun.conf")
-    tgt = read_cloud(d / "bun000.ply").points
-    ext = float(np.ptp(tgt, axis=0).max())
+    tgt_full = read_cloud(d / "bun000.ply").points
+    ext = float(np.ptp(tgt_full, axis=0).max())
     vox = ext / 50.0
-    t = voxel_down(tgt, vox)
+    t = voxel_down(tgt_full, vox)
+    nt = estimate_normals(t)
     out = {}
     for name in ("bun045.ply", "bun090.ply", "bun180.ply", "bun270.ply", "bun315.ply"):
-        src = voxel_down(read_cloud(d / name).points, vox)
+        src_full = read_cloud(d / name).points
+        src = voxel_down(src_full, vox)
         T_gt = np.linalg.inv(conf["bun000.ply"]) @ conf[name]
+        methods = _methods(src_full, src, tgt_full, t, nt, vox, ext, have_o3d, ours)
         row = {}
-        T = icp_point_to_plane(src, t, estimate_normals(t), np.eye(4), 2 * vox).T
-        re, te = (
-            se3.rotation_error_deg(T_gt[:3, :3], T[:3, :3]),
-            se3.translation_error(T_gt[:3, 3], T[:3, 3]),
-        )
-        row["icp"] = {"RE_deg": re, "TE_m": te, "success": re < 15 and te < 0.1 * ext}
-        if have_o3d:
-            T = open3d_pipeline(src, t, vox)
-            re, te = (
-                se3.rotation_error_deg(T_gt[:3, :3], T[:3, :3]),
-                se3.translation_error(T_gt[:3, 3], T[:3, 3]),
-            )
-            row["open3d"] = {"RE_deg": re, "TE_m": te, "success": re < 15 and te < 0.1 * ext}
+        for m, f in methods.items():
+            t0 = perf_ns()
+            T = f()
+            re, te = _score(T_gt, T)[1:]
+            row[m] = {
+                "RE_deg": re,
+                "TE_m": te,
+                "success": re < 15 and te < 0.1 * ext,
+                "time_s": (perf_ns() - t0) * 1e-9,
+            }
         out[name + "->bun000.ply"] = row
     return out
 
 
-def run(n_pairs: int = 100, weights: str | None = None, progress=None) -> dict:
+def run(
+    n_pairs: int = 100,
+    weights: str | None = None,
+    progress=None,
+    robust_pairs: int = 50,
+    sparse_pairs: int = 50,
+) -> dict:
     try:
         import open3d  # noqa: F401
 
         have_o3d = True
     except ImportError:
         have_o3d = False
-    ours = Ours(Path(weights) if weights else None)
+    w = Path(weights) if weights else SHIPPED
+    ours = LearnedRegistration(w) if w.exists() else None
     out = {
+        "weights": str(w) if ours else None,
         "7scenes_held_out": bench_7scenes(n_pairs, ours, have_o3d=have_o3d, progress=progress),
-        "3dmatch_redkitchen_0_4": bench_3dmatch(have_o3d),
-        "bunny": bench_bunny(have_o3d),
+        "3dmatch_redkitchen_0_4": bench_3dmatch(have_o3d, ours),
+        "bunny": bench_bunny(have_o3d, ours),
     }
-    if ours.model is not None:
+    if ours is not None:
         from offline_geometry.registration.model import parameter_count
 
         out["model_parameters"] = parameter_count(ours.model)
+        if robust_pairs:
+            out["robustness"] = bench_robustness(robust_pairs, ours, have_o3d, progress)
+        if sparse_pairs:
+            out["sparse"] = bench_sparse(sparse_pairs, ours, progress=progress)
     return out
 
 
@@ -286,11 +377,17 @@ def main(argv: list[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(prog="python -m offline_geometry bench-registration")
     ap.add_argument("--pairs", type=int, default=100)
+    ap.add_argument("--robust-pairs", type=int, default=50, help="per level; 0 skips")
+    ap.add_argument("--sparse-pairs", type=int, default=50, help="per surfel count; 0 skips")
     ap.add_argument("--weights", help="model weights (.pt with its .json manifest)")
     ap.add_argument("--json", help="write the results here")
     a = ap.parse_args(argv)
     res = run(
-        a.pairs, a.weights, progress=lambda i, n: print(f"\r{i}/{n}", end="", file=sys.stderr)
+        a.pairs,
+        a.weights,
+        progress=lambda i, n: print(f"\r{i}/{n}", end="", file=sys.stderr),
+        robust_pairs=a.robust_pairs,
+        sparse_pairs=a.sparse_pairs,
     )
     print(file=sys.stderr)
     txt = json.dumps(res, indent=1)

@@ -19,7 +19,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from offline_geometry.common.io import read_rgbd
-from offline_geometry.common.se3 import make_T, random_rotation, transform
+from offline_geometry.common.se3 import axis_angle_to_rotmat, make_T, random_rotation, transform
 from offline_geometry.registration.surfels import Surfels, downsample, surfels_from_rgbd
 
 TRAIN_FRAMES = range(0, 140)
@@ -83,11 +83,21 @@ def make_sample(
     max_angle: float = math.pi,
     max_shift: float = 0.5,
     corr_radius: float = 0.05,
+    exact: bool = False,
 ) -> Sample:
+    """`exact`: the perturbation turns by exactly `max_angle` (random axis) and shifts by
+    exactly `max_shift` (random direction), the robustness table's levels; otherwise the
+    angle is uniform up to `max_angle` and each shift component up to `max_shift`."""
     T_ab = np.linalg.inv(b.pose) @ a.pose  # camera a → camera b
     c = a.surfels.pos.mean(0)
-    R = random_rotation(rng, max_angle)
-    P = make_T(R, c - R @ c + rng.uniform(-max_shift, max_shift, 3))  # perturbation
+    if exact:
+        R = axis_angle_to_rotmat(rng.normal(size=3), max_angle)
+        u = rng.normal(size=3)
+        shift = max_shift * u / np.linalg.norm(u)
+    else:
+        R = random_rotation(rng, max_angle)
+        shift = rng.uniform(-max_shift, max_shift, 3)
+    P = make_T(R, c - R @ c + shift)  # perturbation
     src = a.surfels.transformed(P)
     T = T_ab @ np.linalg.inv(P)
     moved = transform(T, src.pos)

@@ -23,7 +23,12 @@ import torch
 from firmware_app.clock import perf_ns
 from offline_geometry.common.training import pick_device, resume_checkpoint, save_checkpoint
 from offline_geometry.registration import data as D
-from offline_geometry.registration.model import SurfelRegNet, huber_registration_loss
+from offline_geometry.registration.model import (
+    SurfelRegNet,
+    group_loss,
+    huber_registration_loss,
+    rotation_targets,
+)
 
 DEFAULT_ROOT = Path(__file__).resolve().parents[3] / "shared" / "data" / "rgbd_7scenes"
 
@@ -42,6 +47,11 @@ class RegTrainConfig:
     steps: int = 2000
     minutes: float = 0.0  # stop after this long (0: steps only)
     delta_m: float = 0.1  # Huber δ: the thesis's 0.5 m is at outdoor scale; rooms are ~10× smaller
+    group_weight: float = 1.0  # loss = Huber/δ + group_weight · cross-entropy of the group scores
+    group_sigma_deg: float = 20.0  # width of the soft target over the 60 group elements
+    group_norm: bool = False  # scores on centred unit descriptors (model.SurfelRegNet)
+    augment_keep: float = 1.0  # each sample keeps this share of each cloud's surfels (redrawn)
+    augment_jitter_m: float = 0.0  # Gaussian noise on the surfel positions
     max_angle_deg: float = 180.0
     max_shift_m: float = 0.5
     corr_radius_m: float = 0.05
@@ -53,6 +63,8 @@ class RegTrainConfig:
 
 
 def _batch(samples: list[D.Sample], device) -> tuple[dict, dict, torch.Tensor, torch.Tensor]:
+    """(source, target, correspondences, valid) tensors of a list of samples."""
+
     def t(x):
         return torch.tensor(np.stack(x), dtype=torch.float32, device=device)
 
@@ -69,6 +81,24 @@ def _batch(samples: list[D.Sample], device) -> tuple[dict, dict, torch.Tensor, t
     return src, tgt, t([s.corr for s in samples]), t([s.valid.astype(np.float32) for s in samples])
 
 
+def augment(s: D.Sample, keep: float, jitter: float, rng: np.random.Generator) -> D.Sample:
+    """A fresh view of a sample: each cloud keeps a random `keep` share of its surfels,
+    drawn again (with repetition) up to its size, and its positions get N(0, jitter²).
+    The 140 training frames are otherwise the same surfels every time they come up."""
+    from offline_geometry.registration.surfels import Surfels
+
+    def pick(n: int) -> np.ndarray:
+        kept = rng.choice(n, max(1, int(round(keep * n))), replace=False)
+        return np.concatenate([kept, rng.choice(kept, n - len(kept))])
+
+    def shaken(x: Surfels, idx: np.ndarray) -> Surfels:
+        x = x.subset(idx)
+        return Surfels(x.pos + rng.normal(0, jitter, x.pos.shape), x.normal, x.color, x.eps)
+
+    i, j = pick(len(s.src)), pick(len(s.tgt))
+    return D.Sample(shaken(s.src, i), shaken(s.tgt, j), s.T, s.corr[i], s.valid[i])
+
+
 def load_frames(cfg: RegTrainConfig, indices, progress: bool = True) -> list[D.Frame]:
     from tqdm import tqdm
 
@@ -78,7 +108,7 @@ def load_frames(cfg: RegTrainConfig, indices, progress: bool = True) -> list[D.F
 
 
 def build_model(cfg: RegTrainConfig) -> SurfelRegNet:
-    return SurfelRegNet(tuple(cfg.channels), cfg.k, cfg.radius_m, cfg.hidden)
+    return SurfelRegNet(tuple(cfg.channels), cfg.k, cfg.radius_m, cfg.hidden, cfg.group_norm)
 
 
 def train(cfg: RegTrainConfig, out: Path, resume: bool = True, progress: bool = True) -> dict:
@@ -100,6 +130,7 @@ def train(cfg: RegTrainConfig, out: Path, resume: bool = True, progress: bool = 
     t0 = perf_ns()
     bar = tqdm(total=cfg.steps, initial=step, desc="train", disable=not progress)
     model.train()
+    hits: list[float] = []  # top-1 agreement of the group scores with the nearest element
     while step < cfg.steps:
         if cfg.minutes and (perf_ns() - t0) * 1e-9 > cfg.minutes * 60:
             break
@@ -115,11 +146,17 @@ def train(cfg: RegTrainConfig, out: Path, resume: bool = True, progress: bool = 
             )
             for p in pick
         ]
+        if cfg.augment_keep < 1.0 or cfg.augment_jitter_m > 0:
+            samples = [augment(x, cfg.augment_keep, cfg.augment_jitter_m, rng) for x in samples]
         src, tgt, corr, valid = _batch(samples, dev)
         for g in opt.param_groups:  # cosine schedule
             g["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / max(cfg.steps, 1)))
-        R, t, _ = model(src, tgt)
-        loss = huber_registration_loss(R, t, src["pos"], corr, valid, cfg.delta_m)
+        R_true = torch.tensor(np.stack([s.T[:3, :3] for s in samples]), dtype=torch.float32)
+        target, g_near = rotation_targets(R_true.to(dev), cfg.group_sigma_deg)
+        R, t, _, logits = model(src, tgt, g=g_near)
+        huber = huber_registration_loss(R, t, src["pos"], corr, valid, cfg.delta_m)
+        loss = huber / cfg.delta_m + cfg.group_weight * group_loss(logits, target)
+        hits.append(float((logits.argmax(-1) == g_near).float().mean()))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
@@ -127,7 +164,7 @@ def train(cfg: RegTrainConfig, out: Path, resume: bool = True, progress: bool = 
         step += 1
         history.append(float(loss))
         bar.update(1)
-        bar.set_postfix(loss=f"{np.mean(history[-20:]):.4f}")
+        bar.set_postfix(loss=f"{np.mean(history[-20:]):.4f}", top1=f"{np.mean(hits[-50:]):.2f}")
         if step % cfg.ckpt_every == 0 or step == cfg.steps:
             save_checkpoint(ck, model, opt, step, history, rng, asdict(cfg))
     bar.close()
@@ -137,6 +174,7 @@ def train(cfg: RegTrainConfig, out: Path, resume: bool = True, progress: bool = 
         "pairs": len(pairs),
         "loss_first_50": float(np.mean(history[:50])),
         "loss_last_50": float(np.mean(history[-50:])),
+        "group_top1_last_200_train": float(np.mean(hits[-200:])) if hits else None,
         "train_s": (perf_ns() - t0) * 1e-9,
         "device": str(dev),
     }

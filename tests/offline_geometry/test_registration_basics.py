@@ -1,5 +1,6 @@
 """Issue 8 foundations: input checks, SE(3) helpers and metrics, the icosahedral group,
-surfels, point-to-plane ICP and the `register` CLI. The learned model is not built yet."""
+surfels, point-to-plane ICP and the `register` CLI (the learned model:
+test_surfel_registration.py)."""
 
 from __future__ import annotations
 
@@ -198,8 +199,11 @@ def test_register_cli_icp_and_bad_inputs(tmp_path):
     for bad, msg in (("one.npy", "1 point"), ("big.npy", "mismatched units")):
         p = _cli("register", str(tmp_path / bad), str(tmp_path / "t.npy"))
         assert p.returncode == 2 and msg in p.stderr and "Traceback" not in p.stderr
-    p = _cli("register", str(tmp_path / "s.npy"), str(tmp_path / "t.npy"), "--method", "surfel")
-    assert p.returncode == 2 and "not trained yet" in p.stderr
+    s_t = (str(tmp_path / "s.npy"), str(tmp_path / "t.npy"))
+    p = _cli("register", *s_t, "--method", "surfel", "--weights", str(tmp_path / "none.pt"))
+    assert p.returncode == 2 and "no such weights file" in p.stderr
+    p = _cli("register", *s_t, "--method", "surfel+icp", "--init", str(tmp_path / "x.txt"))
+    assert p.returncode == 2 and "--init applies to --method icp only" in p.stderr
 
 
 def test_training_samples_carry_the_true_transform():
@@ -227,6 +231,19 @@ def test_training_samples_carry_the_true_transform():
     assert np.abs(moved[s.valid] - s.corr[s.valid]).max() < 0.05
     # the perturbation really rotated the source away from its own camera frame
     assert se3.rotation_error_deg(np.linalg.inv(pose_b)[:3, :3] @ pose_a[:3, :3], s.T[:3, :3]) > 1.0
+    # the exact perturbation of the robustness table turns and shifts by exactly its level
+    e = D.make_sample(a, b, rng, math.radians(50.0), 1.0, exact=True)
+    P = np.linalg.inv(e.T) @ np.linalg.inv(pose_b) @ pose_a  # source camera → perturbed
+    assert abs(se3.rotation_error_deg(np.eye(3), P[:3, :3]) - 50.0) < 1e-6
+    c = a.surfels.pos.mean(0)
+    assert abs(np.linalg.norm(se3.transform(P, c[None])[0] - c) - 1.0) < 1e-6
+    # training augmentation redraws the surfels and keeps each one's correspondence
+    from offline_geometry.registration.train import augment
+
+    g = augment(s, 0.7, 0.0, rng)
+    assert len(g.src) == len(s.src) and len(np.unique(g.src.pos, axis=0)) <= 0.71 * len(s.src)
+    moved = se3.transform(g.T, g.src.pos)
+    assert np.abs(moved[g.valid] - g.corr[g.valid]).max() < 0.05
 
 
 def test_manifest_beside_the_weights(tmp_path):
