@@ -1,0 +1,88 @@
+"""Issue 8: the shipped surfel registration model (offline_geometry/models/surfel_reg.pt)
+registers held-out 7-Scenes pairs (frames 140–199, never trained on) turned by large
+angles, through the API and the CLI, and refuses weights that do not match their
+manifest."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from offline_geometry.common import se3
+from offline_geometry.common.io import GeometryInputError, backproject, read_rgbd
+from offline_geometry.common.manifest import read_manifest
+from offline_geometry.common.points import voxel_down
+from offline_geometry.registration.register import SHIPPED, LearnedRegistration
+from offline_geometry.registration.surfels import downsample, surfels_from_rgbd
+
+ROOT = Path(__file__).resolve().parents[3] / "shared" / "data" / "rgbd_7scenes"
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def reg() -> LearnedRegistration:
+    return LearnedRegistration(SHIPPED)
+
+
+def _frame(i: int, n: int):
+    f = read_rgbd(ROOT / f"frame-{i:06d}")
+    s = downsample(surfels_from_rgbd(f, n_segments=max(2 * n, 1500), seed=i), n, seed=i)
+    p = backproject(f.depth_m, f.K).reshape(-1, 3)
+    return s, voxel_down(p[np.isfinite(p).all(1)], 0.05), f.pose
+
+
+def test_the_shipped_weights_match_their_manifest_and_size(reg):
+    man = read_manifest(SHIPPED)  # raises on a sha256 mismatch
+    assert SHIPPED.stat().st_size <= 10_000_000
+    assert "140-199 held out" in man["data"] and man["config"]["n_surfels"] == reg.n_surfels
+    assert 0.8e6 < sum(p.numel() for p in reg.model.parameters()) < 1.3e6
+
+
+@pytest.mark.parametrize(("a", "b", "deg"), [(150, 165, 170.0), (180, 190, 120.0)])
+def test_held_out_pairs_turned_far_away_are_registered(reg, a, b, deg):
+    (sa, pa, Pa), (sb, pb, Pb) = _frame(a, reg.n_surfels), _frame(b, reg.n_surfels)
+    rng = np.random.default_rng(a)
+    c = sa.pos.mean(0)
+    R = se3.axis_angle_to_rotmat(rng.normal(size=3), math.radians(deg))
+    P = se3.make_T(R, c - R @ c + [0.3, -0.2, 0.4])  # the source moved off its camera frame
+    T_gt = np.linalg.inv(Pb) @ Pa @ np.linalg.inv(P)
+    r = reg.register(sa.transformed(P), sb, se3.transform(P, pa), pb, voxel=0.05)
+    assert se3.rotation_error_deg(T_gt[:3, :3], r.T[:3, :3]) < 5.0
+    assert se3.translation_error(T_gt[:3, 3], r.T[:3, 3]) < 0.10
+    assert r.fitness > 0.3 and len(r.scores) == 8
+
+
+def test_register_cli_with_the_learned_model_on_rgbd_prefixes():
+    a, b = ROOT / "frame-000150", ROOT / "frame-000160"
+    p = subprocess.run(
+        [sys.executable, "-m", "offline_geometry", "register", str(a), str(b)]
+        + ["--method", "surfel+icp", "--voxel", "0.05", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO,
+    )
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    T_gt = np.linalg.inv(read_rgbd(b).pose) @ read_rgbd(a).pose
+    T = np.array(out["T"])
+    assert se3.rotation_error_deg(T_gt[:3, :3], T[:3, :3]) < 5.0
+    assert se3.translation_error(T_gt[:3, 3], T[:3, 3]) < 0.10
+    assert out["method"] == "surfel+icp" and len(out["group_scores"]) == 8
+
+
+def test_weights_that_do_not_match_their_manifest_are_refused(tmp_path):
+    w = tmp_path / "surfel_reg.pt"
+    shutil.copy(SHIPPED, w)
+    shutil.copy(SHIPPED.with_suffix(".json"), w.with_suffix(".json"))
+    with open(w, "ab") as f:
+        f.write(b"\0")
+    with pytest.raises(GeometryInputError, match="sha256 does not match"):
+        LearnedRegistration(w)
