@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -78,11 +77,6 @@ def test_register_cli_with_the_learned_model_on_rgbd_prefixes():
     assert out["method"] == "surfel+icp" and len(out["group_scores"]) == 8
 
 
-def test_weights_that_do_not_match_their_manifest_are_refused(tmp_path):
-    w = tmp_path / "surfel_reg.pt"
-    shutil.copy(SHIPPED, w)
-    shutil.copy(SHIPPED.with_suffix(".json"), w.with_suffix(".json"))
-    with open(w, "ab") as f:
-        f.write(b"\0")
+def test_weights_that_do_not_match_their_manifest_are_refused(tampered_copy):
     with pytest.raises(GeometryInputError, match="sha256 does not match"):
-        LearnedRegistration(w)
+        LearnedRegistration(tampered_copy(SHIPPED))

@@ -1,5 +1,4 @@
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -83,7 +82,7 @@ def test_a_tiny_training_run_lowers_the_loss(tiny_synth, tmp_path):
     assert len(summ2["history"]) == len(summ["history"])
 
 
-def test_export_parity_manifest_round_trip_and_sha_check(tmp_path, tiny_synth):
+def test_export_parity_manifest_round_trip_and_sha_check(tmp_path, tiny_synth, tampered_copy):
     torch.manual_seed(0)
     model = SkySegNet().eval()
     cfg = TrainConfig(input_hw=(64, 96))
@@ -103,13 +102,8 @@ def test_export_parity_manifest_round_trip_and_sha_check(tmp_path, tiny_synth):
     out = seg(img)
     assert out.valid and out.prob.shape == (64, 96)
     # A model whose bytes do not match its manifest is refused, with a clear error.
-    bad = tmp_path / "bad.onnx"
-    shutil.copy(onnx_path, bad)
-    shutil.copy(onnx_path.with_suffix(".json"), bad.with_suffix(".json"))
-    with open(bad, "ab") as f:
-        f.write(b"\0")
     with pytest.raises(SegmenterError, match="does not match its manifest"):
-        Segmenter(bad)
+        Segmenter(tampered_copy(onnx_path))
 
 
 def test_roll_augmentation_rolls_the_horizon_and_invents_no_border():
