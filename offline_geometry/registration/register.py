@@ -100,25 +100,21 @@ class LearnedRegistration:
             return Registration(hyp[0][0], float("nan"), float("nan"), 0, scores)
         if src_pts is None or tgt_pts is None:
             raise ValueError("refine=True needs the dense source and target points")
+        from scipy.spatial import cKDTree
+
         cs, ct = voxel_down(src_pts, 2 * voxel), voxel_down(tgt_pts, 2 * voxel)
-        nct = estimate_normals(ct)
+        nct, tree = estimate_normals(ct), cKDTree(ct)
         best = None
         for rank, (T0, _) in enumerate(hyp):
             T = T0
             for md in (8 * voxel, 4 * voxel):
                 T = icp_point_to_plane(cs, ct, nct, T, max_dist=md, max_iter=15).T
-            fit, _ = evaluate(cs, _tree(ct), T, 2 * voxel)
+            fit, _ = evaluate(cs, tree, T, 2 * voxel)
             if best is None or fit > best[0]:
                 best = (fit, rank, T)
         _, rank, T = best
         r = icp_point_to_plane(src_pts, tgt_pts, estimate_normals(tgt_pts), T, max_dist=2 * voxel)
         return Registration(r.T, r.fitness, r.inlier_rmse, rank, scores)
-
-
-def _tree(pts: np.ndarray):
-    from scipy.spatial import cKDTree
-
-    return cKDTree(pts)
 
 
 def cloud_surfels(pts: np.ndarray, n: int, voxel: float) -> Surfels:
