@@ -147,12 +147,9 @@ def bench_7scenes(
             frames[a], frames[b], rng, math.radians(max_angle_deg), max_shift_m, exact=exact
         )
         T_gt = s.T
-        # the dense source moves with the same perturbation P = T_gt⁻¹·T_ab as its surfels
-        src_dense = se3.transform(
-            np.linalg.inv(T_gt) @ (np.linalg.inv(frames[b].pose) @ frames[a].pose), cloud(a)
-        )
-        tgt_dense = cloud(b)
+        # the dense source and the model's surfels move with the sample's perturbation
         P = np.linalg.inv(T_gt) @ (np.linalg.inv(frames[b].pose) @ frames[a].pose)
+        src_dense, tgt_dense = se3.transform(P, cloud(a)), cloud(b)
         m_src, m_tgt = model_frames[a].surfels.transformed(P), model_frames[b].surfels
         nt = estimate_normals(tgt_dense) if baselines else None
         if ours is not None:
