@@ -90,7 +90,7 @@ def cmd_register(a: argparse.Namespace) -> int:
             if init.shape != (4, 4) or not np.isfinite(init).all():
                 raise GeometryInputError(f"{a.init}: --init must hold a finite 4×4 matrix")
         if learned:
-            from offline_geometry.registration.register import SHIPPED, LearnedRegistration
+            from offline_geometry.registration.register import SHIPPED, TOP_K, LearnedRegistration
 
             reg = LearnedRegistration(a.weights or SHIPPED)
     except (GeometryInputError, OSError, ValueError) as e:
@@ -116,7 +116,7 @@ def cmd_register(a: argparse.Namespace) -> int:
             print(f"error: {e}", file=sys.stderr)
             return EXIT_INPUT
         r = reg.register(
-            ss, st, s, t, voxel=voxel, refine=a.method == "surfel+icp", top_k=a.hypotheses
+            ss, st, s, t, voxel=voxel, refine=a.method == "surfel+icp", top_k=a.hypotheses or TOP_K
         )
         T, fitness, rmse = r.T, r.fitness, r.inlier_rmse
         if a.method == "surfel":  # scored like ICP's result, on the same clouds
@@ -316,7 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--voxel", type=float, help="downsampling voxel (default: extent/100)")
     r.add_argument("--max-dist", type=float, help="ICP correspondence distance (2 voxels)")
     r.add_argument("--weights", help="surfel model weights (default: the shipped ones)")
-    r.add_argument("--hypotheses", type=int, default=8, help="surfel+icp: group hypotheses checked")
+    r.add_argument("--hypotheses", type=int, help="surfel+icp: group hypotheses checked (8)")
     r.add_argument("--json", action="store_true", help="one JSON line")
     r.set_defaults(func=cmd_register)
     f = sub.add_parser("focal-depth", help="depth from a focal stack")

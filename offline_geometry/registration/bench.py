@@ -157,7 +157,7 @@ def bench_7scenes(
             T0 = ours.register(m_src, m_tgt, refine=False).T
             res["ours"].append((*_score(T_gt, T0), (perf_ns() - t0) * 1e-9))
             t1 = perf_ns()
-            T1 = ours.register(m_src, m_tgt, src_dense, tgt_dense, voxel=0.05).T
+            T1 = ours.register(m_src, m_tgt, src_dense, tgt_dense, voxel=0.05, tgt_normals=nt).T
             res["ours+icp"].append((*_score(T_gt, T1), (perf_ns() - t1) * 1e-9))
         if baselines and have_o3d:
             t0 = perf_ns()
@@ -294,7 +294,7 @@ def _methods(src_full, src, tgt_full, t, nt, vox, ext, have_o3d, ours) -> dict:
         def learned(refine: bool):
             n = ours.n_surfels
             ss, st = cloud_surfels(src_full, n, vox), cloud_surfels(tgt_full, n, vox)
-            return ours.register(ss, st, src, t, vox, refine, scale=2.0 / ext).T
+            return ours.register(ss, st, src, t, vox, refine, scale=2.0 / ext, tgt_normals=nt).T
 
         methods["ours"] = lambda: learned(False)
         methods["ours+icp"] = lambda: learned(True)

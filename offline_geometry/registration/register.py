@@ -91,9 +91,11 @@ class LearnedRegistration:
         refine: bool = True,
         top_k: int = TOP_K,
         scale: float = 1.0,
+        tgt_normals: np.ndarray | None = None,
     ) -> Registration:
         """`refine=False`: the best hypothesis (the model alone). Otherwise src_pts /
-        tgt_pts (the dense clouds, on a `voxel` grid) are needed for the ICP check."""
+        tgt_pts (the dense clouds, on a `voxel` grid) are needed for the ICP check;
+        `tgt_normals` of tgt_pts when the caller has them already."""
         hyp = self.hypotheses(src, tgt, top_k if refine else 1, scale)
         scores = [s for _, s in hyp]
         if not refine:
@@ -113,7 +115,9 @@ class LearnedRegistration:
             if best is None or fit > best[0]:
                 best = (fit, rank, T)
         _, rank, T = best
-        r = icp_point_to_plane(src_pts, tgt_pts, estimate_normals(tgt_pts), T, max_dist=2 * voxel)
+        if tgt_normals is None:
+            tgt_normals = estimate_normals(tgt_pts)
+        r = icp_point_to_plane(src_pts, tgt_pts, tgt_normals, T, max_dist=2 * voxel)
         return Registration(r.T, r.fitness, r.inlier_rmse, rank, scores)
 
 
