@@ -50,12 +50,21 @@ class VertexMix(nn.Module):
         super().__init__()
         self.register_buffer("cls", _angle_classes(), persistent=False)
         n_cls = int(self.cls.max()) + 1
+        # member[a, k, l] = 1 where vertices k and l are in angle class a
+        member = (self.cls[None] == torch.arange(n_cls)[:, None, None]).float()
+        self.register_buffer("member", member, persistent=False)
         self.w = nn.Parameter(torch.randn(n_cls, c_in, c_out) / math.sqrt(c_in * n_cls))
         self.b = nn.Parameter(torch.zeros(c_out))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # x: ... × 12 × C_in
-        W = self.w[self.cls]  # 12 × 12 × C_in × C_out
-        return torch.einsum("...lc,klcd->...kd", x, W) + self.b
+        """out_k = Σ_l W_{c(k,l)} in_l, computed as Σ_a (Σ_{l: c(k,l)=a} in_l) W_a: the
+        inputs summed per angle class first, so one matmul of 4·C_in (not 12·C_in) rows;
+        `dense` is the same map written out, which the tests compare."""
+        agg = torch.einsum("akl,...li->...kai", self.member, x).flatten(-2)
+        return agg @ self.w.flatten(0, 1) + self.b
+
+    def dense(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.einsum("...lc,klcd->...kd", x, self.w[self.cls]) + self.b
 
 
 class SymmetricGeometry(nn.Module):
@@ -123,11 +132,12 @@ class E2PNEncoder(nn.Module):
         d = d / torch.clamp(d.norm(dim=-1, keepdim=True), min=1.0)  # inside the unit ball
         n = normal[gather, idx]
         w = (1.0 - eps)[gather, idx]  # confidence of each neighbour
-        g = self.geom(d, n) * w[..., None, None]  # B × N × K × 12 × nb
-        x = torch.relu(self.mix[0](self.first(g.mean(2))))  # B × N × 12 × C0
+        # B × N × K × 12 × nb, with the 1/K of the mean over the neighbours folded in
+        g = self.geom(d, n) * (w / self.k)[..., None, None]
+        x = torch.relu(self.mix[0](self.first(g.sum(2))))  # B × N × 12 × C0
         for lin, mix in zip(self.layers, self.mix[1:]):
             f = x[gather, idx]  # B × N × K × 12 × C
-            h = torch.einsum("bnkvg,bnkvc->bnvgc", g, f).flatten(-2) / self.k
+            h = torch.einsum("bnkvg,bnkvc->bnvgc", g, f).flatten(-2)
             x = torch.relu(mix(lin(h)))
         wsum = (1.0 - eps).sum(1).clamp(min=1e-6)
         return torch.einsum("bnvc,bn->bvc", x, 1.0 - eps) / wsum[:, None, None]

@@ -52,6 +52,17 @@ def test_a_rotation_between_group_elements_is_close_not_exact():
     assert float((D_rot - D).abs().max() / D.abs().max()) > 1e-4  # sanity: not invariant
 
 
+def test_the_vertex_mix_summed_by_angle_class_is_the_dense_map():
+    from offline_geometry.registration.e2pn import VertexMix
+
+    torch.manual_seed(3)
+    mix = VertexMix(8, 5)
+    with torch.no_grad():
+        mix.b.normal_()
+        x = torch.randn(2, 7, 12, 8)
+        assert torch.allclose(mix(x), mix.dense(x), atol=1e-5)
+
+
 def test_model_size_is_the_thesis_scale():
     n = parameter_count(SurfelRegNet())
     assert 0.8e6 < n < 1.3e6, n  # thesis: 0.98 M
