@@ -64,34 +64,88 @@ def icp_point_to_plane(
 ) -> IcpResult:
     if tgt_normals is None:
         tgt_normals = estimate_normals(tgt)
-    T = np.eye(4) if init is None else np.array(init, np.float64)
-    tree = cKDTree(tgt)
+    T0 = np.eye(4) if init is None else np.asarray(init, np.float64)
+    r = icp_point_to_plane_batch(
+        src, tgt, tgt_normals, T0[None], max_dist, max_iter, tol, huber, cKDTree(tgt)
+    )
+    return IcpResult(
+        r.T[0],
+        float(r.fitness[0]),
+        float(r.inlier_rmse[0]),
+        int(r.iterations[0]),
+        bool(r.converged[0]),
+    )
+
+
+@dataclass
+class IcpBatchResult:
+    T: np.ndarray  # K×4×4
+    fitness: np.ndarray  # K
+    inlier_rmse: np.ndarray  # K
+    iterations: np.ndarray  # K
+    converged: np.ndarray  # K bool
+
+
+def icp_point_to_plane_batch(
+    src: np.ndarray,
+    tgt: np.ndarray,
+    tgt_normals: np.ndarray,
+    inits: np.ndarray,
+    max_dist: float = 0.05,
+    max_iter: int = 50,
+    tol: float = 1e-6,
+    huber: float | None = None,
+    tree: cKDTree | None = None,
+) -> IcpBatchResult:
+    """The same ICP from K initial poses (K×4×4) at once: each iteration moves the
+    hypotheses still running with one tree query for all of them and K 6×6 solves, so
+    checking many hypotheses costs numpy calls per iteration, not per hypothesis. A
+    hypothesis stops when its step is below `tol` or it has fewer than 6 matches."""
+    tree = cKDTree(tgt) if tree is None else tree
+    T = np.array(inits, np.float64).reshape(-1, 4, 4)
+    K, M = len(T), len(src)
     delta = huber if huber is not None else max_dist / 3.0
-    converged = False
-    it = 0
-    while it < max_iter:
-        it += 1
-        p = transform(T, src)
-        d, j = tree.query(p, distance_upper_bound=max_dist)
-        ok = np.isfinite(d)
-        if ok.sum() < 6:
+    running = np.ones(K, bool)
+    converged = np.zeros(K, bool)
+    iters = np.zeros(K, int)
+    for _ in range(max_iter):
+        act = np.flatnonzero(running)
+        if not len(act) or M == 0:
             break
-        p, q, n = p[ok], tgt[j[ok]], tgt_normals[j[ok]]
-        r = np.einsum("ni,ni->n", p - q, n)
-        a = np.concatenate([np.cross(p, n), n], 1)  # d r / d (ω, t)
-        w = np.where(np.abs(r) <= delta, 1.0, delta / np.maximum(np.abs(r), 1e-12))
-        H = (a * w[:, None]).T @ a
-        g = (a * w[:, None]).T @ r
+        iters[act] += 1
+        p = np.einsum("kij,mj->kmi", T[act, :3, :3], src) + T[act, None, :3, 3]
+        d, j = tree.query(p.reshape(-1, 3), distance_upper_bound=max_dist, workers=-1)
+        ok = np.isfinite(d).reshape(len(act), M)
+        j = np.where(ok.ravel(), j, 0).reshape(len(act), M)
+        q, n = tgt[j], tgt_normals[j]
+        r = np.einsum("kmi,kmi->km", p - q, n)
+        a = np.concatenate([np.cross(p, n), n], -1)  # d r / d (ω, t)
+        w = np.where(np.abs(r) <= delta, 1.0, delta / np.maximum(np.abs(r), 1e-12)) * ok
+        aw = a * w[..., None]
+        H = aw.transpose(0, 2, 1) @ a + 1e-9 * np.eye(6)
+        g = np.einsum("kmi,km->ki", aw, r)
+        few = ok.sum(1) < 6
         try:
-            x = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
-        except np.linalg.LinAlgError:
-            break
-        dT = np.eye(4)
-        dT[:3, :3] = so3_exp(x[:3])
-        dT[:3, 3] = x[3:]
-        T = dT @ T
-        if np.linalg.norm(x) < tol:
-            converged = True
-            break
-    fit, rmse = evaluate(src, tree, T, max_dist)
-    return IcpResult(T, fit, rmse, it, converged)
+            x = -np.linalg.solve(H, g[..., None])[..., 0]
+        except np.linalg.LinAlgError:  # a singular system: those hypotheses stop
+            x = np.zeros_like(g)
+            for i in range(len(act)):
+                try:
+                    x[i] = -np.linalg.solve(H[i], g[i])
+                except np.linalg.LinAlgError:
+                    few[i] = True
+        x[few] = 0.0
+        for i, k in enumerate(act):
+            if few[i]:
+                continue
+            dT = np.eye(4)
+            dT[:3, :3] = so3_exp(x[i, :3])
+            dT[:3, 3] = x[i, 3:]
+            T[k] = dT @ T[k]
+        small = np.linalg.norm(x, axis=1) < tol
+        converged[act[small & ~few]] = True
+        running[act[small | few]] = False
+    fit, rmse = np.zeros(K), np.zeros(K)
+    for k in range(K):
+        fit[k], rmse[k] = evaluate(src, tree, T[k], max_dist)
+    return IcpBatchResult(T, fit, rmse, iters, converged)

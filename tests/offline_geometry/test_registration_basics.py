@@ -25,7 +25,11 @@ from offline_geometry.common.io import (
     read_rgbd,
 )
 from offline_geometry.registration import icosahedral as ico
-from offline_geometry.registration.icp import estimate_normals, icp_point_to_plane
+from offline_geometry.registration.icp import (
+    estimate_normals,
+    icp_point_to_plane,
+    icp_point_to_plane_batch,
+)
 from offline_geometry.registration.surfels import (
     downsample,
     surfels_from_points,
@@ -91,6 +95,27 @@ def test_icp_point_to_plane_recovers_a_small_motion():
     assert se3.rotation_error_deg(T_gt[:3, :3], res.T[:3, :3]) < 0.1
     assert se3.translation_error(T_gt[:3, 3], res.T[:3, 3]) < 1e-3
     assert res.fitness > 0.99 and res.inlier_rmse < 1e-3
+
+
+def test_batched_icp_runs_each_hypothesis_as_the_single_one_does():
+    rng = np.random.default_rng(2)
+    tgt = _box(rng, 1500)
+    nt = estimate_normals(tgt, viewpoint=[3, 3, 3])
+    src = se3.transform(se3.make_T(se3.axis_angle_to_rotmat([0, 1, 1], 0.1), [0.02, 0, 0.05]), tgt)
+    inits = np.stack(
+        [
+            np.eye(4),
+            se3.make_T(se3.axis_angle_to_rotmat([1, 0, 0], 0.2), [0.0, 0.05, 0]),
+            se3.make_T(se3.axis_angle_to_rotmat([0, 0, 1], math.pi), [5.0, 5.0, 5.0]),  # lost
+        ]
+    )
+    batch = icp_point_to_plane_batch(src, tgt, nt, inits, max_dist=0.2, max_iter=30)
+    for k, T0 in enumerate(inits):
+        one = icp_point_to_plane(src, tgt, nt, T0, max_dist=0.2, max_iter=30)
+        assert np.allclose(batch.T[k], one.T, atol=1e-9)
+        assert batch.fitness[k] == pytest.approx(one.fitness)
+        assert batch.iterations[k] == one.iterations and batch.converged[k] == one.converged
+    assert batch.fitness[2] == 0.0 and batch.iterations[2] == 1  # no matches: it stops
 
 
 def test_bad_clouds_are_refused_with_the_reason(tmp_path):
