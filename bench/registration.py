@@ -33,6 +33,12 @@ def summary(res: dict) -> list[str]:
             f"{100 * (te or float('nan')):.1f} cm  {r['time_s_per_pair_median']:.3f} s/pair"
             f"{ratio}{tr}"
         )
+    if "free_space_check" in s.get("ours+icp", {}):
+        f = s["ours+icp"]["free_space_check"]
+        lines.append(
+            f"  free-space check: {f['past_top_k']} pairs checked past the top 8, "
+            f"{f['no_consistent_pose']} with no consistent pose"
+        )
     if "surfels_s_per_frame_median" in s:
         lines.append(f"  surfels (SLIC) {s['surfels_s_per_frame_median']:.2f} s/frame")
     for level, row in res.get("robustness", {}).items():

@@ -32,6 +32,9 @@ that exist (TSDF, ours and Open3D's).
 `--method surfel` is the learned model alone (the best of the 60 icosahedral group
 hypotheses with the decoder's residual); `surfel+icp` checks its 8 best hypotheses
 (`--hypotheses K`) with a coarse ICP and refines the best (registration/register.py).
+When both inputs are RGB-D frames (their sensors at their origins), a candidate must also
+pass the free-space check, and the next 8 hypotheses are checked while none does; the
+JSON then carries `free_space_violation` and `free_space_consistent`.
 The model was trained on indoor RGB-D surfels in metres (7-Scenes); `--weights W.pt`
 takes another one (its manifest's sha256 is checked).
 """
@@ -46,13 +49,14 @@ from pathlib import Path
 import numpy as np
 
 EXIT_INPUT = 2
+CLOUD_SUFFIXES = (".ply", ".pcd", ".npy")
 
 
 def _load_points(arg: str) -> np.ndarray:
     from offline_geometry.common.io import Cloud, backproject, check_cloud, read_cloud, read_rgbd
 
     p = Path(arg)
-    if p.suffix.lower() in (".ply", ".pcd", ".npy"):
+    if p.suffix.lower() in CLOUD_SUFFIXES:
         return read_cloud(p).points
     f = read_rgbd(p)
     pts = backproject(f.depth_m, f.K).reshape(-1, 3)
@@ -68,7 +72,7 @@ def _load_surfels(arg: str, n: int, voxel: float):
     from offline_geometry.registration.surfels import downsample, surfels_from_rgbd
 
     p = Path(arg)
-    if p.suffix.lower() in (".ply", ".pcd", ".npy"):
+    if p.suffix.lower() in CLOUD_SUFFIXES:
         return cloud_surfels(_load_points(arg), n, voxel)
     return downsample(surfels_from_rgbd(read_rgbd(p), n_segments=max(2 * n, 1500)), n)
 
@@ -115,8 +119,21 @@ def cmd_register(a: argparse.Namespace) -> int:
         except GeometryInputError as e:
             print(f"error: {e}", file=sys.stderr)
             return EXIT_INPUT
+        # an RGB-D frame's points are in its camera frame: the sensor sat at the origin
+        vps = [
+            None if Path(x).suffix.lower() in CLOUD_SUFFIXES else np.zeros(3)
+            for x in (a.src, a.tgt)
+        ]
         r = reg.register(
-            ss, st, s, t, voxel=voxel, refine=a.method == "surfel+icp", top_k=a.hypotheses or TOP_K
+            ss,
+            st,
+            s,
+            t,
+            voxel=voxel,
+            refine=a.method == "surfel+icp",
+            top_k=a.hypotheses or TOP_K,
+            src_viewpoint=vps[0],
+            tgt_viewpoint=vps[1],
         )
         T, fitness, rmse = r.T, r.fitness, r.inlier_rmse
         if a.method == "surfel":  # scored like ICP's result, on the same clouds
@@ -126,6 +143,8 @@ def cmd_register(a: argparse.Namespace) -> int:
 
             fitness, rmse = evaluate(s, cKDTree(t), T, a.max_dist or 2.0 * voxel)
         out.update(hypothesis=r.hypothesis, group_scores=r.scores)
+        if r.consistent is not None:
+            out.update(free_space_violation=r.violation, free_space_consistent=r.consistent)
     else:
         res = icp_point_to_plane(
             s, t, estimate_normals(t), init, max_dist=a.max_dist or 2.0 * voxel, max_iter=60

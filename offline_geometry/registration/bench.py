@@ -37,7 +37,7 @@ from offline_geometry.common import se3
 from offline_geometry.common.io import backproject, read_cloud, read_rgbd
 from offline_geometry.common.points import voxel_down
 from offline_geometry.registration.icp import estimate_normals, icp_point_to_plane
-from offline_geometry.registration.register import SHIPPED, LearnedRegistration
+from offline_geometry.registration.register import SHIPPED, TOP_K, LearnedRegistration
 
 SHARED = Path(__file__).resolve().parents[3] / "shared" / "data"
 
@@ -80,6 +80,13 @@ def open3d_pipeline(src: np.ndarray, tgt: np.ndarray, voxel: float, seed: int = 
     return np.asarray(icp.transformation)
 
 
+def dense_frame_cloud(root: Path, index: int, voxel: float) -> np.ndarray:
+    """A 7-Scenes frame's depth points (its camera frame) on a `voxel` grid."""
+    f = read_rgbd(root / f"frame-{index:06d}")
+    p = backproject(f.depth_m, f.K).reshape(-1, 3)
+    return voxel_down(p[np.isfinite(p).all(1)], voxel)
+
+
 def _score(T_gt: np.ndarray, T: np.ndarray) -> tuple[bool, float, float]:
     re = se3.rotation_error_deg(T_gt[:3, :3], T[:3, :3])
     te = se3.translation_error(T_gt[:3, 3], T[:3, 3])
@@ -108,10 +115,14 @@ def bench_7scenes(
     exact: bool = False,
     n_surfels: int | None = None,
     baselines: bool = True,
+    frames: range | None = None,
+    free_space: bool = True,
 ) -> dict:
     """`exact`: every source perturbed by exactly max_angle_deg and max_shift_m (the
     robustness table); `n_surfels`: the model's input size (default: as trained);
-    `baselines=False` runs ours only."""
+    `baselines=False` runs ours only; `frames` (default the held-out 140–199) the frames
+    the pairs come from; `free_space`: ours+icp gets the two cameras' positions for its
+    free-space check (LearnedRegistration.register)."""
     from offline_geometry.registration import data as D
     from offline_geometry.registration.surfels import downsample, surfels_from_rgbd
     from offline_geometry.registration.train import RegTrainConfig
@@ -119,15 +130,12 @@ def bench_7scenes(
     cfg = ours.cfg if ours is not None else RegTrainConfig()
     n_surf = n_surfels or cfg.n_surfels
     root = Path(cfg.data_root)
-    frames = [
-        D.frame_surfels(root, i, cfg.n_surfels, Path(cfg.cache_dir)) for i in D.HELD_OUT_FRAMES
-    ]
+    frame_ids = D.HELD_OUT_FRAMES if frames is None else frames
+    frames = [D.frame_surfels(root, i, cfg.n_surfels, Path(cfg.cache_dir)) for i in frame_ids]
     # the pairs and perturbations come from the trained count, so every n sees the same ones
     model_frames = frames
     if n_surf != cfg.n_surfels:
-        model_frames = [
-            D.frame_surfels(root, i, n_surf, Path(cfg.cache_dir)) for i in D.HELD_OUT_FRAMES
-        ]
+        model_frames = [D.frame_surfels(root, i, n_surf, Path(cfg.cache_dir)) for i in frame_ids]
     pairs = D.pairs_in_overlap(frames, *cfg.overlap, radius=cfg.corr_radius_m)
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(pairs), min(n_pairs, len(pairs)), replace=False)
@@ -135,12 +143,11 @@ def bench_7scenes(
 
     def cloud(i):
         if i not in dense:
-            f = read_rgbd(root / f"frame-{frames[i].index:06d}")
-            p = backproject(f.depth_m, f.K).reshape(-1, 3)
-            dense[i] = voxel_down(p[np.isfinite(p).all(1)], 0.05)
+            dense[i] = dense_frame_cloud(root, frames[i].index, 0.05)
         return dense[i]
 
     res = {m: [] for m in ("ours", "ours+icp", "open3d", "icp")}
+    fs = {"past_top_k": 0, "no_consistent_pose": 0}
     for n, k in enumerate(pick):
         a, b, _ = pairs[k]
         s = D.make_sample(
@@ -157,7 +164,12 @@ def bench_7scenes(
             T0 = ours.register(m_src, m_tgt, refine=False).T
             res["ours"].append((*_score(T_gt, T0), (perf_ns() - t0) * 1e-9))
             t1 = perf_ns()
-            T1 = ours.register(m_src, m_tgt, src_dense, tgt_dense, voxel=0.05, tgt_normals=nt).T
+            vp = dict(src_viewpoint=P[:3, 3], tgt_viewpoint=np.zeros(3)) if free_space else {}
+            r1 = ours.register(m_src, m_tgt, src_dense, tgt_dense, voxel=0.05, tgt_normals=nt, **vp)
+            T1 = r1.T
+            if free_space:  # how often the check went past the top_k, or found nothing
+                fs["past_top_k"] += len(r1.scores) > TOP_K
+                fs["no_consistent_pose"] += not r1.consistent
             res["ours+icp"].append((*_score(T_gt, T1), (perf_ns() - t1) * 1e-9))
         if baselines and have_o3d:
             t0 = perf_ns()
@@ -170,6 +182,8 @@ def bench_7scenes(
         if progress:
             progress(n + 1, len(pick))
     out = {m: _summarise(r) for m, r in res.items() if r}
+    if ours is not None and free_space and "ours+icp" in out:
+        out["ours+icp"]["free_space_check"] = fs
     peer = out.get("open3d")
     if peer and peer.get("time_s_per_pair_median"):  # ratios to the peer, same run
         for m, r in out.items():

@@ -22,11 +22,18 @@ import numpy as np
 
 from offline_geometry.common import se3
 from offline_geometry.common.points import voxel_down
-from offline_geometry.registration.icp import estimate_normals, evaluate, icp_point_to_plane
+from offline_geometry.common.se3 import transform
+from offline_geometry.registration.icp import (
+    estimate_normals,
+    evaluate,
+    icp_point_to_plane,
+    icp_point_to_plane_batch,
+)
 from offline_geometry.registration.surfels import Surfels
 
 SHIPPED = Path(__file__).resolve().parents[1] / "models" / "surfel_reg.pt"
 TOP_K = 8  # hypotheses checked by ICP (bench-registration measures the choice)
+MAX_VIOLATION = 0.08  # free-space check: share of points allowed in front of a surface (see README)
 
 
 @dataclass
@@ -36,6 +43,8 @@ class Registration:
     inlier_rmse: float
     hypothesis: int  # rank (by group score) of the hypothesis kept
     scores: list[float]  # the group scores of the hypotheses tried, best first
+    violation: float | None = None  # free-space violation of the kept pose (when checked)
+    consistent: bool | None = None  # it passed the free-space check (when checked)
 
 
 class LearnedRegistration:
@@ -92,33 +101,113 @@ class LearnedRegistration:
         top_k: int = TOP_K,
         scale: float = 1.0,
         tgt_normals: np.ndarray | None = None,
+        src_viewpoint: np.ndarray | None = None,
+        tgt_viewpoint: np.ndarray | None = None,
     ) -> Registration:
         """`refine=False`: the best hypothesis (the model alone). Otherwise src_pts /
         tgt_pts (the dense clouds, on a `voxel` grid) are needed for the ICP check;
-        `tgt_normals` of tgt_pts when the caller has them already."""
-        hyp = self.hypotheses(src, tgt, top_k if refine else 1, scale)
-        scores = [s for _, s in hyp]
+        `tgt_normals` of tgt_pts when the caller has them already.
+
+        The viewpoints (where each cloud's sensor was, in its own frame: the origin for
+        an RGB-D frame's points) turn on the free-space check: a converged candidate is
+        kept only when few points of either cloud land in front of what the other sensor
+        saw (`free_space_violation` ≤ MAX_VIOLATION). When none of the top_k is kept,
+        the next top_k hypotheses by group score are checked, up to all 60; if none
+        passes, the best fitness is returned with `consistent=False`."""
+        check = refine and src_viewpoint is not None and tgt_viewpoint is not None
+        hyp = self.hypotheses(src, tgt, (60 if check else top_k) if refine else 1, scale)
         if not refine:
-            return Registration(hyp[0][0], float("nan"), float("nan"), 0, scores)
+            return Registration(hyp[0][0], float("nan"), float("nan"), 0, [hyp[0][1]])
         if src_pts is None or tgt_pts is None:
             raise ValueError("refine=True needs the dense source and target points")
         from scipy.spatial import cKDTree
 
         cs, ct = voxel_down(src_pts, 2 * voxel), voxel_down(tgt_pts, 2 * voxel)
         nct, tree = estimate_normals(ct), cKDTree(ct)
-        best = None
-        for rank, (T0, _) in enumerate(hyp):
-            T = T0
-            for md in (8 * voxel, 4 * voxel):
-                T = icp_point_to_plane(cs, ct, nct, T, max_dist=md, max_iter=15).T
-            fit, _ = evaluate(cs, tree, T, 2 * voxel)
-            if best is None or fit > best[0]:
-                best = (fit, rank, T)
-        _, rank, T = best
+        fits, poses, viol = [], [], []
+        for lo in range(0, len(hyp), top_k):
+            T = converge(cs, ct, nct, tree, np.stack([T for T, _ in hyp[lo : lo + top_k]]), voxel)
+            poses += list(T)
+            fits += [evaluate(cs, tree, Tk, 2 * voxel)[0] for Tk in T]
+            if not check:
+                break
+            viol += [pose_violation(Tk, cs, ct, src_viewpoint, tgt_viewpoint, voxel) for Tk in T]
+            if min(viol) <= MAX_VIOLATION:
+                break
+        fits = np.array(fits)
+        ok = np.array(viol) <= MAX_VIOLATION if check else np.ones(len(fits), bool)
+        consistent = bool(ok.any())
+        best = int(np.argmax(np.where(ok, fits, -1.0) if consistent else fits))
         if tgt_normals is None:
             tgt_normals = estimate_normals(tgt_pts)
-        r = icp_point_to_plane(src_pts, tgt_pts, tgt_normals, T, max_dist=2 * voxel)
-        return Registration(r.T, r.fitness, r.inlier_rmse, rank, scores)
+        r = icp_point_to_plane(src_pts, tgt_pts, tgt_normals, poses[best], max_dist=2 * voxel)
+        scores = [s for _, s in hyp[: len(fits)]]
+        return Registration(
+            r.T,
+            r.fitness,
+            r.inlier_rmse,
+            best,
+            scores,
+            float(viol[best]) if check else None,
+            consistent if check else None,
+        )
+
+
+def converge(cs, ct, nct, tree, inits: np.ndarray, voxel: float) -> np.ndarray:
+    """The check's coarse ICP (clouds on a 2-voxel grid, capture radius 8 then 4 voxels,
+    15 steps each) from K initial poses: K×4×4."""
+    T = inits
+    for md in (8 * voxel, 4 * voxel):
+        T = icp_point_to_plane_batch(cs, ct, nct, T, md, 15, tree=tree).T
+    return T
+
+
+def pose_violation(T, cs, ct, src_viewpoint, tgt_viewpoint, voxel: float) -> float:
+    """The larger free-space violation of the two directions under p_tgt = T·p_src: the
+    source in front of what the target's sensor saw, and the target in front of what the
+    source's saw (margin 4 voxels)."""
+    return max(
+        free_space_violation(transform(T, cs), ct, tgt_viewpoint, 4 * voxel),
+        free_space_violation(transform(np.linalg.inv(T), ct), cs, src_viewpoint, 4 * voxel),
+    )
+
+
+def free_space_violation(
+    pts: np.ndarray,
+    surface: np.ndarray,
+    viewpoint: np.ndarray,
+    margin: float,
+    bin_deg: float = 2.0,
+) -> float:
+    """The share of `pts` that lie more than `margin` in front of the `surface` a sensor at
+    `viewpoint` saw: the space between a sensor and what it measured is empty, so a
+    correct pose cannot put the other cloud there. Directions from the viewpoint are
+    binned on a bin_deg azimuth/elevation grid; a bin's surface depth is its nearest
+    surface point; points in bins the sensor saw nothing in are not counted."""
+    vp = np.asarray(viewpoint, np.float64)
+
+    def spherical(p):
+        d = p - vp
+        r = np.linalg.norm(d, axis=1)
+        az = np.arctan2(d[:, 0], d[:, 2])
+        el = np.arcsin(np.clip(d[:, 1] / np.maximum(r, 1e-12), -1.0, 1.0))
+        b = np.radians(bin_deg)
+        key = np.floor(az / b).astype(np.int64) * 1_000_003 + np.floor(el / b).astype(np.int64)
+        return r, key
+
+    if not len(pts) or not len(surface):
+        return 0.0
+    rs, ks = spherical(surface)
+    order = np.argsort(ks, kind="stable")
+    ks, rs = ks[order], rs[order]
+    keys, first = np.unique(ks, return_index=True)
+    nearest = np.minimum.reduceat(rs, first)
+    rp, kp = spherical(pts)
+    at = np.clip(np.searchsorted(keys, kp), 0, len(keys) - 1)
+    seen = keys[at] == kp
+    if not seen.any():
+        return 0.0
+    return float((seen & (rp < nearest[at] - margin)).sum() / seen.sum())
 
 
 def cloud_surfels(pts: np.ndarray, n: int, voxel: float) -> Surfels:

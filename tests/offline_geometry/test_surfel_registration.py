@@ -18,7 +18,12 @@ from offline_geometry.common import se3
 from offline_geometry.common.io import GeometryInputError, backproject, read_rgbd
 from offline_geometry.common.manifest import read_manifest
 from offline_geometry.common.points import voxel_down
-from offline_geometry.registration.register import SHIPPED, LearnedRegistration
+from offline_geometry.registration.register import (
+    MAX_VIOLATION,
+    SHIPPED,
+    LearnedRegistration,
+    free_space_violation,
+)
 from offline_geometry.registration.surfels import downsample, surfels_from_rgbd
 
 ROOT = Path(__file__).resolve().parents[3] / "shared" / "data" / "rgbd_7scenes"
@@ -55,7 +60,32 @@ def test_held_out_pairs_turned_far_away_are_registered(reg, a, b, deg):
     r = reg.register(sa.transformed(P), sb, se3.transform(P, pa), pb, voxel=0.05)
     assert se3.rotation_error_deg(T_gt[:3, :3], r.T[:3, :3]) < 5.0
     assert se3.translation_error(T_gt[:3, 3], r.T[:3, 3]) < 0.10
-    assert r.fitness > 0.3 and len(r.scores) == 8
+    assert r.fitness > 0.3 and len(r.scores) == 8 and r.consistent is None
+    # with the cameras' positions (the source's moved by P) the free-space check runs
+    r2 = reg.register(
+        sa.transformed(P),
+        sb,
+        se3.transform(P, pa),
+        pb,
+        0.05,
+        src_viewpoint=P[:3, 3],
+        tgt_viewpoint=np.zeros(3),
+    )
+    assert r2.consistent and r2.violation <= MAX_VIOLATION
+    assert se3.rotation_error_deg(T_gt[:3, :3], r2.T[:3, :3]) < 5.0
+
+
+def test_free_space_violation_counts_points_in_front_of_the_seen_surface():
+    rng = np.random.default_rng(0)
+    wall = np.c_[rng.uniform(-1, 1, (4000, 2)), np.full(4000, 3.0)]  # z = 3 m, seen from 0
+    behind = wall * 1.2  # the same directions, farther: hidden behind the wall
+    front = wall[:100] * 0.5  # the same directions at half the range: in the empty space
+    assert free_space_violation(behind, wall, np.zeros(3), 0.2) == 0.0
+    v = free_space_violation(np.r_[behind[:300], front], wall, np.zeros(3), 0.2)
+    assert v == pytest.approx(100 / 400)
+    off = wall + [10.0, 0, 0]  # directions the sensor saw nothing in are not counted
+    assert free_space_violation(off, wall, np.zeros(3), 0.2) == 0.0
+    assert free_space_violation(np.zeros((0, 3)), wall, np.zeros(3), 0.2) == 0.0
 
 
 def test_register_cli_with_the_learned_model_on_rgbd_prefixes():
@@ -75,6 +105,7 @@ def test_register_cli_with_the_learned_model_on_rgbd_prefixes():
     assert se3.rotation_error_deg(T_gt[:3, :3], T[:3, :3]) < 5.0
     assert se3.translation_error(T_gt[:3, 3], T[:3, 3]) < 0.10
     assert out["method"] == "surfel+icp" and len(out["group_scores"]) == 8
+    assert out["free_space_consistent"] and out["free_space_violation"] <= MAX_VIOLATION
 
 
 def test_weights_that_do_not_match_their_manifest_are_refused(tampered_copy):
