@@ -11,6 +11,16 @@
   full clouds. A room's near-symmetries (a 180° turn about the vertical maps floor and
   walls onto themselves) are what the check resolves: the group scores see shapes, the
   ICP fitness sees the overlap.
+- The free-space check, when both sensors' positions are known (an RGB-D frame's points
+  are in its camera frame: the origin): the space between a sensor and what it measured
+  is empty, so a right pose puts few points of either cloud there. A converged candidate
+  is kept only if `pose_violation` ≤ MAX_VIOLATION (0.08: on training-frame pairs the
+  right poses' 99th percentile is 0.057 and the wrong ones' 1st 0.112, calibrate.py);
+  while none of the top_k passes, the next top_k by group score are converged and
+  checked, up to all 60. Fitness only ranks the candidates (how much of the source
+  finds the target depends on the overlap, 0.3–0.7 here), so it cannot tell that all of
+  the top_k went wrong; the violation is an absolute test, so it says when to look
+  further. The 3 held-out pairs that the top 8 alone missed are found this way.
 """
 
 from __future__ import annotations
