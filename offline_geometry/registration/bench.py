@@ -396,13 +396,22 @@ def main(argv: list[str] | None = None) -> int:
     res = run(
         a.pairs,
         a.weights,
-        progress=lambda i, n: print(f"\r{i}/{n}", end="", file=sys.stderr),
+        progress=progress_line,
         robust_pairs=a.robust_pairs,
         sparse_pairs=a.sparse_pairs,
     )
+    return print_result(res, a.json)
+
+
+def progress_line(i: int, n: int) -> None:
+    print(f"\r{i}/{n}", end="", file=sys.stderr)
+
+
+def print_result(res: dict, json_path: str | None) -> int:
+    """Ends the progress line, prints the JSON and writes it to `json_path` if given."""
     print(file=sys.stderr)
     txt = json.dumps(res, indent=1)
-    if a.json:
-        Path(a.json).write_text(txt)
+    if json_path:
+        Path(json_path).write_text(txt)
     print(txt)
     return 0

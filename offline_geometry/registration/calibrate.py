@@ -16,9 +16,7 @@ percentile 0.112, min 0.056. MAX_VIOLATION = 0.08.
 
 from __future__ import annotations
 
-import json
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -79,17 +77,13 @@ def run(n_pairs: int = 80, seed: int = 21, progress=None) -> dict:
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
+    from offline_geometry.registration.bench import print_result, progress_line
+
     ap = argparse.ArgumentParser(prog="python -m offline_geometry.registration.calibrate")
     ap.add_argument("--pairs", type=int, default=80)
     ap.add_argument("--json", help="write the result here")
     a = ap.parse_args(argv)
-    res = run(a.pairs, progress=lambda i, n: print(f"\r{i}/{n}", end="", file=sys.stderr))
-    print(file=sys.stderr)
-    txt = json.dumps(res, indent=1)
-    if a.json:
-        Path(a.json).write_text(txt)
-    print(txt)
-    return 0
+    return print_result(run(a.pairs, progress=progress_line), a.json)
 
 
 if __name__ == "__main__":
