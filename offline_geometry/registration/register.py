@@ -43,7 +43,7 @@ from offline_geometry.registration.surfels import Surfels
 
 SHIPPED = Path(__file__).resolve().parents[1] / "models" / "surfel_reg.pt"
 TOP_K = 8  # hypotheses checked by ICP (bench-registration measures the choice)
-MAX_VIOLATION = 0.08  # free-space check: share of points allowed in front of a surface (see README)
+MAX_VIOLATION = 0.08  # free-space check: largest share of points in front (calibrate.py)
 
 
 @dataclass
