@@ -115,14 +115,11 @@ def bench_7scenes(
     exact: bool = False,
     n_surfels: int | None = None,
     baselines: bool = True,
-    frames: range | None = None,
-    free_space: bool = True,
 ) -> dict:
     """`exact`: every source perturbed by exactly max_angle_deg and max_shift_m (the
     robustness table); `n_surfels`: the model's input size (default: as trained);
-    `baselines=False` runs ours only; `frames` (default the held-out 140–199) the frames
-    the pairs come from; `free_space`: ours+icp gets the two cameras' positions for its
-    free-space check (LearnedRegistration.register)."""
+    `baselines=False` runs ours only. ours+icp gets the two cameras' positions (the
+    source's moved by the perturbation) for its free-space check."""
     from offline_geometry.registration import data as D
     from offline_geometry.registration.surfels import downsample, surfels_from_rgbd
     from offline_geometry.registration.train import RegTrainConfig
@@ -130,7 +127,7 @@ def bench_7scenes(
     cfg = ours.cfg if ours is not None else RegTrainConfig()
     n_surf = n_surfels or cfg.n_surfels
     root = Path(cfg.data_root)
-    frame_ids = D.HELD_OUT_FRAMES if frames is None else frames
+    frame_ids = D.HELD_OUT_FRAMES
     frames = [D.frame_surfels(root, i, cfg.n_surfels, Path(cfg.cache_dir)) for i in frame_ids]
     # the pairs and perturbations come from the trained count, so every n sees the same ones
     model_frames = frames
@@ -164,12 +161,20 @@ def bench_7scenes(
             T0 = ours.register(m_src, m_tgt, refine=False).T
             res["ours"].append((*_score(T_gt, T0), (perf_ns() - t0) * 1e-9))
             t1 = perf_ns()
-            vp = dict(src_viewpoint=P[:3, 3], tgt_viewpoint=np.zeros(3)) if free_space else {}
-            r1 = ours.register(m_src, m_tgt, src_dense, tgt_dense, voxel=0.05, tgt_normals=nt, **vp)
+            r1 = ours.register(
+                m_src,
+                m_tgt,
+                src_dense,
+                tgt_dense,
+                voxel=0.05,
+                tgt_normals=nt,
+                src_viewpoint=P[:3, 3],
+                tgt_viewpoint=np.zeros(3),
+            )
             T1 = r1.T
-            if free_space:  # how often the check went past the top_k, or found nothing
-                fs["past_top_k"] += len(r1.scores) > TOP_K
-                fs["no_consistent_pose"] += not r1.consistent
+            # how often the check went past the top_k, or found nothing consistent
+            fs["past_top_k"] += len(r1.scores) > TOP_K
+            fs["no_consistent_pose"] += not r1.consistent
             res["ours+icp"].append((*_score(T_gt, T1), (perf_ns() - t1) * 1e-9))
         if baselines and have_o3d:
             t0 = perf_ns()
@@ -182,7 +187,7 @@ def bench_7scenes(
         if progress:
             progress(n + 1, len(pick))
     out = {m: _summarise(r) for m, r in res.items() if r}
-    if ours is not None and free_space and "ours+icp" in out:
+    if ours is not None and "ours+icp" in out:
         out["ours+icp"]["free_space_check"] = fs
     peer = out.get("open3d")
     if peer and peer.get("time_s_per_pair_median"):  # ratios to the peer, same run
