@@ -5,6 +5,7 @@ over UDP is in test_peers.py.)"""
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -457,11 +458,13 @@ def test_serial_link_over_a_pty():
         t.write(b"\xfdhello")
         assert os.read(master, 100) == b"\xfdhello"
         os.write(master, b"abc")
+        # The pty hands the bytes over asynchronously: poll (non-blocking reads) until
+        # all three arrive or 5 s pass, rather than for a fixed number of spins.
         got = b""
-        for _ in range(100):
+        deadline = time.monotonic() + 5.0
+        while len(got) < 3 and time.monotonic() < deadline:
             got += t.read(100)
-            if got:
-                break
+            time.sleep(0.002)
         assert got == b"abc"
         t.close()
     finally:
