@@ -106,6 +106,59 @@ def test_export_parity_manifest_round_trip_and_sha_check(tmp_path, tiny_synth, t
         Segmenter(tampered_copy(onnx_path))
 
 
+def test_training_can_start_from_an_exported_model(tmp_path, tiny_synth):
+    """weights_from_onnx gives back the network an export folded (its batch norms as
+    identities plus the folded bias), and a frozen-BN run from it trains the weights while
+    the batch norms' statistics stay put; without freeze_bn the config is refused."""
+    from tools.train_seg.export_onnx import ExportError, weights_from_onnx
+
+    torch.manual_seed(3)
+    model = SkySegNet().eval()
+    with torch.no_grad():  # batch norms that are not identities, so folding matters
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.2, 0.2)
+                m.running_mean.uniform_(-0.3, 0.3)
+                m.running_var.uniform_(0.5, 2.0)
+    onnx_path = tmp_path / "m.onnx"
+    export_fp16(model, (64, 96), onnx_path)
+    back = SkySegNet().eval()
+    back.load_state_dict(weights_from_onnx(onnx_path))
+    x = torch.randn(2, 3, 64, 96)
+    with torch.no_grad():
+        a, b = model(x), back(x)
+    assert float((a - b).abs().max()) < 0.02 * float(a.abs().max())
+    assert float(((a > 0) == (b > 0)).float().mean()) > 0.995
+    with pytest.raises(ValueError, match="freeze_bn"):
+        TrainConfig(init_weights=str(onnx_path))
+    cfg = TrainConfig(
+        out_dir=str(tmp_path / "run"),
+        input_hw=(64, 96),
+        synth_dir=str(tiny_synth),
+        synth_images=24,
+        synth_seed=1,
+        init_weights=str(onnx_path),
+        freeze_bn=True,
+        epochs_synth=1,
+        epochs_finetune=0,
+        batch_size=8,
+        synth_val_frac=0.25,
+    )
+    (Path(tiny_synth) / "spec.json").write_text(
+        json.dumps({**SynthSpec(n_images=24, seed=1).__dict__, "render_hw": [240, 320]})
+    )
+    train(cfg, progress=False)
+    after = torch.load(tmp_path / "run" / "final.pt")
+    start = weights_from_onnx(onnx_path)
+    stats = [k for k in start if k.endswith(("running_mean", "running_var"))]
+    assert stats and all(torch.equal(after[k], start[k]) for k in stats)
+    assert not torch.equal(after["head.weight"], start["head.weight"])
+    (tmp_path / "broken.onnx").write_bytes(b"not a model")
+    with pytest.raises(ExportError, match="not a readable ONNX model"):
+        weights_from_onnx(tmp_path / "broken.onnx")
+
+
 def test_roll_augmentation_rolls_the_horizon_and_invents_no_border():
     """A level horizon rolled by 20°: the mask's boundary slope is tan 20° (the mask follows
     the image), and the zoom leaves no pixel from outside the frame (a sky/ground image

@@ -29,7 +29,10 @@ class TrainConfig:
     synth_seed: int = 0
     synth_val_frac: float = 0.1
     extra_synth_dirs: list[str] = field(default_factory=list)  # more rendered sets (train only)
-    init_weights: str = ""  # start from these weights (a previous run's final.pt)
+    # start from these weights: a previous run's final.pt, or an exported .onnx model
+    # (export_onnx.weights_from_onnx: its batch norms are folded, so it needs freeze_bn)
+    init_weights: str = ""
+    freeze_bn: bool = False  # batch norms keep their running statistics while training
     # real fine-tuning data: Horizon-UAV layout, restricted to one split list
     real_root: str = DEFAULT_REAL_ROOT
     real_split: str = "finetune"  # never "test"
@@ -57,6 +60,11 @@ class TrainConfig:
         if self.real_split == "test":
             raise ValueError(
                 "the Horizon-UAV test split is for measurement only: never train on it"
+            )
+        if self.init_weights.endswith(".onnx") and not self.freeze_bn:
+            raise ValueError(
+                f"init_weights {self.init_weights}: an exported model's batch norms are "
+                "folded into its convolutions; set freeze_bn = true to train from it"
             )
         if any(v % 32 for v in self.input_hw):
             raise ValueError("input_hw must be multiples of 32 (ResNet-18 stride)")

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
 from torch.nn import functional as F
 
 from tools.train_seg.config import TrainConfig
@@ -140,6 +141,25 @@ def _batches(rng, n, bs):
     return [idx[i : i + bs] for i in range(0, n - bs + 1, bs)]
 
 
+def initial_weights(path: str, device) -> dict:
+    """A state dict from a run's .pt file or from an exported .onnx model."""
+    if path.endswith(".onnx"):
+        from tools.train_seg.export_onnx import weights_from_onnx
+
+        return weights_from_onnx(path)
+    return torch.load(path, map_location=device)
+
+
+def train_mode(model: nn.Module, cfg: TrainConfig) -> None:
+    """model.train(), except that with freeze_bn the batch norms normalise by their running
+    statistics and do not update them (their scale and shift still learn)."""
+    model.train()
+    if cfg.freeze_bn:
+        for m in model.modules():
+            if isinstance(m, nn.BatchNorm2d):
+                m.eval()
+
+
 def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
     from tqdm import tqdm
 
@@ -158,7 +178,7 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
         rx, ry = load_arrays(list_pairs(cfg.real_root, real_names), cfg.input_hw)
     model = SkySegNet().to(device)
     if cfg.init_weights:
-        model.load_state_dict(torch.load(cfg.init_weights, map_location=device))
+        model.load_state_dict(initial_weights(cfg.init_weights, device))
     state = {"phase": "synth", "epoch": 0, "history": [], "train_s": 0.0}
     ckpt = out / "ckpt_last.pt"
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -182,7 +202,7 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
             state.update(phase=phase, epoch=0)
         while state["epoch"] < epochs:
             t0 = time.perf_counter()
-            model.train()
+            train_mode(model, cfg)
             if phase == "synth":
                 X, Y = sx, sy
             else:  # real images plus a fresh synthetic sample each epoch
