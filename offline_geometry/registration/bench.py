@@ -40,6 +40,7 @@ from offline_geometry.registration.icp import estimate_normals, icp_point_to_pla
 from offline_geometry.registration.register import SHIPPED, TOP_K, LearnedRegistration
 
 SHARED = Path(__file__).resolve().parents[3] / "shared" / "data"
+F1_TAU_M = 0.10  # inlier distance of the correspondence F1 (3DMatch's 10 cm)
 
 
 def open3d_pipeline(src: np.ndarray, tgt: np.ndarray, voxel: float, seed: int = 0):
@@ -87,17 +88,45 @@ def dense_frame_cloud(root: Path, index: int, voxel: float) -> np.ndarray:
     return voxel_down(p[np.isfinite(p).all(1)], voxel)
 
 
+def inlier_f1(src: np.ndarray, tgt: np.ndarray, T: np.ndarray, T_gt: np.ndarray, tau: float):
+    """F1 of inlier correspondences, with the standard precision and recall (not the
+    thesis code's √recall). The estimate's correspondences are each source point's
+    nearest target point under T, kept when within tau; one is right when the ground
+    truth puts the pair within tau too. The ground-truth set is the same construction
+    under T_gt. Precision: right / kept; recall: right / ground-truth set."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(tgt)
+    d, j = tree.query(se3.transform(T, src), distance_upper_bound=tau)
+    kept = np.isfinite(d)
+    err = np.linalg.norm(se3.transform(T_gt, src[kept]) - tgt[j[kept]], axis=1)
+    n_right = int(np.count_nonzero(err < tau))
+    d_gt = tree.query(se3.transform(T_gt, src), distance_upper_bound=tau)[0]
+    n_gt = int(np.isfinite(d_gt).sum())
+    p = n_right / max(int(kept.sum()), 1)
+    r = n_right / max(n_gt, 1)
+    return 0.0 if p + r == 0 else 2 * p * r / (p + r)
+
+
 def _score(T_gt: np.ndarray, T: np.ndarray) -> tuple[bool, float, float]:
     re = se3.rotation_error_deg(T_gt[:3, :3], T[:3, :3])
     te = se3.translation_error(T_gt[:3, 3], T[:3, 3])
     return (re < 15.0 and te < 0.30), re, te
 
 
-def _summarise(rows: list[tuple[bool, float, float, float]]) -> dict:
+def _row(T_gt, T, t0: int, src, tgt) -> tuple:
+    """One pair's (success, RE, TE, time, inlier F1); the clock stops before scoring."""
+    dt = (perf_ns() - t0) * 1e-9
+    return (*_score(T_gt, T), dt, inlier_f1(src, tgt, T, T_gt, F1_TAU_M))
+
+
+def _summarise(rows: list[tuple[bool, float, float, float, float]]) -> dict:
+    """rows: (success, RE, TE, time, inlier F1) per pair."""
     ok = [r for r in rows if r[0]]
     return {
         "pairs": len(rows),
         "RR": len(ok) / max(len(rows), 1),
+        "F1_mean": float(np.mean([r[4] for r in rows])) if rows else None,
         "RE_deg_mean_success": float(np.mean([r[1] for r in ok])) if ok else None,
         "TE_m_mean_success": float(np.mean([r[2] for r in ok])) if ok else None,
         "time_s_per_pair_median": float(np.median([r[3] for r in rows])) if rows else None,
@@ -159,7 +188,7 @@ def bench_7scenes(
         if ours is not None:
             t0 = perf_ns()
             T0 = ours.register(m_src, m_tgt, refine=False).T
-            res["ours"].append((*_score(T_gt, T0), (perf_ns() - t0) * 1e-9))
+            res["ours"].append(_row(T_gt, T0, t0, src_dense, tgt_dense))
             t1 = perf_ns()
             r1 = ours.register(
                 m_src,
@@ -175,15 +204,15 @@ def bench_7scenes(
             # how often the check went past the top_k, or found nothing consistent
             fs["past_top_k"] += len(r1.scores) > TOP_K
             fs["no_consistent_pose"] += not r1.consistent
-            res["ours+icp"].append((*_score(T_gt, T1), (perf_ns() - t1) * 1e-9))
+            res["ours+icp"].append(_row(T_gt, T1, t1, src_dense, tgt_dense))
         if baselines and have_o3d:
             t0 = perf_ns()
             T2 = open3d_pipeline(src_dense, tgt_dense, 0.05, seed=int(k))
-            res["open3d"].append((*_score(T_gt, T2), (perf_ns() - t0) * 1e-9))
+            res["open3d"].append(_row(T_gt, T2, t0, src_dense, tgt_dense))
         if baselines:
             t0 = perf_ns()
             T3 = icp_point_to_plane(src_dense, tgt_dense, nt, np.eye(4), max_dist=0.1).T
-            res["icp"].append((*_score(T_gt, T3), (perf_ns() - t0) * 1e-9))
+            res["icp"].append(_row(T_gt, T3, t0, src_dense, tgt_dense))
         if progress:
             progress(n + 1, len(pick))
     out = {m: _summarise(r) for m, r in res.items() if r}
@@ -289,15 +318,17 @@ def bench_3dmatch(have_o3d: bool, ours: LearnedRegistration | None = None) -> di
     for name, f in methods.items():
         t0 = perf_ns()
         T = f()
+        dt = (perf_ns() - t0) * 1e-9
         ok, re, te = _score(T_gt, T)
         rmse = se3.rmse_under_info(T_gt, T, info)
         out[name] = {
+            "F1": inlier_f1(s, t, T, T_gt, F1_TAU_M),
             "success_3dmatch_style": ok,
             "success_official": rmse < 0.2,
             "RE_deg": re,
             "TE_m": te,
             "rmse_m": rmse,
-            "time_s": (perf_ns() - t0) * 1e-9,
+            "time_s": dt,
         }
     return out
 
@@ -345,12 +376,14 @@ def bench_bunny(have_o3d: bool, ours: LearnedRegistration | None = None) -> dict
         for m, f in methods.items():
             t0 = perf_ns()
             T = f()
+            dt = (perf_ns() - t0) * 1e-9
             re, te = _score(T_gt, T)[1:]
             row[m] = {
                 "RE_deg": re,
                 "TE_m": te,
                 "success": re < 15 and te < 0.1 * ext,
-                "time_s": (perf_ns() - t0) * 1e-9,
+                "F1": inlier_f1(src, t, T, T_gt, 2 * vox),
+                "time_s": dt,
             }
         out[name + "->bun000.ply"] = row
     return out

@@ -67,6 +67,24 @@ def test_quaternion_round_trip_and_metrics():
     assert se3.rmse_under_info(T, off, info) == pytest.approx(0.15)
 
 
+def test_inlier_f1_hand_values():
+    """Standard precision and recall of inlier correspondences on a 10×10 grid (10 cm)."""
+    from offline_geometry.registration.bench import inlier_f1
+
+    g = np.stack(np.meshgrid(np.arange(10), np.arange(10), [0.0]), -1).reshape(-1, 3) * 0.1
+    assert inlier_f1(g, g, np.eye(4), np.eye(4), 0.05) == 1.0  # the true pose
+    far = se3.make_T(np.eye(3), np.array([0.0, 0.0, 1.0]))
+    assert inlier_f1(g, g, far, np.eye(4), 0.05) == 0.0  # nothing within tau
+    cell = se3.make_T(np.eye(3), np.array([0.1, 0.0, 0.0]))
+    # one cell off, tau 5 cm: each kept pair is 10 cm off under the truth, so all wrong
+    assert inlier_f1(g, g, cell, np.eye(4), 0.05) == 0.0
+    # two cells off, tau 15 cm: 90 pairs kept (8 columns land on the grid, the 9th 10 cm
+    # past its edge); only that 9th column's are right under the truth (10 cm < 15):
+    # precision 10/90, recall 10/100, F1 2/19
+    two = se3.make_T(np.eye(3), np.array([0.2, 0.0, 0.0]))
+    assert inlier_f1(g, g, two, np.eye(4), 0.15) == pytest.approx(2 / 19)
+
+
 def test_the_icosahedral_group_is_a_group_acting_on_12_vertices():
     R, P, C = ico.ROTATIONS, ico.VERTEX_PERM, ico.CAYLEY
     assert R.shape == (60, 3, 3) and np.allclose(R[0], np.eye(3))
