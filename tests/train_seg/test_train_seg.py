@@ -154,6 +154,22 @@ def test_training_can_start_from_an_exported_model(tmp_path, tiny_synth):
     stats = [k for k in start if k.endswith(("running_mean", "running_var"))]
     assert stats and all(torch.equal(after[k], start[k]) for k in stats)
     assert not torch.equal(after["head.weight"], start["head.weight"])
+    # WiSE-FT blend between the start and the run: the line through both weight sets
+    from tools.train_seg.train import blend
+
+    for alpha in (0.0, 0.5, 1.0):
+        blend(str(onnx_path), tmp_path / "run", alpha, tmp_path / f"b{alpha}")
+        w = torch.load(tmp_path / f"b{alpha}" / "final.pt")
+        want = (1 - alpha) * start["head.weight"] + alpha * after["head.weight"]
+        assert torch.allclose(w["head.weight"], want)
+    assert json.loads((tmp_path / "b0.5" / "summary.json").read_text())["blend"]["alpha"] == 0.5
+    with pytest.raises(ValueError, match="not in"):
+        blend(str(onnx_path), tmp_path / "run", 1.5, tmp_path / "bad")
+    other = SkySegNet().state_dict()  # fresh batch-norm statistics: not this run's start
+    other["encoder.stem.1.running_var"] += 1.0
+    torch.save(other, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="freeze_bn run"):
+        blend(str(tmp_path / "other.pt"), tmp_path / "run", 0.5, tmp_path / "bad")
     (tmp_path / "broken.onnx").write_bytes(b"not a model")
     with pytest.raises(ExportError, match="not a readable ONNX model"):
         weights_from_onnx(tmp_path / "broken.onnx")

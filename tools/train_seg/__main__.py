@@ -1,4 +1,4 @@
-"""python -m tools.train_seg {render,train,export,evaluate} ..."""
+"""python -m tools.train_seg {render,train,cv,blend,export,evaluate} ..."""
 
 from __future__ import annotations
 
@@ -27,6 +27,11 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--out", help="override out_dir (folds go to OUT/holdout_VIDEO)")
     c.add_argument("--select", nargs="*", default=[], help="rendered selection sets to score")
     c.add_argument("--json", action="store_true")
+    b = sub.add_parser("blend", help="interpolate a fine-tuned run with its start (WiSE-FT)")
+    b.add_argument("--start", required=True, help="the weights the run started from")
+    b.add_argument("--run", required=True, help="the fine-tuning run folder")
+    b.add_argument("--alpha", type=float, required=True, help="0: start, 1: the run")
+    b.add_argument("--out", required=True, help="run folder to write (for export)")
     e = sub.add_parser("export", help="export a run to FP16 ONNX + manifest")
     e.add_argument("--run", required=True)
     e.add_argument("--weights", default="final.pt")
@@ -70,6 +75,10 @@ def main(argv: list[str] | None = None) -> int:
             res = cross_validate(cfg, a.select, progress=not a.json)
             out = {"aggregate": res["aggregate"], "folds": res["folds"]}
             print(json.dumps(out, indent=None if a.json else 2))
+        elif a.cmd == "blend":
+            from tools.train_seg.train import blend
+
+            print(json.dumps(blend(a.start, a.run, a.alpha, a.out)))
         elif a.cmd == "export":
             from pathlib import Path
 

@@ -263,3 +263,35 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def blend(start: str, run_dir: str | Path, alpha: float, out_dir: str | Path) -> dict:
+    """Weight-space ensembling (WiSE-FT, Wortsman et al. 2022): θ = (1 − α)·θ_start +
+    α·θ_run, between the weights a fine-tuning run started from (`start`: a .pt state dict
+    or an exported .onnx) and that run's final.pt. Along the line the fine-tuned gains
+    come in while the starting model's accuracy elsewhere fades out slowly, rather than
+    all at once. Writes a run folder (final.pt, config.json, summary.json with the blend)
+    that `export` takes. Both ends must share their batch-norm statistics (a freeze_bn
+    run from `start`), so that every point on the line is the same network with
+    interpolated weights."""
+    if not 0.0 <= alpha <= 1.0:
+        raise ValueError(f"alpha {alpha} is not in [0, 1]")
+    run, out = Path(run_dir), Path(out_dir)
+    a = initial_weights(str(start), "cpu")
+    b = torch.load(run / "final.pt", map_location="cpu")
+    if set(a) != set(b):
+        raise ValueError(f"{start} and {run}/final.pt are not the same network")
+    for k in a:
+        if k.endswith(("running_mean", "running_var")) and not torch.allclose(a[k], b[k]):
+            raise ValueError(
+                f"{k} differs between {start} and {run}: blend a freeze_bn run with the "
+                "weights it started from"
+            )
+    mixed = {k: (1 - alpha) * a[k] + alpha * b[k] if b[k].is_floating_point() else b[k] for k in b}
+    out.mkdir(parents=True, exist_ok=True)
+    torch.save(mixed, out / "final.pt")
+    (out / "config.json").write_text((run / "config.json").read_text())
+    summ = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
+    summ["blend"] = {"start": str(start), "run": str(run), "alpha": alpha}
+    (out / "summary.json").write_text(json.dumps(summ, indent=1))
+    return summ["blend"]
