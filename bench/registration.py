@@ -30,7 +30,8 @@ def summary(res: dict) -> list[str]:
         tr = f" time/open3d {r['time_vs_open3d']:.2f}" if r.get("time_vs_open3d") else ""
         lines.append(
             f"  {m:9s} RR {r['RR']:.2f}  RE {re or float('nan'):.2f}°  TE "
-            f"{100 * (te or float('nan')):.1f} cm  {r['time_s_per_pair_median']:.3f} s/pair"
+            f"{100 * (te or float('nan')):.1f} cm  F1 {r['F1_mean']:.3f}  "
+            f"{r['time_s_per_pair_median']:.3f} s/pair"
             f"{ratio}{tr}"
         )
     if "free_space_check" in s.get("ours+icp", {}):
@@ -51,7 +52,7 @@ def summary(res: dict) -> list[str]:
         if isinstance(r, dict) and "RE_deg" in r:
             lines.append(
                 f"3DMatch 0-4 {m}: success {r['success_3dmatch_style']}/{r['success_official']}"
-                f" RE {r['RE_deg']:.2f}° TE {100 * r['TE_m']:.1f} cm"
+                f" RE {r['RE_deg']:.2f}° TE {100 * r['TE_m']:.1f} cm F1 {r['F1']:.3f}"
             )
     for pair, row in res.get("bunny", {}).items():
         if isinstance(row, dict):

@@ -18,6 +18,11 @@ from scipy.spatial import cKDTree
 
 from offline_geometry.common.se3 import so3_exp, transform
 
+# a tree query of fewer points than this runs on one thread: below it the thread pool's
+# start-up costs more than it saves (8 hypotheses × 800 points: 0.17 s on one, 0.23 s on
+# both cores of this machine; 8 × 3 500: 0.77 s on one, 0.68 s on both)
+PARALLEL_QUERY_MIN = 20_000
+
 
 @dataclass
 class IcpResult:
@@ -114,7 +119,8 @@ def icp_point_to_plane_batch(
             break
         iters[act] += 1
         p = np.einsum("kij,mj->kmi", T[act, :3, :3], src) + T[act, None, :3, 3]
-        d, j = tree.query(p.reshape(-1, 3), distance_upper_bound=max_dist, workers=-1)
+        workers = -1 if p.shape[0] * p.shape[1] >= PARALLEL_QUERY_MIN else 1
+        d, j = tree.query(p.reshape(-1, 3), distance_upper_bound=max_dist, workers=workers)
         ok = np.isfinite(d).reshape(len(act), M)
         j = np.where(ok.ravel(), j, 0).reshape(len(act), M)
         q, n = tgt[j], tgt_normals[j]
