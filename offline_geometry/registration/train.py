@@ -58,6 +58,14 @@ class RegTrainConfig:
     overlap: tuple[float, float] = (0.3, 0.7)
     seed: int = 0
     ckpt_every: int = 50
+    # procedural-mesh pairs (registration/meshes.py): mesh_objects objects scanned from
+    # mesh_views directions each; a sample comes from them with probability mesh_share
+    mesh_objects: int = 0
+    mesh_views: int = 8
+    mesh_share: float = 0.0
+    mesh_seed: int = 1
+    mesh_corr_radius_m: float = 0.08  # their surfels are ~8 cm apart on a 2 m object
+    init_weights: str = ""  # start from these weights (a .pt state dict)
     device: str = "auto"
     extra: dict = field(default_factory=dict)
 
@@ -107,6 +115,23 @@ def load_frames(cfg: RegTrainConfig, indices, progress: bool = True) -> list[D.F
     return [D.frame_surfels(root, i, cfg.n_surfels, cache) for i in it]
 
 
+def mesh_training_pairs(cfg: RegTrainConfig) -> list[tuple[D.Frame, D.Frame]]:
+    """(source, target) scan pairs of one procedural object each, overlap in cfg.overlap."""
+    from offline_geometry.registration.meshes import mesh_frames
+
+    frames = mesh_frames(cfg.mesh_objects, cfg.mesh_views, cfg.n_surfels, cfg.mesh_seed)
+    by_object: dict[int, list[D.Frame]] = {}
+    for f in frames:
+        by_object.setdefault(f.index // 1000, []).append(f)
+    out = []
+    for fs in by_object.values():
+        ok = D.pairs_in_overlap(fs, *cfg.overlap, radius=cfg.mesh_corr_radius_m)
+        out += [(fs[a], fs[b]) for a, b, _ in ok]
+    if not out:
+        raise RuntimeError("no procedural-mesh pair in the overlap range")
+    return out
+
+
 def build_model(cfg: RegTrainConfig) -> SurfelRegNet:
     return SurfelRegNet(tuple(cfg.channels), cfg.k, cfg.radius_m, cfg.hidden, cfg.group_norm)
 
@@ -123,7 +148,10 @@ def train(cfg: RegTrainConfig, out: Path, resume: bool = True, progress: bool = 
     pairs = D.pairs_in_overlap(frames, *cfg.overlap, radius=cfg.corr_radius_m)
     if not pairs:
         raise RuntimeError("no training pair in the overlap range")
+    mesh_pairs = mesh_training_pairs(cfg) if cfg.mesh_objects and cfg.mesh_share > 0 else []
     model = build_model(cfg).to(dev)
+    if cfg.init_weights:
+        model.load_state_dict(torch.load(cfg.init_weights, map_location=dev))
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
     ck = out / "ckpt_last.pt"
     step, history = resume_checkpoint(ck, model, opt, rng, dev) if resume else (0, [])
@@ -134,18 +162,16 @@ def train(cfg: RegTrainConfig, out: Path, resume: bool = True, progress: bool = 
     while step < cfg.steps:
         if cfg.minutes and (perf_ns() - t0) * 1e-9 > cfg.minutes * 60:
             break
-        pick = rng.integers(0, len(pairs), cfg.batch)
-        samples = [
-            D.make_sample(
-                frames[pairs[p][0]],
-                frames[pairs[p][1]],
-                rng,
-                math.radians(cfg.max_angle_deg),
-                cfg.max_shift_m,
-                cfg.corr_radius_m,
-            )
-            for p in pick
-        ]
+        samples = []
+        for _ in range(cfg.batch):
+            if mesh_pairs and rng.random() < cfg.mesh_share:
+                a, b = mesh_pairs[rng.integers(len(mesh_pairs))]
+                radius = cfg.mesh_corr_radius_m
+            else:
+                p = pairs[rng.integers(len(pairs))]
+                a, b, radius = frames[p[0]], frames[p[1]], cfg.corr_radius_m
+            angle = math.radians(cfg.max_angle_deg)
+            samples.append(D.make_sample(a, b, rng, angle, cfg.max_shift_m, radius))
         if cfg.augment_keep < 1.0 or cfg.augment_jitter_m > 0:
             samples = [augment(x, cfg.augment_keep, cfg.augment_jitter_m, rng) for x in samples]
         src, tgt, corr, valid = _batch(samples, dev)
@@ -172,6 +198,7 @@ def train(cfg: RegTrainConfig, out: Path, resume: bool = True, progress: bool = 
     summary = {
         "steps": step,
         "pairs": len(pairs),
+        "mesh_pairs": len(mesh_pairs),
         "loss_first_50": float(np.mean(history[:50])),
         "loss_last_50": float(np.mean(history[-50:])),
         "group_top1_last_200_train": float(np.mean(hits[-200:])) if hits else None,
@@ -189,6 +216,11 @@ def write_manifest(weights: Path, cfg: RegTrainConfig, summary: dict, metrics=No
     from offline_geometry.common import manifest
 
     data = "rgbd_7scenes frames 0-139 (train); 140-199 held out, never trained on"
+    if cfg.mesh_objects and cfg.mesh_share > 0:
+        data += (
+            f"; plus {cfg.mesh_objects} procedural objects x {cfg.mesh_views} scans "
+            f"(registration/meshes.py, seed {cfg.mesh_seed}), {cfg.mesh_share:.0%} of samples"
+        )
     return manifest.write_manifest(weights, asdict(cfg), data, summary, metrics)
 
 

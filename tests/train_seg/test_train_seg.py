@@ -54,23 +54,19 @@ def test_rendered_pairs_have_sky_on_top(tiny_synth):
     assert 0.1 < np.mean(fracs) < 0.9
 
 
-def test_a_tiny_training_run_lowers_the_loss(tiny_synth, tmp_path):
-    cfg = TrainConfig(
-        out_dir=str(tmp_path / "run"),
-        input_hw=(64, 96),
-        synth_dir=str(tiny_synth),
-        synth_images=24,
-        synth_seed=1,
-        epochs_synth=6,
-        epochs_finetune=0,
-        batch_size=8,
-        lr=3e-3,
-        synth_val_frac=0.25,
-    )
+def _tiny_config(tiny_synth, out_dir, **kw) -> TrainConfig:
+    """A small synthetic-only run on the tiny_synth fixture."""
     # The fixture's spec differs from the config's default render size: reuse it as is.
     (Path(tiny_synth) / "spec.json").write_text(
         json.dumps({**SynthSpec(n_images=24, seed=1).__dict__, "render_hw": [240, 320]})
     )
+    base = dict(input_hw=(64, 96), synth_images=24, synth_seed=1, epochs_finetune=0)
+    base.update(batch_size=8, synth_val_frac=0.25)
+    return TrainConfig(out_dir=str(out_dir), synth_dir=str(tiny_synth), **{**base, **kw})
+
+
+def test_a_tiny_training_run_lowers_the_loss(tiny_synth, tmp_path):
+    cfg = _tiny_config(tiny_synth, tmp_path / "run", epochs_synth=6, lr=3e-3)
     summ = train(cfg, progress=False)
     losses = [h["loss"] for h in summ["history"]]
     assert losses[-1] < 0.8 * losses[0], losses
@@ -132,21 +128,8 @@ def test_training_can_start_from_an_exported_model(tmp_path, tiny_synth):
     assert float(((a > 0) == (b > 0)).float().mean()) > 0.995
     with pytest.raises(ValueError, match="freeze_bn"):
         TrainConfig(init_weights=str(onnx_path))
-    cfg = TrainConfig(
-        out_dir=str(tmp_path / "run"),
-        input_hw=(64, 96),
-        synth_dir=str(tiny_synth),
-        synth_images=24,
-        synth_seed=1,
-        init_weights=str(onnx_path),
-        freeze_bn=True,
-        epochs_synth=1,
-        epochs_finetune=0,
-        batch_size=8,
-        synth_val_frac=0.25,
-    )
-    (Path(tiny_synth) / "spec.json").write_text(
-        json.dumps({**SynthSpec(n_images=24, seed=1).__dict__, "render_hw": [240, 320]})
+    cfg = _tiny_config(
+        tiny_synth, tmp_path / "run", init_weights=str(onnx_path), freeze_bn=True, epochs_synth=1
     )
     train(cfg, progress=False)
     after = torch.load(tmp_path / "run" / "final.pt")
