@@ -112,29 +112,37 @@ def scan(pts, nrm, pose: np.ndarray, bin_deg: float = 0.4, tol: float = 0.01) ->
     return q[keep]
 
 
-def mesh_frames(
-    n_objects: int,
+def object_scans(
+    o: int,
     n_views: int,
     n_surfels: int,
-    seed: int,
+    rng: np.random.Generator,
     samples: int = 60_000,
     voxel: float = EXTENT_M / 50,
-) -> list[Frame]:
-    """Scans of procedural objects as Frames. The views of one object look at its centre
-    from 2.5–4 m, from directions spread over the sphere; indices are object·1000 + view
-    (pairs are only ever formed within one object: `pairs_in_overlap` on its frames)."""
+) -> list[tuple[Frame, np.ndarray]]:
+    """One new procedural object (number `o`) scanned from n_views directions spread over
+    the sphere, looking at its centre from 2.5–4 m: [(Frame, the scan's points)], the
+    Frame's index o·1000 + view, its surfels from the point path (cloud_surfels)."""
     from offline_geometry.registration.register import cloud_surfels
 
-    rng = np.random.default_rng(seed)
+    v, f = procedural_object(rng)
+    pts, nrm = surface_samples(v, f, samples, rng)
     out = []
-    for o in range(n_objects):
-        v, f = procedural_object(rng)
-        pts, nrm = surface_samples(v, f, samples, rng)
-        for k in range(n_views):
-            d = rng.normal(size=3)
-            pose = look_at(d / np.linalg.norm(d) * rng.uniform(2.5, 4.0), np.zeros(3), rng)
-            seen = scan(pts, nrm, pose)
-            if len(seen) < 50:
-                continue
-            out.append(Frame(o * 1000 + k, cloud_surfels(seen, n_surfels, voxel), pose))
+    for k in range(n_views):
+        d = rng.normal(size=3)
+        pose = look_at(d / np.linalg.norm(d) * rng.uniform(2.5, 4.0), np.zeros(3), rng)
+        seen = scan(pts, nrm, pose)
+        if len(seen) >= 50:
+            out.append((Frame(o * 1000 + k, cloud_surfels(seen, n_surfels, voxel), pose), seen))
     return out
+
+
+def mesh_frames(
+    n_objects: int, n_views: int, n_surfels: int, seed: int, samples: int = 60_000
+) -> list[Frame]:
+    """The scans of n_objects objects as Frames (pairs are only ever formed within one
+    object: `pairs_in_overlap` on the frames of one index // 1000)."""
+    rng = np.random.default_rng(seed)
+    return [
+        fr for o in range(n_objects) for fr, _ in object_scans(o, n_views, n_surfels, rng, samples)
+    ]

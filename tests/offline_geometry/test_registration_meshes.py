@@ -45,3 +45,14 @@ def test_mesh_frames_give_pairs_the_trainer_can_use():
     # the sample's true transform maps the perturbed source onto its correspondences
     moved = s.src.pos[s.valid] @ s.T[:3, :3].T + s.T[:3, 3]
     assert np.median(np.linalg.norm(moved - s.corr[s.valid], axis=1)) < 0.08
+
+
+def test_mesh_check_scores_the_shipped_model_on_unseen_objects():
+    from offline_geometry.registration.mesh_check import run
+    from offline_geometry.registration.register import SHIPPED
+
+    if not SHIPPED.exists():
+        pytest.skip("no shipped registration model")
+    (row,) = run([str(SHIPPED)], n_pairs=3, n_objects=2)
+    assert row["pairs"] == 3
+    assert 0 <= row["top1"] <= row["top8"] <= 1 and 0 <= row["surfel+icp"] <= 1
