@@ -11,9 +11,10 @@ input the bunny scans are.
   nearest surface (a z-buffer on a 0.4° azimuth/elevation grid). The points are in the
   scanner's frame (z towards the object, the scanner at the origin), so the point path
   (`register.cloud_surfels`) orients their normals as it does for a real scan.
-- `mesh_frames(...)`: `n_views` scans of each of `n_objects` objects, as `data.Frame`s
-  (index, surfels, camera-to-world pose), so `data.pairs_in_overlap` and
-  `data.make_sample` treat them as they treat the 7-Scenes frames.
+- `object_scans(...)`: one new object's scans, each as a `data.Frame` (index, surfels,
+  camera-to-world pose) with its points; `mesh_frames(...)`: the Frames of `n_objects`
+  objects (training). `data.pairs_in_overlap` and `data.make_sample` treat them as they
+  treat the 7-Scenes frames; `mesh_check.py` scores a model on objects of another seed.
 """
 
 from __future__ import annotations
