@@ -5,8 +5,9 @@ Measures, in one run, on the same pairs:
   Open3D's tutorial pipeline (FPFH + RANSAC(100k, 0.999) + point-to-plane ICP; the peer,
   `pip install open3d-cpu==0.19.0`), and our ICP from identity;
 - on held-out 7-Scenes pairs (frames 140–199, overlap 0.3–0.7, source rotated by up to
-  180°): RR (RE < 15° and TE < 30 cm), mean RE / TE over the successful pairs, time per
-  pair;
+  180°): RR (RE < 15° and TE < 30 cm), mean RE / TE over the successful pairs, the mean
+  inlier-correspondence F1 (`inlier_f1`, every method, also on 3DMatch and the bunny),
+  time per pair;
 - on real 3DMatch redkitchen fragments 0↔4: success under the 3DMatch-style rule and the
   official one (RMSE under gt.info < 0.2 m), RE, TE;
 - on the real Stanford bunny scans, each → bun000;
