@@ -23,3 +23,20 @@ def voxel_down(pts: np.ndarray, voxel: float) -> np.ndarray:
     """The centroid of the points in each occupied voxel."""
     inv, cnt = voxel_groups(pts, voxel)
     return voxel_mean(np.asarray(pts, np.float64), inv, cnt)
+
+
+def direction_bins(d: np.ndarray, bin_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """(range, bin key) of offsets d (N×3) from a sensor: directions binned on a bin_deg
+    azimuth (about y, from +z) / elevation grid, as a range image's pixels would be."""
+    r = np.linalg.norm(d, axis=1)
+    az = np.arctan2(d[:, 0], d[:, 2])
+    el = np.arcsin(np.clip(d[:, 1] / np.maximum(r, 1e-12), -1.0, 1.0))
+    b = np.radians(bin_deg)
+    return r, np.floor(az / b).astype(np.int64) * 1_000_003 + np.floor(el / b).astype(np.int64)
+
+
+def nearest_per_bin(r: np.ndarray, key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(sorted distinct keys, the smallest range in each): what a sensor saw per direction."""
+    order = np.argsort(key, kind="stable")
+    keys, first = np.unique(key[order], return_index=True)
+    return keys, np.minimum.reduceat(r[order], first)

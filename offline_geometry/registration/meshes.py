@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from offline_geometry.common.points import direction_bins, nearest_per_bin
 from offline_geometry.common.se3 import random_rotation
 from offline_geometry.registration.data import Frame
 
@@ -98,18 +99,9 @@ def scan(pts, nrm, pose: np.ndarray, bin_deg: float = 0.4, tol: float = 0.01) ->
     eye = pose[:3, 3]
     front = np.einsum("ni,ni->n", nrm, eye - pts) > 0
     q = (pts[front] - eye) @ pose[:3, :3]  # camera frame
-    r = np.linalg.norm(q, axis=1)
-    b = np.radians(bin_deg)
-    key = np.floor(np.arctan2(q[:, 0], q[:, 2]) / b).astype(np.int64) * 1_000_003 + np.floor(
-        np.arcsin(np.clip(q[:, 1] / r, -1, 1)) / b
-    ).astype(np.int64)
-    order = np.argsort(key, kind="stable")
-    ks = key[order]
-    first = np.r_[0, np.flatnonzero(np.diff(ks)) + 1]
-    nearest = np.minimum.reduceat(r[order], first)
-    group = np.cumsum(np.r_[0, np.diff(ks) != 0])
-    keep = np.zeros(len(q), bool)
-    keep[order] = r[order] <= nearest[group] + tol
+    r, key = direction_bins(q, bin_deg)
+    keys, nearest = nearest_per_bin(r, key)
+    keep = r <= nearest[np.searchsorted(keys, key)] + tol
     return q[keep]
 
 

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from offline_geometry.common import se3
-from offline_geometry.common.points import voxel_down
+from offline_geometry.common.points import direction_bins, nearest_per_bin, voxel_down
 from offline_geometry.common.se3 import transform
 from offline_geometry.registration.icp import (
     estimate_normals,
@@ -194,25 +194,11 @@ def free_space_violation(
     correct pose cannot put the other cloud there. Directions from the viewpoint are
     binned on a bin_deg azimuth/elevation grid; a bin's surface depth is its nearest
     surface point; points in bins the sensor saw nothing in are not counted."""
-    vp = np.asarray(viewpoint, np.float64)
-
-    def spherical(p):
-        d = p - vp
-        r = np.linalg.norm(d, axis=1)
-        az = np.arctan2(d[:, 0], d[:, 2])
-        el = np.arcsin(np.clip(d[:, 1] / np.maximum(r, 1e-12), -1.0, 1.0))
-        b = np.radians(bin_deg)
-        key = np.floor(az / b).astype(np.int64) * 1_000_003 + np.floor(el / b).astype(np.int64)
-        return r, key
-
     if not len(pts) or not len(surface):
         return 0.0
-    rs, ks = spherical(surface)
-    order = np.argsort(ks, kind="stable")
-    ks, rs = ks[order], rs[order]
-    keys, first = np.unique(ks, return_index=True)
-    nearest = np.minimum.reduceat(rs, first)
-    rp, kp = spherical(pts)
+    vp = np.asarray(viewpoint, np.float64)
+    keys, nearest = nearest_per_bin(*direction_bins(surface - vp, bin_deg))
+    rp, kp = direction_bins(pts - vp, bin_deg)
     at = np.clip(np.searchsorted(keys, kp), 0, len(keys) - 1)
     seen = keys[at] == kp
     if not seen.any():
