@@ -39,16 +39,10 @@ def run(weights: list[str], n_pairs: int = 40, progress=None, n_objects: int = 1
     from offline_geometry.common.points import voxel_down
     from offline_geometry.registration import data as D
     from offline_geometry.registration.icosahedral import ROTATIONS
-    from offline_geometry.registration.register import LearnedRegistration
+    from offline_geometry.registration.register import LearnedRegistration, surfel_tensors
 
     pairs = object_pairs(n_objects=n_objects)
     pick = np.random.default_rng(5).choice(len(pairs), min(n_pairs, len(pairs)), replace=False)
-
-    def tensors(s):
-        return {
-            n: torch.tensor(v[None], dtype=torch.float32)
-            for n, v in (("pos", s.pos), ("normal", s.normal), ("eps", s.eps))
-        }
 
     out = []
     for w in weights:
@@ -60,7 +54,8 @@ def run(weights: list[str], n_pairs: int = 40, progress=None, n_objects: int = 1
             s = D.make_sample(fa, fb, rng, math.pi, 0.5, 0.08)
             with torch.no_grad():
                 enc = reg.model.encode
-                lg = reg.model.group_logits(enc(tensors(s.src)), enc(tensors(s.tgt)))[0].numpy()
+                ds, dt = enc(surfel_tensors(s.src)), enc(surfel_tensors(s.tgt))
+                lg = reg.model.group_logits(ds, dt)[0].numpy()
             g = int(np.argmax(np.einsum("gij,ij->g", ROTATIONS, s.T[:3, :3])))  # nearest
             rank = int((lg > lg[g]).sum())
             top1 += rank == 0

@@ -89,14 +89,10 @@ class LearnedRegistration:
         scan is brought to that size) and is undone on the returned translations."""
         import torch
 
-        def d(s: Surfels) -> dict:
-            return {
-                n: torch.tensor(v[None], dtype=torch.float32)
-                for n, v in (("pos", s.pos * scale), ("normal", s.normal), ("eps", s.eps))
-            }
-
         with torch.no_grad():
-            R, t, score = self.model.hypotheses(d(src), d(tgt), k)
+            R, t, score = self.model.hypotheses(
+                surfel_tensors(src, scale), surfel_tensors(tgt, scale), k
+            )
         R, t = R.numpy().astype(np.float64), t.numpy().astype(np.float64) / scale
         return [(se3.make_T(R[i], t[i]), float(v)) for i, v in enumerate(score)]
 
@@ -161,6 +157,16 @@ class LearnedRegistration:
             float(viol[best]) if check else None,
             consistent if check else None,
         )
+
+
+def surfel_tensors(s: Surfels, scale: float = 1.0) -> dict:
+    """The model's input for one cloud (batch 1): positions (times `scale`), normals, ε."""
+    import torch
+
+    return {
+        n: torch.tensor(v[None], dtype=torch.float32)
+        for n, v in (("pos", s.pos * scale), ("normal", s.normal), ("eps", s.eps))
+    }
 
 
 def converge(cs, ct, nct, tree, inits: np.ndarray, voxel: float) -> np.ndarray:
