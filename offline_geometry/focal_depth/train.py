@@ -57,6 +57,7 @@ class FocalTrainConfig:
     ckpt_every: int = 100
     device: str = "auto"
     num_threads: int = 0
+    init_weights: str = ""  # start from these weights (a .pt state dict; FP16 ones are cast)
 
     def __post_init__(self) -> None:
         if self.sharpness not in ("abs", "signed", "none"):
@@ -131,6 +132,8 @@ def train(cfg: FocalTrainConfig, out: Path, resume: bool = True, progress: bool 
         cfg.cache_dir, Path(cfg.data_root), progress,
     )  # fmt: skip
     model = FocDepthFormer(cfg.model_config()).to(dev)
+    if cfg.init_weights:
+        model.load_state_dict(_float_state(torch.load(cfg.init_weights, map_location=dev)))
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     ck = out / "ckpt_last.pt"
     step, history = resume_checkpoint(ck, model, opt, rng, dev) if resume else (0, [])
@@ -184,6 +187,10 @@ def train(cfg: FocalTrainConfig, out: Path, resume: bool = True, progress: bool 
     return summary
 
 
+def _float_state(sd: dict) -> dict:
+    return {k: v.float() if v.is_floating_point() else v for k, v in sd.items()}
+
+
 def load_model(weights: str | Path, map_location: str = "cpu") -> FocDepthFormer:
     """A trained model from its weights and the manifest beside them (sha256 checked);
     FP16-stored weights are cast back to FP32."""
@@ -193,7 +200,7 @@ def load_model(weights: str | Path, map_location: str = "cpu") -> FocDepthFormer
     cfg = FocalTrainConfig(**man["config"])
     model = FocDepthFormer(cfg.model_config())
     sd = torch.load(weights, map_location=map_location)
-    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in sd.items()})
+    model.load_state_dict(_float_state(sd))
     return model.eval()
 
 

@@ -101,6 +101,23 @@ class FittedSDF:
         return np.concatenate(out).astype(np.float64) * self.scale
 
 
+def igr_terms(fn, surface, normals, space):
+    """IGR's terms for an SDF `fn` (points → values): mean |f| on the surface points,
+    mean (1 − cos(∇f, n)) against their normals, and the Eikonal mean (‖∇f‖ − 1)² on the
+    space samples; also f at the space samples."""
+    import torch
+
+    b = len(surface)
+    xs = torch.cat([surface, space]).requires_grad_(True)
+    with torch.enable_grad():
+        f = fn(xs).reshape(-1)
+        (g,) = torch.autograd.grad(f.sum(), xs, create_graph=True)
+    l_surf = f[:b].abs().mean()
+    l_norm = (1 - torch.nn.functional.cosine_similarity(g[:b], normals, dim=1)).mean()
+    l_eik = ((g[b:].norm(dim=1) - 1) ** 2).mean()
+    return l_surf, l_norm, l_eik, f[b:]
+
+
 def fit_points_sdf(
     cloud: Cloud, cfg: PointsSDFConfig | None = None, progress: bool = False
 ) -> FittedSDF:
@@ -151,14 +168,8 @@ def fit_points_sdf(
         x = P[idx]
         local = x + torch.randn(x.shape, generator=gen) * S[idx, None]
         glob = torch.rand((b // 8, 3), generator=gen) * 2 - 1
-        xs = torch.cat([x, local, glob]).requires_grad_(True)
-        f = net(xs)
-        (g,) = torch.autograd.grad(f.sum(), xs, create_graph=True)
-        fs, gs = f[:b], g[:b]
-        l_surf = fs.abs().mean()
-        l_norm = (1 - torch.nn.functional.cosine_similarity(gs, N[idx], dim=1)).mean()
-        l_eik = ((g[b:].norm(dim=1) - 1) ** 2).mean()
-        l_off = torch.exp(-cfg.alpha_off * f[b:].abs()).mean()
+        l_surf, l_norm, l_eik, f_space = igr_terms(net, x, N[idx], torch.cat([local, glob]))
+        l_off = torch.exp(-cfg.alpha_off * f_space.abs()).mean()
         loss = l_surf + cfg.tau_normal * l_norm + cfg.lam_eikonal * l_eik + cfg.mu_off * l_off
         opt.zero_grad(set_to_none=True)
         loss.backward()

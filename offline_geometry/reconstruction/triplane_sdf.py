@@ -22,6 +22,16 @@ sampling: a stratified coarse pass without gradients, then importance samples dr
 weights at a fixed sharper s, merged and sorted. Loss: photometric L2 + λ·Eikonal
 ((‖∇f‖ − 1)² at the samples).
 
+Depth supervision (`DEPTH_SUPERVISED`, a departure from the thesis's loss, which is
+photometric + Eikonal only): the views' depth maps, which the wavelet prior already reads,
+also enter the loss as L1 on the rendered depth, IGR's surface terms (|f| and normal
+alignment, `points_sdf.igr_terms`) at the back-projected depth points with their Sobel
+normals, Eikonal near them, and, for rendered views with an empty background, zero
+opacity where the depth is 0.
+The photometric-only fit needs two orders of magnitude more steps than this CPU gives
+(README, issue 10); with depth the surface is where the data put it within a few
+hundred steps. Both losses stay available (all depth weights 0: the thesis's).
+
 Plane sampling is our own bilinear gather (not grid_sample) because the Eikonal term needs
 the second derivative through the sampling, which torch's grid_sample does not provide.
 """
@@ -60,6 +70,17 @@ class TriplaneSDFConfig:
     # so the cameras sit in free space (MonoSDF's inverted initialisation for indoor scenes)
     inside_out: bool = False
     background: float = 0.0
+    # Depth supervision (a departure from the thesis's photometric + Eikonal loss; see the
+    # module docstring): L1 of the rendered depth against the views' depth, |f| at the
+    # back-projected depth points, and, where `lam_mask` > 0, zero opacity on the rays
+    # whose depth is 0 (an empty background, as in rendered views; leave it 0 for a
+    # sensor's holes).
+    lam_depth: float = 0.0
+    lam_surface: float = 0.0
+    lam_mask: float = 0.0
+    surface_batch: int = 2048  # depth points per step for the surface terms
+    surface_sigma: float = 0.02  # near-surface Eikonal samples (normalised units)
+    surface_max_points: int = 200_000
     mc_resolution: int = 128
     seed: int = 0
     threads: int = 0
@@ -68,6 +89,8 @@ class TriplaneSDFConfig:
 # The thesis's scale (seed lines 2340-2352: the same 64×64×16 planes; SDFStudio-like ray
 # budgets and a GPU's iteration count). The default above is sized for a 2-core CPU.
 THESIS_SCALE = dict(rays=1024, n_samples=64, n_importance=64, iters=100_000, hidden=256)
+# The depth-supervised fit: the same model and renderer, with the views' depth in the loss.
+DEPTH_SUPERVISED = dict(lam_depth=0.5, lam_surface=1.0)
 
 
 class UNet2D(nn.Module):
@@ -228,11 +251,80 @@ def rays_of(K: np.ndarray, pose: np.ndarray, hw, box: SceneBox, pix: np.ndarray 
     return torch.from_numpy(np.ascontiguousarray(o)).float(), torch.from_numpy(dw).float()
 
 
+def ray_lengths(K: np.ndarray, hw, pix: np.ndarray) -> np.ndarray:
+    """Distance along each pixel's ray per unit of depth (z): ‖K⁻¹·(u, v, 1)‖."""
+    w = hw[1]
+    u, v = pix % w + 0.5, pix // w + 0.5
+    return np.sqrt(((u - K[0, 2]) / K[0, 0]) ** 2 + ((v - K[1, 2]) / K[1, 1]) ** 2 + 1.0)
+
+
+def oriented_depth_points(depths, Ks, poses, box: SceneBox, max_points: int, rng):
+    """The views' depth back-projected to oriented points in normalised units: positions and
+    unit normals (Sobel normals of each point map, facing its camera), at most `max_points`
+    of them (a random subset)."""
+    from offline_geometry.common.io import backproject
+    from offline_geometry.registration.surfels import normals_from_depth
+
+    pts, nrm = [], []
+    for D, K, T in zip(depths, Ks, poses):
+        P = backproject(np.where(np.isfinite(D), D, 0.0), K)
+        N = normals_from_depth(P)
+        ok = np.isfinite(P).all(-1) & np.isfinite(N).all(-1)
+        pts.append((P[ok] @ T[:3, :3].T + T[:3, 3] - box.centre) / box.half)
+        nrm.append(N[ok] @ T[:3, :3].T)
+    p, n = np.concatenate(pts), np.concatenate(nrm)
+    if len(p) == 0:
+        raise ValueError("depth supervision: no view has valid depth")
+    if len(p) > max_points:
+        keep = rng.choice(len(p), max_points, replace=False)
+        p, n = p[keep], n[keep]
+    return torch.from_numpy(p.astype(np.float32)), torch.from_numpy(n.astype(np.float32))
+
+
+def depth_terms(model, planes, depth_r, acc, z, ray_len, surf, box, cfg, gen):
+    """The depth-supervision losses of one step (see TriplaneSDFConfig): z is the views'
+    depth of the rendered pixels in world units (0 or non-finite: none); `surf` the
+    oriented depth points (positions, normals) to draw IGR's surface terms from."""
+    from offline_geometry.reconstruction.points_sdf import igr_terms
+
+    z = np.where(np.isfinite(z), z, 0.0)
+    ok = torch.from_numpy(z > 0)
+    t_true = torch.from_numpy((z * ray_len / box.half).astype(np.float32))
+    zero = depth_r.new_zeros(())
+    terms = {"depth": zero, "surface": zero, "normal": zero, "mask": zero}
+    if ok.any():
+        terms["depth"] = (depth_r[ok] - t_true[ok]).abs().mean()
+    if cfg.lam_surface:
+        idx = torch.randint(0, len(surf[0]), (cfg.surface_batch,), generator=gen)
+        x = surf[0][idx]
+        near = x + torch.randn(x.shape, generator=gen) * cfg.surface_sigma
+        l_s, l_n, l_e, _ = igr_terms(
+            lambda q: model.sdf(q, planes)[0], x, surf[1][idx], near
+        )  # fmt: skip
+        terms.update(surface=l_s, normal=l_n, eikonal_near=l_e)
+    if cfg.lam_mask and (~ok).any():
+        a = acc[~ok].clamp(1e-4, 1 - 1e-4)
+        terms["mask"] = -torch.log(1 - a).mean()
+    loss = cfg.lam_depth * terms["depth"] + cfg.lam_mask * terms["mask"]
+    if cfg.lam_surface:
+        loss = loss + cfg.lam_surface * (terms["surface"] + terms["normal"])
+        loss = loss + cfg.lam_eikonal * terms["eikonal_near"]
+    return loss, terms
+
+
 def fit_views(
-    images, Ks, poses, box: SceneBox, cfg: TriplaneSDFConfig, wave_planes=None, progress=False
+    images,
+    Ks,
+    poses,
+    box: SceneBox,
+    cfg: TriplaneSDFConfig,
+    wave_planes=None,
+    progress=False,
+    depths=None,
 ):
-    """Per-scene optimisation on posed colour images (each H×W×3 in [0, 1]). Returns the
-    model and its history."""
+    """Per-scene optimisation on posed colour images (each H×W×3 in [0, 1]), and on their
+    depth maps (H×W, world units, 0 = none) when the config's depth weights are set.
+    Returns the model and its history."""
     from firmware_app.clock import perf_ns
 
     if cfg.threads:
@@ -240,6 +332,12 @@ def fit_views(
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
+    use_depth = bool(cfg.lam_depth or cfg.lam_surface or cfg.lam_mask)
+    if use_depth and (depths is None or len(depths) != len(images)):
+        raise ValueError("depth supervision needs one depth map per view")
+    surf = None
+    if cfg.lam_surface:
+        surf = oriented_depth_points(depths, Ks, poses, box, cfg.surface_max_points, rng)
     model = TriplaneSDF(cfg, wave_planes)
     net_params = [p for n, p in model.named_parameters() if n != "planes"]
     opt = torch.optim.Adam(
@@ -263,9 +361,15 @@ def fit_views(
         pix = rng.choice(n_pix, cfg.rays, replace=False)
         o, d = rays_of(Ks[v], poses[v], hw, box, pix)
         planes = model.fused_planes()
-        c, _, eik, _ = render_rays(model, o, d, planes, gen, train=True)
+        c, acc, eik, depth_r = render_rays(model, o, d, planes, gen, train=True)
         l_rgb = ((c - cols[v][pix]) ** 2).mean()
         loss = l_rgb + cfg.lam_eikonal * eik
+        terms = {}
+        if use_depth:
+            z = np.asarray(depths[v], np.float64).reshape(-1)[pix]
+            rl = ray_lengths(Ks[v], hw, pix)
+            l_d, terms = depth_terms(model, planes, depth_r, acc, z, rl, surf, box, cfg, gen)
+            loss = loss + l_d
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -278,6 +382,7 @@ def fit_views(
                     "psnr": psnr,
                     "eikonal": float(eik.detach()),
                     "s": float(model.s.detach()),
+                    **{k: float(t.detach()) for k, t in terms.items()},
                 }
             )
             if progress:
@@ -333,7 +438,9 @@ def reconstruct_views(
     t0 = perf_ns()
     wp = wavelet_planes_for(views, box, cfg.res, ae_weights) if cfg.use_wavelet else None
     t_wave = (perf_ns() - t0) * 1e-9
-    model, info = fit_views(views.images, views.Ks, views.poses, box, cfg, wp, progress)
+    model, info = fit_views(
+        views.images, views.Ks, views.poses, box, cfg, wp, progress, views.depths
+    )
     t0 = perf_ns()
     mesh = extract_mesh(model, box, cfg.mc_resolution)
     info.update(wavelet_s=t_wave, marching_cubes_s=(perf_ns() - t0) * 1e-9)

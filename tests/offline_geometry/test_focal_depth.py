@@ -236,6 +236,14 @@ def test_tiny_training_lowers_the_loss(tmp_path, monkeypatch):
     assert s["steps"] == 40 and (tmp_path / "config.json").exists()
     m = T.load_model(tmp_path / "final.pt")
     assert isinstance(m, FocDepthFormer)
+    # a run started from shipped (FP16-stored) weights begins where they left off
+    shipped = tmp_path / "ship" / "w.pt"
+    T.ship_weights(tmp_path, shipped)
+    cfg.init_weights, cfg.steps, cfg.lr = str(shipped), 1, 0.0
+    T.train(cfg, tmp_path / "init", resume=False, progress=False)
+    a = torch.load(shipped)
+    b = torch.load(tmp_path / "init" / "final.pt")
+    assert all(torch.equal(a[k].float(), b[k]) for k in a if a[k].is_floating_point())
     (tmp_path / "final.pt").write_bytes((tmp_path / "final.pt").read_bytes() + b"x")
     with pytest.raises(ManifestError, match="sha256"):
         T.load_model(tmp_path / "final.pt")

@@ -118,6 +118,41 @@ def test_a_short_fit_lowers_the_photometric_loss():
     assert h[-1]["rgb"] < 0.7 * h[0]["rgb"], h
 
 
+def test_depth_supervision_pulls_the_surface_onto_the_depth_points():
+    """A sphere of radius 0.3 (0.6 normalised) seen by six cameras; the SDF starts at
+    radius 0.5. With the views' depth in the loss, |f| at the back-projected points and the
+    rendered-depth error fall, and the fitted zero level sits near radius 0.6."""
+    from offline_geometry.reconstruction.autoencoder import _sphere
+    from offline_geometry.reconstruction.render import render_depth_color, sphere_poses
+    from offline_geometry.reconstruction.triplane_sdf import DEPTH_SUPERVISED
+
+    v, f = _sphere(np.zeros(3), 0.3, 12, 20)
+    col = 0.4 + 0.5 * (v - v.min(0)) / np.ptp(v, 0)
+    K = np.array([[60.0, 0, 24], [0, 60.0, 24], [0, 0, 1]])
+    poses = sphere_poses(np.zeros(3), 1.5, 6)
+    rend = [render_depth_color(v, f, col, K, T, (48, 48), near=0.01) for T in poses]
+    imgs = [c.astype(np.float32) for _, c in rend]
+    deps = [d for d, _ in rend]
+    cfg = TriplaneSDFConfig(
+        use_wavelet=False, res=16, ch=8, unet_base=8, hidden=32, rays=128, n_samples=16,
+        n_importance=8, iters=60, threads=2, surface_batch=512, lam_mask=0.5,
+        **DEPTH_SUPERVISED,
+    )  # fmt: skip
+    box = SceneBox(np.zeros(3), 0.5)
+    model, info = fit_views(imgs, [K] * 6, poses, box, cfg, depths=deps)
+    h = info["history"]
+    assert h[-1]["surface"] < 0.5 * h[0]["surface"], h
+    assert h[-1]["depth"] < 0.5 * h[0]["depth"], h
+    dirs = torch.nn.functional.normalize(torch.randn(64, 3, generator=torch.Generator()), dim=1)
+    with torch.no_grad():
+        planes = model.fused_planes()
+        inside = model.sdf(dirs * 0.5, planes)[0]
+        outside = model.sdf(dirs * 0.7, planes)[0]
+    assert (inside < 0).float().mean() > 0.9 and (outside > 0).float().mean() > 0.9
+    with pytest.raises(ValueError, match="one depth map per view"):
+        fit_views(imgs, [K] * 6, poses, box, cfg)
+
+
 def test_wavelet_mode_needs_planes_of_the_right_shape():
     with pytest.raises(ValueError, match="wave planes"):
         TriplaneSDF(TriplaneSDFConfig(use_wavelet=True))
