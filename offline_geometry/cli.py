@@ -20,9 +20,11 @@ each parsing its own options (`--help`).
 python -m offline_geometry reconstruct VIEWS_DIR --method tsdf --out mesh.ply
 [--voxel V] [--every K] --json: TSDF fusion of the RGB-D frames of VIEWS_DIR (7-Scenes
 layout: frame-*.depth.png, frame-*.pose.txt, camera-intrinsics.txt), marching cubes, a PLY
-or OBJ mesh. `--method sdf|wavelet-sdf [--iters N]`: the triplane SDF fitted to the colour
-frames by NeuS rendering, with (wavelet-sdf) or without the wavelet prior's planes built from
-the depth frames; the box is the frames' depth frustum.
+or OBJ mesh. `--method sdf|wavelet-sdf [--iters N] [--scale S] [--sdf-loss depth|photometric]`:
+the triplane SDF fitted to the frames at 1/S resolution by NeuS rendering, with
+(wavelet-sdf) or without the wavelet prior's planes built from the depth frames, and with
+the depth in its loss unless `--sdf-loss photometric` (the thesis's loss); the box is the
+frames' depth frustum.
 python -m offline_geometry reconstruct-points PTS --out mesh.ply [--iters N]
 [--resolution R] --json: an SDF fitted to the oriented points of PTS (a PLY/PCD/NPY cloud,
 normals estimated when absent, or a Stanford .conf listing range scans), marching cubes.
@@ -249,23 +251,19 @@ def cmd_reconstruct(a: argparse.Namespace) -> int:
                 vol.integrate(f.depth_m, K, f.pose)
             mesh = vol.extract()
         else:
-            from offline_geometry.reconstruction.triplane_sdf import (
-                SceneBox,
-                TriplaneSDFConfig,
-                reconstruct_views,
-            )
-            from offline_geometry.reconstruction.views import Views
+            from offline_geometry.pipeline import sdf_loss_overrides, sdf_mesh
 
-            views = Views(
-                [f.color.astype(np.float32) / 255.0 for f in frames],
-                [f.depth_m for f in frames],
-                [f.K for f in frames],
+            mesh, _ = sdf_mesh(
+                frames,
                 [f.pose for f in frames],
-                frames[0].depth_m.shape,
+                lo,
+                hi,
+                a.method == "wavelet-sdf",
+                a.iters,
+                a.scale,
+                not a.json,
+                sdf_loss_overrides(a.sdf_loss),
             )
-            box = SceneBox(0.5 * (lo + hi), float(np.max(hi - lo)) / 2)
-            cfg = TriplaneSDFConfig(iters=a.iters, use_wavelet=a.method == "wavelet-sdf")
-            mesh, _ = reconstruct_views(views, box, cfg, progress=not a.json)
         path = write_mesh(mesh, a.out)
     except (GeometryInputError, ReconstructionError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -308,6 +306,7 @@ def cmd_pipeline(a: argparse.Namespace) -> int:
         poses=a.poses,
         method=a.method,
         sdf_iters=a.iters,
+        sdf_loss=a.sdf_loss,
         voxel_m=a.voxel,
         every=a.every,
         holdout_every=a.holdout_every,
@@ -356,6 +355,13 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--voxel", type=float, default=0.02, help="TSDF voxel (m)")
     rc.add_argument("--every", type=int, default=1, help="use every K-th frame")
     rc.add_argument("--iters", type=int, default=1000, help="SDF fitting steps (sdf methods)")
+    rc.add_argument("--scale", type=int, default=4, help="SDF fits the frames at 1/SCALE")
+    rc.add_argument(
+        "--sdf-loss",
+        choices=("depth", "photometric"),
+        default="depth",
+        help="depth: the frames' depth in the SDF loss; photometric: the thesis's",
+    )
     rc.add_argument("--json", action="store_true", help="one JSON line")
     rc.set_defaults(func=cmd_reconstruct)
     rp = sub.add_parser("reconstruct-points", help="a mesh from an oriented point cloud")
@@ -372,6 +378,12 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--poses", choices=("files", "estimate"), default="files")
     pl.add_argument("--method", choices=("tsdf", "sdf", "wavelet-sdf"), default="tsdf")
     pl.add_argument("--iters", type=int, default=1000, help="SDF fitting steps (sdf methods)")
+    pl.add_argument(
+        "--sdf-loss",
+        choices=("depth", "photometric"),
+        default="depth",
+        help="depth: the frames' depth in the SDF loss; photometric: the thesis's",
+    )
     pl.add_argument("--voxel", type=float, default=0.02, help="TSDF voxel (m)")
     pl.add_argument("--every", type=int, default=1, help="use every K-th frame")
     pl.add_argument("--holdout-every", type=int, default=0, help="withhold every K-th frame")

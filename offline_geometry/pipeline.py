@@ -55,6 +55,7 @@ class PipelineConfig:
     method: str = "tsdf"  # tsdf | sdf | wavelet-sdf (the triplane SDF, with the prior or not)
     sdf_iters: int = 1000
     sdf_scale: int = 4  # the SDF fits colour at 1/sdf_scale of the frames' resolution
+    sdf_loss: str = "depth"  # depth (DEPTH_SUPERVISED) | photometric (the thesis's loss)
     every: int = 1  # use every k-th frame
     holdout_every: int = 0  # withhold every k-th used frame from fusion (0: none)
     max_depth_m: float = 4.0  # depth beyond this is ignored (sensor noise grows as z²)
@@ -199,6 +200,34 @@ def write_trajectory(poses: list[np.ndarray], indices: list[int], path: Path) ->
     return str(path)
 
 
+def sdf_loss_overrides(loss: str) -> dict:
+    """TriplaneSDFConfig fields of a named SDF loss: "depth" (the views' depth in the loss,
+    DEPTH_SUPERVISED) or "photometric" (the thesis's photometric + Eikonal only)."""
+    from offline_geometry.reconstruction.triplane_sdf import DEPTH_SUPERVISED
+
+    if loss not in ("depth", "photometric"):
+        raise ValueError(f"sdf loss must be depth or photometric, not {loss!r}")
+    return dict(DEPTH_SUPERVISED) if loss == "depth" else {}
+
+
+def start_sphere(poses, box) -> dict:
+    """The sphere an SDF of posed frames starts from (TriplaneSDFConfig fields, normalised
+    units). Cameras inside the box (a room seen from within): inside out, centred on the
+    cameras' mean and 0.3 wider than the farthest of them, so every camera starts in free
+    space (f > 0). The box is fitted to what the depth saw, so the cameras sit near its
+    edge, not at its centre: with the sphere at the box's centre, 7-Scenes' cameras started
+    inside the solid and the fit kept a false wall in front of them. Cameras all around
+    the box, each beyond its inscribed sphere (an object seen from around it): radius 0.5
+    at the centre, outside in."""
+    cams = np.array([(np.asarray(T)[:3, 3] - box.centre) / box.half for T in poses])
+    dist = np.linalg.norm(cams, axis=1)
+    if dist.min() > 1.0 and np.linalg.norm(cams.mean(0)) < 0.5 * dist.mean():
+        return {"inside_out": False, "r0": 0.5, "init_centre": (0.0, 0.0, 0.0)}
+    c0 = cams.mean(0)
+    r0 = max(float(np.linalg.norm(cams - c0, axis=1).max()) + 0.3, 0.9)
+    return {"inside_out": True, "r0": r0, "init_centre": tuple(float(v) for v in c0)}
+
+
 def sdf_mesh(
     frames: list[RgbdFrame],
     poses: list[np.ndarray],
@@ -208,10 +237,12 @@ def sdf_mesh(
     iters: int,
     scale: int = 4,
     progress: bool = True,
+    overrides: dict | None = None,
 ):
-    """The triplane SDF (NeuS) fitted to posed frames of a room, colour and depth at
-    1/scale resolution (K scaled), started inside out (f = r0 − ‖x‖: the cameras in free
-    space). Returns (mesh, fit info)."""
+    """The triplane SDF (NeuS) fitted to posed RGB-D frames, colour and depth at 1/scale
+    resolution (K scaled), from `start_sphere` (a room: inside out, the cameras in free
+    space); `overrides` are TriplaneSDFConfig fields (e.g. DEPTH_SUPERVISED).
+    Returns (mesh, fit info)."""
     import cv2
 
     from offline_geometry.reconstruction.triplane_sdf import (
@@ -236,8 +267,13 @@ def sdf_mesh(
         hw,
     )
     box = SceneBox(0.5 * (lo + hi), float(np.max(hi - lo)) / 2 * 1.05)
+    start = start_sphere(poses, box)
     cfg = TriplaneSDFConfig(
-        iters=iters, use_wavelet=use_wavelet, inside_out=True, r0=0.9, background=0.5
+        iters=iters,
+        use_wavelet=use_wavelet,
+        background=0.5 if start["inside_out"] else 0.0,
+        **start,
+        **(overrides or {}),
     )
     mesh, info = reconstruct_views(V, box, cfg, progress=progress)
     info["resolution"] = f"{hw[1]}x{hw[0]}"
@@ -263,6 +299,7 @@ def run_pipeline(
         raise ValueError(f"poses must be 'files' or 'estimate', not {cfg.poses!r}")
     if cfg.method not in ("tsdf", "sdf", "wavelet-sdf"):
         raise ValueError(f"method must be tsdf, sdf or wavelet-sdf, not {cfg.method!r}")
+    sdf_loss_overrides(cfg.sdf_loss)  # a wrong loss name fails before any work
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     stages: dict[str, dict] = {}
@@ -325,6 +362,7 @@ def run_pipeline(
             cfg.sdf_iters,
             cfg.sdf_scale,
             progress,
+            sdf_loss_overrides(cfg.sdf_loss),
         )
         stages["fuse"] = {
             "s": info["fit_s"],

@@ -80,7 +80,9 @@ def open3d_tsdf(depths, poses, K, voxel: float, trunc: float, hw) -> Mesh | None
     return Mesh(np.asarray(m.vertices), np.asarray(m.triangles))
 
 
-def bunny_views(out: Path, views: int, hw=(240, 320), sdf_iters: int = 1000) -> dict:
+def bunny_views(
+    out: Path, views: int, hw=(240, 320), sdf_iters: int = 1000, sdf_loss: str = "depth"
+) -> dict:
     gt_v, gt_f = read_obj(SHARED / "meshes" / "stanford_bunny.obj")
     centre = 0.5 * (gt_v.min(0) + gt_v.max(0))
     ext = float(np.ptp(gt_v, 0).max())
@@ -117,13 +119,17 @@ def bunny_views(out: Path, views: int, hw=(240, 320), sdf_iters: int = 1000) -> 
             mesh=write_mesh(o3, out / "bunny_open3d_tsdf.ply"), time_s=(perf_ns() - t0) * 1e-9
         )
         res["open3d_tsdf"] = mo
-    res.update(learned_views(out, gt_v, gt_f, views, hw, tau, sdf_iters))
+    res.update(learned_views(out, gt_v, gt_f, views, hw, tau, sdf_iters, sdf_loss))
     return res
 
 
-def learned_views(out: Path, gt_v, gt_f, n_views: int, hw, tau: float, iters: int) -> dict:
+def learned_views(
+    out: Path, gt_v, gt_f, n_views: int, hw, tau: float, iters: int, sdf_loss: str = "depth"
+) -> dict:
     """The triplane SDF on colour renders of the bunny (procedural texture), with and
-    without the wavelet prior's planes (the depth of the same views feeds the prior)."""
+    without the wavelet prior's planes (the depth of the same views feeds the prior and,
+    with `sdf_loss` "depth", the loss, with the empty background as free space)."""
+    from offline_geometry.pipeline import sdf_loss_overrides
     from offline_geometry.reconstruction.triplane_sdf import (
         SceneBox,
         TriplaneSDFConfig,
@@ -136,7 +142,10 @@ def learned_views(out: Path, gt_v, gt_f, n_views: int, hw, tau: float, iters: in
     box = SceneBox(centre, float(np.ptp(gt_v, 0).max()) / 2 / 0.8)
     res = {}
     for key, use_w in (("wavelet_sdf", True), ("sdf", False)):
-        cfg = TriplaneSDFConfig(iters=iters, use_wavelet=use_w)
+        loss = sdf_loss_overrides(sdf_loss)
+        if loss:
+            loss["lam_mask"] = 0.5  # rendered views: depth 0 is empty space, not a hole
+        cfg = TriplaneSDFConfig(iters=iters, use_wavelet=use_w, **loss)
         t0 = perf_ns()
         mesh, info = reconstruct_views(V, box, cfg, progress=True)
         m = mesh_scores(mesh, gt_v, gt_f, tau)
@@ -145,6 +154,7 @@ def learned_views(out: Path, gt_v, gt_f, n_views: int, hw, tau: float, iters: in
             time_s=(perf_ns() - t0) * 1e-9,
             fit_s=info["fit_s"],
             iters=iters,
+            sdf_loss=sdf_loss,
             final=info["history"][-1],
             peak_rss_mb=peak_rss_mb(),
         )
@@ -211,7 +221,9 @@ def bunny_points(out: Path, iters: int = 1500) -> dict:
     return res
 
 
-def seven_scenes(out: Path, voxel: float = 0.02, sdf_iters: int = 1000) -> dict:
+def seven_scenes(
+    out: Path, voxel: float = 0.02, sdf_iters: int = 1000, sdf_loss: str = "depth"
+) -> dict:
     root = SHARED / "rgbd_7scenes"
     frames = [read_rgbd(root / f"frame-{i:06d}") for i in range(200)]
     held = [f for i, f in enumerate(frames) if i % 10 == 0]
@@ -246,31 +258,37 @@ def seven_scenes(out: Path, voxel: float = 0.02, sdf_iters: int = 1000) -> dict:
             "time_s": (perf_ns() - t0) * 1e-9,
         }
     if sdf_iters:
-        res.update(seven_scenes_learned(out, fuse, held, lo, hi, sdf_iters))
+        res.update(seven_scenes_learned(out, fuse, held, lo, hi, sdf_iters, sdf_loss=sdf_loss))
     else:
         res["wavelet_sdf"] = res["sdf"] = "not run (--sdf-iters 0)"
     res.update(seven_scenes_pipeline(root, out))
     return res
 
 
-def seven_scenes_learned(out: Path, fuse, held, lo, hi, iters: int, scale: int = 4) -> dict:
+def seven_scenes_learned(
+    out: Path, fuse, held, lo, hi, iters: int, scale: int = 4, sdf_loss: str = "depth"
+) -> dict:
     """The triplane SDF (with and without the wavelet prior) on the 180 fused frames at 1/4
     resolution (160×120; `pipeline.sdf_mesh`: started inside out, a room seen from within),
     its mesh scored like the TSDF's: depth rendered at the 20 withheld poses (full
     resolution) against the real depth."""
-    from offline_geometry.pipeline import sdf_mesh
+    from offline_geometry.pipeline import sdf_loss_overrides, sdf_mesh
 
     H, W = fuse[0].depth_m.shape
     res = {}
     for key, use_w in (("wavelet_sdf", True), ("sdf", False)):
         t0 = perf_ns()
-        mesh, info = sdf_mesh(fuse, [f.pose for f in fuse], lo, hi, use_w, iters, scale)
+        mesh, info = sdf_mesh(
+            fuse, [f.pose for f in fuse], lo, hi, use_w, iters, scale, True,
+            sdf_loss_overrides(sdf_loss),
+        )  # fmt: skip
         res[key] = {
             **withheld_depth(mesh, held, held[0].K, (H, W)),
             "mesh": write_mesh(mesh, out / f"7scenes_{key}.ply"),
             "time_s": (perf_ns() - t0) * 1e-9,
             "fit_s": info["fit_s"],
             "iters": iters,
+            "sdf_loss": sdf_loss,
             "views": len(fuse),
             "resolution": info["resolution"],
             "final": info["history"][-1],
@@ -378,20 +396,34 @@ def _mesh_line(head: str, ours: dict, peer_name: str, peer: dict | None) -> str:
 
 def print_summary(res: dict) -> None:
     """The benchmark's figures, one line per comparison, each with its ratio to the peer."""
-    b = res["bunny_views"]
+    for part in PARTS:
+        if not isinstance(res.get(part), dict):
+            print(f"{part}: {res.get(part)}")
+    if isinstance(res.get("bunny_views"), dict):
+        _print_bunny_views(res["bunny_views"])
+    if isinstance(res.get("bunny_points"), dict):
+        bp = res["bunny_points"]
+        print(_mesh_line(f"bunny range scans ({bp['points']} points): ours SDF", bp,
+                         "Open3D Poisson", bp.get("open3d_poisson")))  # fmt: skip
+    if isinstance(res.get("7scenes"), dict):
+        _print_seven_scenes(res["7scenes"])
+
+
+def _print_bunny_views(b: dict) -> None:
     print(_mesh_line(f"bunny ({b['views']} views, {b['resolution']}): ours TSDF", b["tsdf"],
                      "Open3D", b.get("open3d_tsdf")))  # fmt: skip
     for key in ("wavelet_sdf", "sdf"):
         m = b[key]
         print(
-            f"bunny views, {key}: chamfer {m['chamfer']:.5f} f1 {m['f1']:.3f} ({m['time_s']:.0f} s)"
-            f" | ratio to our TSDF {m['chamfer'] / b['tsdf']['chamfer']:.2f} (goal for wavelet_sdf"
-            " <= 0.8, and below sdf)"
+            f"bunny views, {key} ({m['sdf_loss']} loss, {m['iters']} steps): chamfer"
+            f" {m['chamfer']:.5f} f1 {m['f1']:.3f} ({m['time_s']:.0f} s) | ratio to our TSDF"
+            f" {m['chamfer'] / b['tsdf']['chamfer']:.2f} (goal for wavelet_sdf <= 0.8, and"
+            " below sdf)"
         )
-    bp = res["bunny_points"]
-    print(_mesh_line(f"bunny range scans ({bp['points']} points): ours SDF", bp,
-                     "Open3D Poisson", bp.get("open3d_poisson")))  # fmt: skip
-    s, t = res["7scenes"], res["7scenes"]["tsdf"]
+
+
+def _print_seven_scenes(s: dict) -> None:
+    t = s["tsdf"]
     line = (
         f"7-Scenes withheld depth error (median): ours TSDF {t['depth_err_median_m'] * 100:.2f} cm"
     )
@@ -406,7 +438,8 @@ def print_summary(res: dict) -> None:
         if isinstance(m, dict):
             print(
                 f"7-Scenes withheld depth error (median), {key} ({m['resolution']},"
-                f" {m['iters']} steps): {m['depth_err_median_m'] * 100:.2f} cm"
+                f" {m['sdf_loss']} loss, {m['iters']} steps):"
+                f" {m['depth_err_median_m'] * 100:.2f} cm"
                 f" ({m['time_s']:.0f} s) | ratio to our TSDF"
                 f" {m['depth_err_median_m'] / t['depth_err_median_m']:.1f}"
             )
@@ -423,21 +456,41 @@ def print_summary(res: dict) -> None:
     print(line)
 
 
+PARTS = ("bunny_views", "bunny_points", "7scenes")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m offline_geometry bench-recon")
     ap.add_argument("--out", default="runs/bench_recon")
     ap.add_argument("--views", type=int, default=24, help="rendered bunny views")
     ap.add_argument("--points-iters", type=int, default=1500, help="point-path SDF steps")
     ap.add_argument("--sdf-iters", type=int, default=1000, help="triplane SDF steps per method")
+    ap.add_argument(
+        "--sdf-loss",
+        choices=("depth", "photometric"),
+        default="depth",
+        help="depth: the views' depth in the triplane SDF's loss; photometric: the thesis's",
+    )
+    ap.add_argument(
+        "--parts",
+        default="bunny_views,bunny_points,7scenes",
+        help="comma-separated parts to run (the others are reported as not run)",
+    )
     ap.add_argument("--json", help="also write the results to this file")
     a = ap.parse_args(argv)
+    parts = set(a.parts.split(","))
+    if parts - set(PARTS):
+        ap.error(f"unknown parts {sorted(parts - set(PARTS))}; known: {', '.join(PARTS)}")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    res = {
-        "bunny_views": bunny_views(out, a.views, sdf_iters=a.sdf_iters),
-        "bunny_points": bunny_points(out, a.points_iters),
-        "7scenes": seven_scenes(out, sdf_iters=a.sdf_iters),
+    run = {
+        "bunny_views": lambda: bunny_views(
+            out, a.views, sdf_iters=a.sdf_iters, sdf_loss=a.sdf_loss
+        ),
+        "bunny_points": lambda: bunny_points(out, a.points_iters),
+        "7scenes": lambda: seven_scenes(out, sdf_iters=a.sdf_iters, sdf_loss=a.sdf_loss),
     }
+    res = {k: run[k]() if k in parts else "not run (--parts)" for k in PARTS}
     text = json.dumps(res, indent=1, default=float)
     if a.json:
         Path(a.json).write_text(text)

@@ -69,6 +69,7 @@ class TriplaneSDFConfig:
     # a scene seen from inside (a room): start from the inside of the sphere, f = r0 − ‖x‖,
     # so the cameras sit in free space (MonoSDF's inverted initialisation for indoor scenes)
     inside_out: bool = False
+    init_centre: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the start sphere's centre
     background: float = 0.0
     # Depth supervision (a departure from the thesis's photometric + Eikonal loss; see the
     # module docstring): L1 of the rendered depth against the views' depth, |f| at the
@@ -155,7 +156,7 @@ class TriplaneSDF(nn.Module):
 
     def sdf(self, q: torch.Tensor, planes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         hfeat = self.sdf_net(torch.cat([sample_planes(planes, q), q], 1))
-        base = q.norm(dim=1) - self.cfg.r0
+        base = (q - q.new_tensor(self.cfg.init_centre)).norm(dim=1) - self.cfg.r0
         f = (-base if self.cfg.inside_out else base) + self.sdf_out(hfeat)[:, 0]
         return f, hfeat
 

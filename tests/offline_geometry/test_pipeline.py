@@ -88,6 +88,30 @@ def test_the_pipeline_can_fit_the_triplane_sdf_instead_of_fusing(tmp_path):
     assert rep["stages"]["mesh"]["triangles"] > 0 and (tmp_path / "out" / "mesh.ply").exists()
 
 
+def test_the_sdf_starts_with_every_camera_in_free_space():
+    """A room: the box is fitted to what the depth saw, so the cameras sit at its edge (as
+    7-Scenes', up to 1.3 half-sizes from its centre); the inside-out start sphere is
+    centred on them and holds each with a margin (f > 0). An object seen from around it:
+    the usual sphere at the box's centre."""
+    from offline_geometry.pipeline import start_sphere
+    from offline_geometry.reconstruction.triplane_sdf import SceneBox
+
+    box = SceneBox(np.zeros(3), 2.0)
+    rng = np.random.default_rng(0)
+    room = [make_T(np.eye(3), np.array([0.0, 0.3, -2.2]) + rng.normal(0, 0.3, 3)) for _ in range(9)]
+    s = start_sphere(room, box)
+    cams = np.array([T[:3, 3] for T in room]) / box.half
+    f = s["r0"] - np.linalg.norm(cams - np.array(s["init_centre"]), axis=1)
+    assert s["inside_out"] and (f >= 0.3 - 1e-9).all()
+    assert np.linalg.norm(cams, axis=1).max() > 0.9  # the old sphere (r0 0.9 at 0) missed them
+    around = [make_T(np.eye(3), 3.0 * np.array([np.cos(a), 0.0, np.sin(a)])) for a in range(6)]
+    assert start_sphere(around, box) == {
+        "inside_out": False,
+        "r0": 0.5,
+        "init_centre": (0.0, 0.0, 0.0),
+    }
+
+
 def test_bad_pipeline_input_is_refused_with_a_reason(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(GeometryInputError, match="no \\*.depth.png"):
@@ -106,6 +130,8 @@ def test_bad_pipeline_input_is_refused_with_a_reason(tmp_path):
     with pytest.raises(ReconstructionError, match="no valid depth"):
         run_pipeline(tmp_path / "nopose", tmp_path / "o4", PipelineConfig(poses="estimate"),
                      progress=False)  # fmt: skip
+    with pytest.raises(ValueError, match="sdf loss must be depth or photometric"):
+        run_pipeline(tmp_path / "bad", tmp_path / "o7", PipelineConfig(sdf_loss="rgb"))
     with pytest.raises(ValueError, match="method must be"):
         run_pipeline(tmp_path / "bad", tmp_path / "o6", PipelineConfig(method="poisson"))
     with pytest.raises(ValueError, match="poses must be"):
