@@ -212,13 +212,13 @@ def sdf_loss_overrides(loss: str) -> dict:
 
 def start_sphere(poses, box) -> dict:
     """The sphere an SDF of posed frames starts from (TriplaneSDFConfig fields, normalised
-    units). Cameras inside the box (a room seen from within): inside out, centred on the
-    cameras' mean and 0.3 wider than the farthest of them, so every camera starts in free
-    space (f > 0). The box is fitted to what the depth saw, so the cameras sit near its
-    edge, not at its centre: with the sphere at the box's centre, 7-Scenes' cameras started
-    inside the solid and the fit kept a false wall in front of them. Cameras all around
-    the box, each beyond its inscribed sphere (an object seen from around it): radius 0.5
-    at the centre, outside in."""
+    units). Cameras all around the box, each beyond its inscribed sphere (an object seen
+    from around it): radius 0.5 at the centre, outside in. Otherwise a room seen from
+    within: inside out, centred on the cameras' mean and 0.3 wider than the farthest of
+    them, so every camera starts in free space (f > 0). The box is fitted to what the depth
+    saw, so a room's cameras sit near its edge or beyond, not at its centre: with the
+    sphere at the box's centre, 7-Scenes' cameras started inside the solid and the fit
+    kept a false wall in front of them."""
     cams = np.array([(np.asarray(T)[:3, 3] - box.centre) / box.half for T in poses])
     dist = np.linalg.norm(cams, axis=1)
     if dist.min() > 1.0 and np.linalg.norm(cams.mean(0)) < 0.5 * dist.mean():

@@ -72,10 +72,10 @@ class TriplaneSDFConfig:
     init_centre: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the start sphere's centre
     background: float = 0.0
     # Depth supervision (a departure from the thesis's photometric + Eikonal loss; see the
-    # module docstring): L1 of the rendered depth against the views' depth, |f| at the
-    # back-projected depth points, and, where `lam_mask` > 0, zero opacity on the rays
-    # whose depth is 0 (an empty background, as in rendered views; leave it 0 for a
-    # sensor's holes).
+    # module docstring): `lam_depth` × L1 of the rendered depth against the views' depth;
+    # `lam_surface` × IGR's |f| + (1 − cos(∇f, n)) at the back-projected depth points
+    # (plus the Eikonal term near them); `lam_mask` × zero opacity on the rays whose depth
+    # is 0 (an empty background, as in rendered views; leave it 0 for a sensor's holes).
     lam_depth: float = 0.0
     lam_surface: float = 0.0
     lam_mask: float = 0.0
