@@ -387,7 +387,7 @@ def fit_views(
                 }
             )
             if progress:
-                it.set_postfix(psnr=f"{psnr:.1f}", s=f"{float(model.s):.0f}")
+                it.set_postfix(psnr=f"{psnr:.1f}", s=f"{float(model.s.detach()):.0f}")
     model.eval()
     return model, {"history": history, "fit_s": (perf_ns() - t0) * 1e-9, "config": asdict(cfg)}
 
