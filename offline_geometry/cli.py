@@ -324,6 +324,8 @@ def cmd_pipeline(a: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from offline_geometry.pipeline import add_sdf_loss_argument
+
     p = argparse.ArgumentParser(prog="python -m offline_geometry")
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("register", help="register SRC onto TGT")
@@ -355,13 +357,8 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--voxel", type=float, default=0.02, help="TSDF voxel (m)")
     rc.add_argument("--every", type=int, default=1, help="use every K-th frame")
     rc.add_argument("--iters", type=int, default=1000, help="SDF fitting steps (sdf methods)")
-    rc.add_argument("--scale", type=int, default=4, help="SDF fits the frames at 1/SCALE")
-    rc.add_argument(
-        "--sdf-loss",
-        choices=("depth", "photometric"),
-        default="depth",
-        help="depth: the frames' depth in the SDF loss; photometric: the thesis's",
-    )
+    rc.add_argument("--scale", type=int, default=1, help="SDF fits the frames at 1/SCALE")
+    add_sdf_loss_argument(rc)
     rc.add_argument("--json", action="store_true", help="one JSON line")
     rc.set_defaults(func=cmd_reconstruct)
     rp = sub.add_parser("reconstruct-points", help="a mesh from an oriented point cloud")
@@ -378,12 +375,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--poses", choices=("files", "estimate"), default="files")
     pl.add_argument("--method", choices=("tsdf", "sdf", "wavelet-sdf"), default="tsdf")
     pl.add_argument("--iters", type=int, default=1000, help="SDF fitting steps (sdf methods)")
-    pl.add_argument(
-        "--sdf-loss",
-        choices=("depth", "photometric"),
-        default="depth",
-        help="depth: the frames' depth in the SDF loss; photometric: the thesis's",
-    )
+    add_sdf_loss_argument(pl)
     pl.add_argument("--voxel", type=float, default=0.02, help="TSDF voxel (m)")
     pl.add_argument("--every", type=int, default=1, help="use every K-th frame")
     pl.add_argument("--holdout-every", type=int, default=0, help="withhold every K-th frame")

@@ -200,14 +200,27 @@ def write_trajectory(poses: list[np.ndarray], indices: list[int], path: Path) ->
     return str(path)
 
 
+SDF_LOSSES = ("depth", "photometric")
+
+
 def sdf_loss_overrides(loss: str) -> dict:
     """TriplaneSDFConfig fields of a named SDF loss: "depth" (the views' depth in the loss,
     DEPTH_SUPERVISED) or "photometric" (the thesis's photometric + Eikonal only)."""
     from offline_geometry.reconstruction.triplane_sdf import DEPTH_SUPERVISED
 
-    if loss not in ("depth", "photometric"):
+    if loss not in SDF_LOSSES:
         raise ValueError(f"sdf loss must be depth or photometric, not {loss!r}")
     return dict(DEPTH_SUPERVISED) if loss == "depth" else {}
+
+
+def add_sdf_loss_argument(parser) -> None:
+    """`--sdf-loss depth|photometric` on an argparse parser (the CLIs and bench-recon)."""
+    parser.add_argument(
+        "--sdf-loss",
+        choices=SDF_LOSSES,
+        default="depth",
+        help="depth: the frames' depth in the triplane SDF's loss; photometric: the thesis's",
+    )
 
 
 def start_sphere(poses, box) -> dict:
@@ -254,6 +267,11 @@ def sdf_mesh(
 
     H, W = frames[0].depth_m.shape
     hw = (H // scale, W // scale)
+    if use_wavelet and (hw[0] % 8 or hw[1] % 8):
+        raise ReconstructionError(
+            f"the wavelet prior needs the fitted frames' size to divide by 8: {W}×{H} at"
+            f" 1/{scale} is {hw[1]}×{hw[0]} (choose another scale)"
+        )
     Ks = []
     for f in frames:
         k = f.K.copy()

@@ -35,7 +35,7 @@ import numpy as np
 from firmware_app.clock import perf_ns
 from offline_geometry.common.io import read_obj, read_rgbd
 from offline_geometry.common.metrics import sample_surface, surface_metrics
-from offline_geometry.pipeline import list_frames, peak_rss_mb
+from offline_geometry.pipeline import add_sdf_loss_argument, list_frames, peak_rss_mb
 from offline_geometry.reconstruction.render import render_depth, sphere_poses
 from offline_geometry.reconstruction.tsdf import Mesh, TSDFVolume, frustum_bounds, write_mesh
 
@@ -465,12 +465,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--views", type=int, default=24, help="rendered bunny views")
     ap.add_argument("--points-iters", type=int, default=1500, help="point-path SDF steps")
     ap.add_argument("--sdf-iters", type=int, default=1000, help="triplane SDF steps per method")
-    ap.add_argument(
-        "--sdf-loss",
-        choices=("depth", "photometric"),
-        default="depth",
-        help="depth: the views' depth in the triplane SDF's loss; photometric: the thesis's",
-    )
+    add_sdf_loss_argument(ap)
     ap.add_argument(
         "--parts",
         default="bunny_views,bunny_points,7scenes",

@@ -174,6 +174,12 @@ def test_cli_reconstruct_tsdf_and_its_errors(tmp_path, capsys):
                 "--iters", "3", "--json"]  # fmt: skip
         assert main(args) == 0 and out.exists()
         assert json.loads(capsys.readouterr().out)["triangles"] > 100
+    args = ["reconstruct", str(tmp_path / "views"), "--method", "wavelet-sdf", "--scale", "3",
+            "--out", str(tmp_path / "w.ply"), "--iters", "3"]  # fmt: skip
+    assert main(args) == 2
+    assert (
+        "the wavelet prior needs the fitted frames' size to divide by 8" in capsys.readouterr().err
+    )
 
 
 def test_obj_reader(tmp_path):
