@@ -336,7 +336,9 @@ def fit_views(
     use_depth = bool(cfg.lam_depth or cfg.lam_surface or cfg.lam_mask)
     if use_depth and (depths is None or len(depths) != len(images)):
         raise ValueError("depth supervision needs one depth map per view")
-    surf = None
+    surf, flat_depths = None, None
+    if use_depth:
+        flat_depths = [np.asarray(D, np.float64).reshape(-1) for D in depths]
     if cfg.lam_surface:
         surf = oriented_depth_points(depths, Ks, poses, box, cfg.surface_max_points, rng)
     model = TriplaneSDF(cfg, wave_planes)
@@ -367,7 +369,7 @@ def fit_views(
         loss = l_rgb + cfg.lam_eikonal * eik
         terms = {}
         if use_depth:
-            z = np.asarray(depths[v], np.float64).reshape(-1)[pix]
+            z = flat_depths[v][pix]
             rl = ray_lengths(Ks[v], hw, pix)
             l_d, terms = depth_terms(model, planes, depth_r, acc, z, rl, surf, box, cfg, gen)
             loss = loss + l_d
