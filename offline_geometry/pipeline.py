@@ -203,14 +203,18 @@ def write_trajectory(poses: list[np.ndarray], indices: list[int], path: Path) ->
 SDF_LOSSES = ("depth", "photometric")
 
 
-def sdf_loss_overrides(loss: str) -> dict:
+def sdf_loss_overrides(loss: str, empty_background: bool = False) -> dict:
     """TriplaneSDFConfig fields of a named SDF loss: "depth" (the views' depth in the loss,
-    DEPTH_SUPERVISED) or "photometric" (the thesis's photometric + Eikonal only)."""
+    DEPTH_SUPERVISED) or "photometric" (the thesis's photometric + Eikonal only). With
+    `empty_background` (rendered views, where depth 0 is empty space, not a sensor's
+    hole) the depth loss also asks for zero opacity on those rays."""
     from offline_geometry.reconstruction.triplane_sdf import DEPTH_SUPERVISED
 
     if loss not in SDF_LOSSES:
         raise ValueError(f"sdf loss must be depth or photometric, not {loss!r}")
-    return dict(DEPTH_SUPERVISED) if loss == "depth" else {}
+    if loss == "photometric":
+        return {}
+    return {**DEPTH_SUPERVISED, **({"lam_mask": 0.5} if empty_background else {})}
 
 
 def add_sdf_loss_argument(parser) -> None:

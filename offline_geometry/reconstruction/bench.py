@@ -142,9 +142,7 @@ def learned_views(
     box = SceneBox(centre, float(np.ptp(gt_v, 0).max()) / 2 / 0.8)
     res = {}
     for key, use_w in (("wavelet_sdf", True), ("sdf", False)):
-        loss = sdf_loss_overrides(sdf_loss)
-        if loss:
-            loss["lam_mask"] = 0.5  # rendered views: depth 0 is empty space, not a hole
+        loss = sdf_loss_overrides(sdf_loss, empty_background=True)
         cfg = TriplaneSDFConfig(iters=iters, use_wavelet=use_w, **loss)
         t0 = perf_ns()
         mesh, info = reconstruct_views(V, box, cfg, progress=True)
