@@ -50,6 +50,16 @@ def mesh_scores(mesh: Mesh, gt_v, gt_f, tau: float, n: int = 200_000) -> dict:
     return surface_metrics(p, g, tau, pred_normals=pn, gt_normals=gn)
 
 
+def sampling_floor(gt_v, gt_f, n: int = 200_000) -> float:
+    """The Chamfer a perfect mesh scores: two independent n-sample sets of the ground truth
+    against each other (the nearest-sample distance never reaches 0; ≈ 0.27 mm on the
+    bunny at 200k samples). Read every Chamfer here against it."""
+    rng = np.random.default_rng(1)
+    p, _ = sample_surface(gt_v, gt_f, n, rng)
+    g, _ = sample_surface(gt_v, gt_f, n, rng)
+    return float(surface_metrics(p, g, 1.0)["chamfer"])
+
+
 def open3d_tsdf(depths, poses, K, voxel: float, trunc: float, hw) -> Mesh | None:
     try:
         import open3d as o3d
@@ -65,7 +75,13 @@ def open3d_tsdf(depths, poses, K, voxel: float, trunc: float, hw) -> Mesh | None
         block_resolution=16,
         block_count=100_000,
     )
-    intr = o3c.Tensor(K, o3c.Dtype.Float64)
+    # Open3D's integration reads the pixel floor(u) (a cast), ours and OpenCV's convention the
+    # nearest, rint(u): half a pixel apart. The peer gets cx, cy + ½ so that both read the
+    # same pixel (without it the exact rendered bunny costs it ~0.2 mm of Chamfer).
+    Kp = np.array(K, dtype=np.float64)
+    Kp[0, 2] += 0.5
+    Kp[1, 2] += 0.5
+    intr = o3c.Tensor(Kp, o3c.Dtype.Float64)
     mult = trunc / voxel  # Open3D takes the truncation in voxels
     grey = o3d.t.geometry.Image(o3c.Tensor(np.full((h, w, 3), 0.5, np.float32)))
     for d, T in zip(depths, poses):
@@ -100,6 +116,7 @@ def bunny_views(
         "tau": tau,
         "units": "metres (the mesh's units)",
         "render_s": t_render,
+        "chamfer_floor": sampling_floor(gt_v, gt_f),
     }
     t0 = perf_ns()
     lo, hi = frustum_bounds(depths, poses, K, 4 * voxel)
@@ -410,6 +427,9 @@ def print_summary(res: dict) -> None:
 def _print_bunny_views(b: dict) -> None:
     print(_mesh_line(f"bunny ({b['views']} views, {b['resolution']}): ours TSDF", b["tsdf"],
                      "Open3D", b.get("open3d_tsdf")))  # fmt: skip
+    if "chamfer_floor" in b:
+        print(f"bunny views: a perfect mesh scores chamfer {b['chamfer_floor']:.5f} (the"
+              " sampling floor of the metric)")  # fmt: skip
     for key in ("wavelet_sdf", "sdf"):
         m = b[key]
         print(

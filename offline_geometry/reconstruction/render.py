@@ -26,8 +26,10 @@ def _raster(vertices, faces, K, pose, hw, near, tile):
     keep = np.flatnonzero((z[f] > near).all(1))
     f = f[keep]
     zc = np.maximum(z, near)
-    u = v[:, 0] * K[0, 0] / zc + K[0, 2] - 0.5  # pixel centres at integers
-    vv = v[:, 1] * K[1, 1] / zc + K[1, 2] - 0.5
+    # OpenCV's pixel convention, as `common.io.backproject` and the datasets: the centre
+    # of pixel (u, v) is at integer (u, v)
+    u = v[:, 0] * K[0, 0] / zc + K[0, 2]
+    vv = v[:, 1] * K[1, 1] / zc + K[1, 2]
     P = np.stack([u[f], vv[f]], -1)  # F×3×2
     Z = z[f]  # F×3
     lo = np.floor(P.min(1)).astype(np.int64) + 1

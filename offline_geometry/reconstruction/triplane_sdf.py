@@ -240,11 +240,12 @@ class SceneBox:
 
 def rays_of(K: np.ndarray, pose: np.ndarray, hw, box: SceneBox, pix: np.ndarray | None = None):
     """Normalised origins and unit directions of pixel-centre rays (all, or the flat indices
-    `pix`)."""
+    `pix`); OpenCV's convention (pixel (u, v)'s centre at integer (u, v)), as
+    `common.io.backproject`."""
     h, w = hw
     if pix is None:
         pix = np.arange(h * w)
-    u, v = pix % w + 0.5, pix // w + 0.5
+    u, v = pix % w, pix // w
     dc = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], 1)
     dw = dc @ pose[:3, :3].T
     dw /= np.linalg.norm(dw, axis=1, keepdims=True)
@@ -255,7 +256,7 @@ def rays_of(K: np.ndarray, pose: np.ndarray, hw, box: SceneBox, pix: np.ndarray 
 def ray_lengths(K: np.ndarray, hw, pix: np.ndarray) -> np.ndarray:
     """Distance along each pixel's ray per unit of depth (z): ‖K⁻¹·(u, v, 1)‖."""
     w = hw[1]
-    u, v = pix % w + 0.5, pix // w + 0.5
+    u, v = pix % w, pix // w
     return np.sqrt(((u - K[0, 2]) / K[0, 0]) ** 2 + ((v - K[1, 2]) / K[1, 1]) ** 2 + 1.0)
 
 

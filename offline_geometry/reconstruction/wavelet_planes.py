@@ -38,7 +38,8 @@ def block_points(depth_m: np.ndarray, K: np.ndarray, pose: np.ndarray, stride: i
     n = (blocks > 0).sum((1, 3))
     z = np.where(n > 0, blocks.sum((1, 3)) / np.maximum(n, 1), 0.0)
     v, u = np.mgrid[0:h, 0:w]
-    px, py = u * stride + stride / 2, v * stride + stride / 2  # continuous pixel coordinates
+    # the block's centre in OpenCV's pixel convention (pixel i's centre at integer i)
+    px, py = u * stride + (stride - 1) / 2, v * stride + (stride - 1) / 2
     ray_c = np.stack([(px - K[0, 2]) / K[0, 0], (py - K[1, 2]) / K[1, 1], np.ones_like(px)], -1)
     R, t = pose[:3, :3], pose[:3, 3]
     pts = (ray_c * z[..., None]) @ R.T + t

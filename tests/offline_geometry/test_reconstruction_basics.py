@@ -46,6 +46,18 @@ def test_surface_metrics_identity_and_offset():
         surface_metrics(np.zeros((0, 3)), g, 0.01)
 
 
+def test_the_sampling_floor_is_what_a_perfect_mesh_scores_and_shrinks_with_samples():
+    from offline_geometry.reconstruction.bench import sampling_floor
+
+    coarse, fine = (
+        sampling_floor(SQUARE_V, SQUARE_F, 10_000),
+        sampling_floor(SQUARE_V, SQUARE_F, 40_000),
+    )
+    # the mean nearest-neighbour distance of uniform samples: about 1 / (2·sqrt(n / area))
+    assert coarse == pytest.approx(0.5 / np.sqrt(10_000), rel=0.15)
+    assert coarse / fine == pytest.approx(2.0, rel=0.15)
+
+
 def _sphere_depth(T, K, hw, centre, r):
     """Exact ray-cast depth of a sphere seen from camera-to-world pose T."""
     h, w = hw
@@ -135,6 +147,37 @@ def test_mesh_depth_rendering_matches_ray_casting():
     assert (d[ref == 0] == 0).mean() > 0.99
 
 
+def test_rendering_backprojection_and_rays_share_one_pixel_convention():
+    """OpenCV's: the centre of pixel (u, v) is at integer (u, v), on the ray
+    ((u − cx)/fx, (v − cy)/fy, 1). A rendered plane's depth back-projects onto the plane,
+    and the SDF's pixel rays run through the back-projected points."""
+    from offline_geometry.common.io import backproject
+    from offline_geometry.reconstruction.render import render_depth
+    from offline_geometry.reconstruction.triplane_sdf import SceneBox, ray_lengths, rays_of
+
+    # a plane tilted about both image axes, 1.5 m in front of the camera
+    n = np.array([0.3, -0.4, -1.0])
+    n /= np.linalg.norm(n)
+    c = np.array([0.0, 0.0, 1.5])
+    a = np.cross(n, [1.0, 0, 0])
+    a /= np.linalg.norm(a)
+    b = np.cross(n, a)
+    V = np.array([c + (sa * a + sb * b) for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+    F = np.array([[0, 1, 2], [0, 2, 3]])
+    K = np.array([[50.0, 0, 20.0], [0, 60.0, 15.0], [0, 0, 1]])
+    hw = (30, 40)
+    d = render_depth(V, F, K, np.eye(4), hw)
+    assert (d > 0).all()
+    P = backproject(d, K).reshape(-1, 3)
+    assert np.abs((P - c) @ n).max() < 1e-6  # every back-projected pixel lies on the plane
+    box = SceneBox(np.zeros(3), 1.0)
+    o, r = rays_of(K, np.eye(4), hw, box)
+    along = (P / np.linalg.norm(P, axis=1, keepdims=True)) * r.numpy()
+    assert np.allclose(along.sum(1), 1.0, atol=1e-6) and o.abs().max() == 0
+    pix = np.arange(hw[0] * hw[1])
+    assert np.allclose(d.reshape(-1) * ray_lengths(K, hw, pix), np.linalg.norm(P, axis=1))
+
+
 def _write_views(folder, n=6, blank=False):
     import cv2
 
@@ -214,7 +257,8 @@ def test_colour_rendering_takes_the_nearest_surface_and_interpolates_vertex_colo
     assert np.array_equal(d, render_depth(v, f, K, T, (64, 64)))
     assert d[32, 32] == pytest.approx(1.0) and np.allclose(c[32, 32], 0.5)  # the near one
     assert np.allclose(c[63, 63], 0.25) and d[63, 63] == 0  # nothing there: background
-    # pixel (row 2, col 7) sees world (-0.49, -0.59, 2) on the far triangle: barycentric
-    # weights R 0.6425, G 0.1525, B 0.205 (fronto-parallel, so affine = perspective-correct)
+    # pixel (row 2, col 7) sees world (-0.5, -0.6, 2) on the far triangle (OpenCV's pixel
+    # centres): barycentric weights R 0.65, G 0.15, B 0.2 (fronto-parallel, so affine =
+    # perspective-correct)
     assert d[2, 7] == pytest.approx(2.0)
-    assert np.allclose(c[2, 7], [0.6425, 0.1525, 0.205], atol=1e-3)
+    assert np.allclose(c[2, 7], [0.65, 0.15, 0.2], atol=1e-3)

@@ -32,6 +32,11 @@ def test_block_points_land_on_the_floor():
     assert np.allclose(pts[..., 2], 0.0, atol=1e-9)
     assert np.allclose(np.linalg.norm(dirs, axis=-1), 1.0)
     assert pts[0, 0, 0] < 0 < pts[0, -1, 0]  # image u grows with world x
+    # each block's point is the centroid of its pixels' back-projections (one pixel convention)
+    from offline_geometry.common.io import backproject
+
+    P = backproject(D, K) @ T[:3, :3].T + T[:3, 3]
+    assert np.allclose(pts[1, 2], P[8:16, 16:24].reshape(-1, 3).mean(0), atol=1e-9)
 
 
 def test_features_land_where_the_block_sees_and_read_back():
