@@ -24,10 +24,12 @@ weights at a fixed sharper s, merged and sorted. Loss: photometric L2 + λ·Eiko
 
 Depth supervision (`DEPTH_SUPERVISED`, a departure from the thesis's loss, which is
 photometric + Eikonal only): the views' depth maps, which the wavelet prior already reads,
-also enter the loss as L1 on the rendered depth, IGR's surface terms (|f| and normal
-alignment, `points_sdf.igr_terms`) at the back-projected depth points with their Sobel
-normals, Eikonal near them, and, for rendered views with an empty background, zero
-opacity where the depth is 0.
+also enter the loss as IGR's surface terms (|f| and normal alignment,
+`points_sdf.igr_terms`) at the back-projected depth points with their Sobel normals,
+Eikonal near them, a free-space term (no solid, f ≥ 0, at the ray samples in front of the
+views' depth), and, for rendered views with an empty background, zero opacity where the
+depth is 0. An L1 on the rendered depth is available (`lam_depth`) but off in the preset:
+it biases the surface (see DEPTH_SUPERVISED).
 The photometric-only fit needs two orders of magnitude more steps than this CPU gives
 (README, issue 10); with depth the surface is where the data put it within a few
 hundred steps. Both losses stay available (all depth weights 0: the thesis's).
@@ -79,6 +81,12 @@ class TriplaneSDFConfig:
     lam_depth: float = 0.0
     lam_surface: float = 0.0
     lam_mask: float = 0.0
+    # `lam_free` × mean relu(−f) at the ray samples more than `free_margin` (normalised units)
+    # in front of the views' depth: the space a camera saw through holds no solid. Unlike
+    # the rendered-depth L1 it does not pull the surface (NeuS's expected depth is biased
+    # at finite sharpness, most at oblique incidence), it only carves free space.
+    lam_free: float = 0.0
+    free_margin: float = 0.02
     surface_batch: int = 2048  # depth points per step for the surface terms
     surface_sigma: float = 0.02  # near-surface Eikonal samples (normalised units)
     surface_max_points: int = 200_000
@@ -91,7 +99,11 @@ class TriplaneSDFConfig:
 # budgets and a GPU's iteration count). The default above is sized for a 2-core CPU.
 THESIS_SCALE = dict(rays=1024, n_samples=64, n_importance=64, iters=100_000, hidden=256)
 # The depth-supervised fit: the same model and renderer, with the views' depth in the loss.
-DEPTH_SUPERVISED = dict(lam_depth=0.5, lam_surface=1.0)
+# The rendered-depth L1 (lam_depth) is left out: NeuS's expected depth is biased at finite
+# sharpness and pulled the bunny's surface ~0.5 mm off (1000 steps: Chamfer 0.81 mm with
+# lam_depth 0.5, 0.32 mm with the free-space term instead; 7-Scenes withheld depth 1.00 cm
+# with it, 1.07 cm without; README, issue 10).
+DEPTH_SUPERVISED = dict(lam_surface=1.0, lam_free=10.0)
 
 
 class UNet2D(nn.Module):
@@ -185,9 +197,12 @@ def _weights(alpha: torch.Tensor) -> torch.Tensor:
     return alpha * T
 
 
-def render_rays(model: TriplaneSDF, o: torch.Tensor, d: torch.Tensor, planes, gen, train=True):
+def render_rays(
+    model: TriplaneSDF, o: torch.Tensor, d: torch.Tensor, planes, gen, train=True, samples=None
+):
     """Colour (N, 3), accumulated opacity (N,), Eikonal term, and the expected depth of
-    rays (o, d) in normalised units."""
+    rays (o, d) in normalised units. A dict `samples` receives the samples' ray distances
+    "t" and SDF values "f" (both (N, M))."""
     cfg = model.cfg
     near, far = ray_box(o, d)
     hit = far > near + 1e-4
@@ -217,6 +232,8 @@ def render_rays(model: TriplaneSDF, o: torch.Tensor, d: torch.Tensor, planes, ge
         (grad,) = torch.autograd.grad(f.sum(), p, create_graph=train)
     if not train:
         f, hfeat = f.detach(), hfeat.detach()
+    if samples is not None:
+        samples.update(t=t, f=f.view(N, M))
     normal = grad / grad.norm(dim=1, keepdim=True).clamp_min(1e-6)
     dirs = d[:, None].expand(N, M, 3).reshape(-1, 3)
     rgb = torch.sigmoid(model.color(torch.cat([hfeat, normal, dirs], 1))).view(N, M, 3)
@@ -283,10 +300,11 @@ def oriented_depth_points(depths, Ks, poses, box: SceneBox, max_points: int, rng
     return torch.from_numpy(p.astype(np.float32)), torch.from_numpy(n.astype(np.float32))
 
 
-def depth_terms(model, planes, depth_r, acc, z, ray_len, surf, box, cfg, gen):
+def depth_terms(model, planes, depth_r, acc, z, ray_len, surf, box, cfg, gen, samples=None):
     """The depth-supervision losses of one step (see TriplaneSDFConfig): z is the views'
     depth of the rendered pixels in world units (0 or non-finite: none); `surf` the
-    oriented depth points (positions, normals) to draw IGR's surface terms from."""
+    oriented depth points (positions, normals) to draw IGR's surface terms from; `samples`
+    the rays' sample distances and SDF values (`render_rays`) for the free-space term."""
     from offline_geometry.reconstruction.points_sdf import igr_terms
 
     z = np.where(np.isfinite(z), z, 0.0)
@@ -296,6 +314,9 @@ def depth_terms(model, planes, depth_r, acc, z, ray_len, surf, box, cfg, gen):
     terms = {"depth": zero, "surface": zero, "normal": zero, "mask": zero}
     if ok.any():
         terms["depth"] = (depth_r[ok] - t_true[ok]).abs().mean()
+        if cfg.lam_free and samples is not None:
+            front = ok[:, None] & (samples["t"] < (t_true - cfg.free_margin)[:, None])
+            terms["free"] = torch.relu(-samples["f"][front]).mean() if front.any() else zero
     if cfg.lam_surface:
         idx = torch.randint(0, len(surf[0]), (cfg.surface_batch,), generator=gen)
         x = surf[0][idx]
@@ -308,6 +329,8 @@ def depth_terms(model, planes, depth_r, acc, z, ray_len, surf, box, cfg, gen):
         a = acc[~ok].clamp(1e-4, 1 - 1e-4)
         terms["mask"] = -torch.log(1 - a).mean()
     loss = cfg.lam_depth * terms["depth"] + cfg.lam_mask * terms["mask"]
+    if "free" in terms:
+        loss = loss + cfg.lam_free * terms["free"]
     if cfg.lam_surface:
         loss = loss + cfg.lam_surface * (terms["surface"] + terms["normal"])
         loss = loss + cfg.lam_eikonal * terms["eikonal_near"]
@@ -334,7 +357,7 @@ def fit_views(
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    use_depth = bool(cfg.lam_depth or cfg.lam_surface or cfg.lam_mask)
+    use_depth = bool(cfg.lam_depth or cfg.lam_surface or cfg.lam_mask or cfg.lam_free)
     if use_depth and (depths is None or len(depths) != len(images)):
         raise ValueError("depth supervision needs one depth map per view")
     surf, flat_depths = None, None
@@ -365,14 +388,17 @@ def fit_views(
         pix = rng.choice(n_pix, cfg.rays, replace=False)
         o, d = rays_of(Ks[v], poses[v], hw, box, pix)
         planes = model.fused_planes()
-        c, acc, eik, depth_r = render_rays(model, o, d, planes, gen, train=True)
+        samples = {} if cfg.lam_free else None
+        c, acc, eik, depth_r = render_rays(model, o, d, planes, gen, True, samples)
         l_rgb = ((c - cols[v][pix]) ** 2).mean()
         loss = l_rgb + cfg.lam_eikonal * eik
         terms = {}
         if use_depth:
             z = flat_depths[v][pix]
             rl = ray_lengths(Ks[v], hw, pix)
-            l_d, terms = depth_terms(model, planes, depth_r, acc, z, rl, surf, box, cfg, gen)
+            l_d, terms = depth_terms(
+                model, planes, depth_r, acc, z, rl, surf, box, cfg, gen, samples
+            )  # fmt: skip
             loss = loss + l_d
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -153,6 +153,38 @@ def test_depth_supervision_pulls_the_surface_onto_the_depth_points():
         fit_views(imgs, [K] * 6, poses, box, cfg)
 
 
+def test_the_free_space_term_carves_only_what_the_camera_saw_through():
+    """The start SDF is the sphere ‖x‖ − 0.5; a ray along +z from (0, 0, −3) meets it at
+    t = 2.5. Depth that agrees leaves no solid in front of it (free term 0); depth that says
+    the camera saw through to t = 3.4 finds solid in front (free term > 0), and its
+    gradient pushes f up there."""
+    from offline_geometry.reconstruction.triplane_sdf import depth_terms
+
+    cfg = TriplaneSDFConfig(
+        use_wavelet=False, res=16, ch=8, unet_base=8, hidden=32, n_samples=64,
+        n_importance=0, lam_free=1.0,
+    )  # fmt: skip
+    m = TriplaneSDF(cfg)
+    o = torch.tensor([[0.0, 0.0, -3.0]]).repeat(4, 1)
+    d = torch.tensor([[0.0, 0.0, 1.0]]).repeat(4, 1)
+    gen = torch.Generator().manual_seed(0)
+    planes = m.fused_planes()
+    samples = {}
+    _, acc, _, depth = render_rays(m, o, d, planes, gen, True, samples)
+    assert samples["t"].shape == samples["f"].shape == (4, 64)
+    box = SceneBox(np.zeros(3), 1.0)
+    _, agree = depth_terms(
+        m, planes, depth, acc, np.full(4, 2.5), np.ones(4), None, box, cfg, gen, samples
+    )
+    loss, through = depth_terms(
+        m, planes, depth, acc, np.full(4, 3.4), np.ones(4), None, box, cfg, gen, samples
+    )
+    assert float(agree["free"]) == 0.0
+    assert float(through["free"]) > 0.1  # f down to −0.5 inside
+    through["free"].backward()
+    assert m.sdf_out.bias.grad is not None and float(m.sdf_out.bias.grad) < 0  # raise f
+
+
 def test_wavelet_mode_needs_planes_of_the_right_shape():
     with pytest.raises(ValueError, match="wave planes"):
         TriplaneSDF(TriplaneSDFConfig(use_wavelet=True))
