@@ -176,7 +176,7 @@ def test_the_free_space_term_carves_only_what_the_camera_saw_through():
     _, agree = depth_terms(
         m, planes, depth, acc, np.full(4, 2.5), np.ones(4), None, box, cfg, gen, samples
     )
-    loss, through = depth_terms(
+    _, through = depth_terms(
         m, planes, depth, acc, np.full(4, 3.4), np.ones(4), None, box, cfg, gen, samples
     )
     assert float(agree["free"]) == 0.0
