@@ -38,6 +38,10 @@ Departures, each for a stated reason:
   sum-modified-Laplacian, `focus_measure`), weighted by a learned temperature: with a
   learned scorer alone, 15 CPU minutes left the softmax nearly uniform (held-out RMSE
   0.55 m, flat in N); with it, the model starts as a soft-argmax depth from focus.
+  `prior="parabolic"` puts the classical argmax + parabolic depth (`parabolic_prior`, at
+  full resolution) under the residual instead: the untrained model is then the classical
+  method. Trained with the same budget it ended worse than its start on held-out stacks
+  (docs/focal_depth.md), so the shipped model keeps the soft prior.
 
 Ablations (`FocalModelConfig`): `multiscale=False` (one 3×3 convolution stem of the same
 width), `lstm=False` (each slice decoded alone and the depth maps averaged).
@@ -73,6 +77,10 @@ class FocalModelConfig:
     focus_embedding: bool = True
     focus_measure: bool = True  # the fine FocusPool also sees log sum-modified-Laplacian
     focus_window: int = 15  # its window (px at the input size), as the classical method's
+    # the depth the residual corrects: "soft" (the fine pool's soft-argmax, at H/2) or
+    # "parabolic" (the classical argmax + parabolic refinement of the same focus measure,
+    # at full resolution: the model starts as the classical method)
+    prior: str = "soft"
 
     def __post_init__(self) -> None:
         self.img_hw = tuple(int(v) for v in self.img_hw)
@@ -84,6 +92,8 @@ class FocalModelConfig:
             raise ValueError(f"hooks {self.hooks}: four encoder layers in 1..{self.depth}")
         if self.dim % self.heads:
             raise ValueError("dim must be divisible by heads")
+        if self.prior not in ("soft", "parabolic"):
+            raise ValueError(f"prior must be soft or parabolic, not {self.prior!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -368,9 +378,46 @@ class FocDepthFormer(nn.Module):
         fine, e = self.fine_pool(stem.view(b, n, c, sh, sw), dpt, energy)
         fine = self.fine_proj(torch.cat([fine, (e - DPT_MEAN) / DPT_SCALE], 1))
         residual = self.decoder([*skips, last], gh, gw, fine)
-        prior = F.interpolate(e, size=(h, w), mode="bilinear", align_corners=False)
+        if self.cfg.prior == "parabolic":
+            raw = (x_in * 0.25 + 0.45).view(b, n, 3, h, w)
+            prior = parabolic_prior(raw, dpt.view(b, n), self.cfg.focus_window)
+        else:
+            prior = F.interpolate(e, size=(h, w), mode="bilinear", align_corners=False)
         log_d = -torch.log(prior.clamp_min(1e-3)) + residual.clamp(-4, 4)
         return torch.exp(log_d)
+
+
+LUMA = (0.299, 0.587, 0.114)  # as classical.to_gray
+
+
+@torch.no_grad()
+def parabolic_prior(stack: torch.Tensor, dioptre: torch.Tensor, window: int) -> torch.Tensor:
+    """The classical depth from focus (`classical.depth_from_focus`) in torch, as dioptres:
+    sum-modified-Laplacian over a `window` box, argmax over the stack, three-point parabolic
+    refinement (offset clipped to ±½ slice), inverse focus distance interpolated at the
+    fractional index. stack: B×N×3×H×W in [0, 1] near to far; dioptre: B×N → B×1×H×W.
+    Only the box's border handling differs (reflect-101 here, cv2's reflect there)."""
+    b, n, _, h, w = stack.shape
+    if n == 1:
+        return dioptre.view(b, 1, 1, 1).expand(b, 1, h, w)
+    g = (stack * stack.new_tensor(LUMA).view(1, 1, 3, 1, 1)).sum(2).view(b * n, 1, h, w)
+    p = F.pad(g, (1, 1, 1, 1), mode="reflect")
+    c = p[..., 1:-1, 1:-1]
+    ml = (2 * c - p[..., 1:-1, :-2] - p[..., 1:-1, 2:]).abs()
+    ml = ml + (2 * c - p[..., :-2, 1:-1] - p[..., 2:, 1:-1]).abs()
+    r = window // 2
+    fm = F.avg_pool2d(F.pad(ml, (r, r, r, r), mode="reflect"), window, stride=1).view(b, n, h, w)
+    k = fm.argmax(1, keepdim=True)
+    f0 = fm.gather(1, k)
+    fm1, fp1 = fm.gather(1, (k - 1).clamp(0, n - 1)), fm.gather(1, (k + 1).clamp(0, n - 1))
+    den = fm1 - 2 * f0 + fp1
+    ok = (k > 0) & (k < n - 1) & (den < 0)
+    off = torch.where(ok, 0.5 * (fm1 - fp1) / torch.where(ok, den, -torch.ones_like(den)), 0.0)
+    idx = (k + off.clamp(-0.5, 0.5)).clamp(0, n - 1)
+    i0 = idx.floor().long().clamp(0, n - 2)
+    d = dioptre.view(b, n, 1, 1).expand(b, n, h, w)
+    d0, d1 = d.gather(1, i0), d.gather(1, i0 + 1)
+    return d0 + (idx - i0) * (d1 - d0)
 
 
 def count_params(m: nn.Module) -> int:

@@ -374,6 +374,38 @@ def test_untrained_model_starts_as_depth_from_focus():
     assert np.median(y[8:-8, 8:40]) < 1.4 and np.median(y[8:-8, 56:-8]) > 1.9
 
 
+def test_parabolic_prior_is_the_classical_method_and_the_untrained_model_returns_it():
+    """prior="parabolic": at initialisation (zero residual) the model's depth is the
+    classical argmax + parabolic depth from focus at full resolution, pixel for pixel away
+    from the border (only the box filter's border handling differs); one slice gives its
+    own focus distance, two slices the sharper one's."""
+    from offline_geometry.focal_depth.model import parabolic_prior
+
+    torch.manual_seed(0)
+    rng = np.random.default_rng(2)
+    img = rng.uniform(0, 1, (48, 64, 3)).astype(np.float32)
+    depth = np.where(np.arange(64)[None, :] < 32, 1.1, 2.2) * np.ones((48, 1))
+    depth = depth + 0.3 * np.linspace(0, 1, 48)[:, None]  # a ramp between the slices
+    fd = synth.focus_distances(8, 0.7, 3.5)
+    st = synth.synth_stack(img, depth, fd, synth.ThinLens(0.05, 1.4, 0.05 / 175.0))
+    ref = depth_from_focus(st, fd, window=7).depth
+    m = FocDepthFormer(_tiny_cfg(focus_window=7, prior="parabolic")).eval()
+    x = torch.from_numpy(st).permute(0, 3, 1, 2)[None]
+    with torch.no_grad():
+        y = m(x, torch.from_numpy(fd).float()[None])[0, 0].numpy()
+    inner = (slice(4, -4), slice(4, -4))
+    assert np.allclose(y[inner], ref[inner], rtol=1e-4)
+    assert len(np.unique(np.round(ref[inner], 3))) > 8  # refined between slices, not snapped
+    dpt = 1.0 / torch.from_numpy(fd).float()[None]
+    one = parabolic_prior(x[:, 2:3], dpt[:, 2:3], 7)
+    assert torch.allclose(one, dpt[0, 2].expand_as(one))
+    two = parabolic_prior(x[:, [1, 6]], dpt[:, [1, 6]], 7)[0, 0].numpy()
+    near_one = np.minimum(np.abs(two - float(dpt[0, 1])), np.abs(two - float(dpt[0, 6])))
+    assert near_one[inner].max() < 1e-6
+    with pytest.raises(ValueError, match="prior must be soft or parabolic"):
+        FocalModelConfig(prior="hard")
+
+
 def test_shipped_model_loads_and_runs_through_the_cli(tmp_path, capsys):
     """The shipped FP16 weights, their manifest (sha256, config, data, metrics), and the
     former method end to end on a small stack of another size and length."""
