@@ -24,7 +24,8 @@ or OBJ mesh. `--method sdf|wavelet-sdf [--iters N] [--scale S] [--sdf-loss depth
 the triplane SDF fitted to the frames at 1/S resolution by NeuS rendering, with
 (wavelet-sdf) or without the wavelet prior's planes built from the depth frames, and with
 the depth in its loss unless `--sdf-loss photometric` (the thesis's loss); the box is the
-frames' depth frustum.
+frames' depth frustum. Frames may also be focal stacks (frame-*.stack/, see `pipeline`):
+their depth then comes from the shipped FocDepthFormer.
 python -m offline_geometry reconstruct-points PTS --out mesh.ply [--iters N]
 [--resolution R] --json: an SDF fitted to the oriented points of PTS (a PLY/PCD/NPY cloud,
 normals estimated when absent, or a Stanford .conf listing range scans), marching cubes.
@@ -166,45 +167,24 @@ def cmd_register(a: argparse.Namespace) -> int:
 
 def cmd_focal_depth(a: argparse.Namespace) -> int:
     from firmware_app.clock import perf_ns
-    from offline_geometry.focal_depth.infer import (
-        align_stack,
-        predict_classical,
-        predict_former,
-        read_focus_distances,
-        read_stack,
-        write_depth,
-    )
+    from offline_geometry.focal_depth.infer import stack_depth, write_depth
 
     t0 = perf_ns()
     try:
-        stack, files = read_stack(a.stack_dir)
-        focus = read_focus_distances(a.focus_distances)
-        if len(focus) != len(stack):
-            raise ValueError(
-                f"{a.stack_dir}: {len(stack)} slices but {len(focus)} focus distances "
-                f"in {a.focus_distances}"
-            )
-        if a.align:
-            stack = align_stack(stack)
-        t1 = perf_ns()
-        if a.method == "classical":
-            depth, aif, _ = predict_classical(stack, focus, a.work_px)
-        else:
-            from offline_geometry.focal_depth.bench import SHIPPED
+        model = None
+        if a.method == "former" and a.weights:
             from offline_geometry.focal_depth.train import load_model
 
-            model = load_model(a.weights or SHIPPED)
-            t1 = perf_ns()
-            depth = predict_former(model, stack, focus, work_px=a.work_px)
-            aif = None
-            if a.aif:
-                aif = predict_classical(stack, focus, a.work_px)[1]
-        t2 = perf_ns()
+            model = load_model(a.weights)
+        r = stack_depth(
+            a.stack_dir, a.focus_distances, a.method, model, a.work_px, a.align, bool(a.aif)
+        )
+        stack, depth = r["stack"], r["depth"]
         paths = write_depth(a.out, depth)
         if a.aif:
             import cv2
 
-            cv2.imwrite(a.aif, (np.clip(aif, 0, 1)[..., ::-1] * 255).astype(np.uint8))
+            cv2.imwrite(a.aif, (np.clip(r["aif"], 0, 1)[..., ::-1] * 255).astype(np.uint8))
             paths["aif"] = a.aif
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -213,7 +193,7 @@ def cmd_focal_depth(a: argparse.Namespace) -> int:
         "method": a.method,
         "slices": len(stack),
         "size": [int(stack.shape[1]), int(stack.shape[2])],
-        "predict_ms": (t2 - t1) * 1e-6,
+        "predict_ms": r["predict_ms"],
         "total_ms": (perf_ns() - t0) * 1e-6,
         "depth_range_m": [float(np.nanmin(depth)), float(np.nanmax(depth))],
         "outputs": paths,
@@ -224,7 +204,7 @@ def cmd_focal_depth(a: argparse.Namespace) -> int:
 
 def cmd_reconstruct(a: argparse.Namespace) -> int:
     from firmware_app.clock import perf_ns
-    from offline_geometry.common.io import GeometryInputError, read_rgbd
+    from offline_geometry.common.io import GeometryInputError
     from offline_geometry.reconstruction.tsdf import (
         ReconstructionError,
         TSDFVolume,
@@ -234,10 +214,10 @@ def cmd_reconstruct(a: argparse.Namespace) -> int:
 
     t0 = perf_ns()
     try:
-        from offline_geometry.pipeline import list_frames
+        from offline_geometry.pipeline import PipelineConfig, list_frames, read_frames
 
         prefixes = list_frames(a.views_dir)[:: max(1, a.every)]
-        frames = [read_rgbd(p) for p in prefixes]
+        frames, _ = read_frames(prefixes, PipelineConfig(), progress=False)  # focal: former
         missing = [str(f.source) for f in frames if f.pose is None]
         if missing:
             raise GeometryInputError(
@@ -310,6 +290,9 @@ def cmd_pipeline(a: argparse.Namespace) -> int:
         voxel_m=a.voxel,
         every=a.every,
         holdout_every=a.holdout_every,
+        focal_method=a.focal_method,
+        focal_weights=a.focal_weights or "",
+        focal_align=a.focal_align,
     )
     try:
         rep = run_pipeline(a.input_dir, a.out, cfg, gt_mesh=a.gt_mesh, progress=not a.json)
@@ -370,7 +353,11 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--json", action="store_true", help="one JSON line")
     rp.set_defaults(func=cmd_reconstruct_points)
     pl = sub.add_parser("pipeline", help="RGB-D frames → poses → fused mesh, trajectory, report")
-    pl.add_argument("input_dir", help="7-Scenes-style frames (frame-*.color.jpg, .depth.png)")
+    pl.add_argument(
+        "input_dir",
+        help="7-Scenes-style frames (frame-*.color.jpg + .depth.png, or frame-*.stack/ focal"
+        " stacks with focus_distances.txt)",
+    )
     pl.add_argument("--out", required=True, help="folder for mesh.ply, trajectory.txt, report.json")
     pl.add_argument("--poses", choices=("files", "estimate"), default="files")
     pl.add_argument("--method", choices=("tsdf", "sdf", "wavelet-sdf"), default="tsdf")
@@ -380,6 +367,12 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--every", type=int, default=1, help="use every K-th frame")
     pl.add_argument("--holdout-every", type=int, default=0, help="withhold every K-th frame")
     pl.add_argument("--gt-mesh", help="a ground-truth OBJ mesh for mesh metrics")
+    pl.add_argument(
+        "--focal-method", choices=("former", "classical"), default="former",
+        help="depth of focal-stack frames: FocDepthFormer or classical depth from focus",
+    )  # fmt: skip
+    pl.add_argument("--focal-weights", help="FocDepthFormer weights (default: the shipped)")
+    pl.add_argument("--focal-align", action="store_true", help="ECC-align each stack first")
     pl.add_argument("--json", action="store_true", help="one JSON line")
     pl.set_defaults(func=cmd_pipeline)
     for name, (_, what) in BENCHES.items():  # options: the benchmark's own parser

@@ -20,8 +20,16 @@ RGB-D frames in the 7-Scenes layout go in (`frame-NNNNNN.color.jpg|png`, `.depth
    frames' median depth error, mesh metrics when a ground-truth mesh is given, and the time
    and peak memory of each stage.
 
-Frames with RGB + focal stacks instead of depth (issue 9's model) are not wired in yet: such
-a folder is refused with that reason.
+Focal-stack frames (issue 9) go in the same way: `frame-NNNNNN.stack/` holds the slices
+(image files in focus order, sorted by name) and `focus_distances.txt` (one distance in metres
+per line, in the same order), beside the frame's optional `.pose.txt` and `.color.*` and the
+folder's `camera-intrinsics.txt` (at the slices' resolution). Their depth comes from
+FocDepthFormer (`focal_method` "former", the shipped weights unless `focal_weights`) or the
+classical depth from focus, kept only strictly inside the stack's focus range (focus says
+nothing beyond it, and a peak at the first or last slice only bounds the depth). Their
+colour is `.color.*` when present, else the all-in-focus composite. A `.depth.png` beside a
+stack is a *reference*, never fused: the report scores the predicted depth against it, and
+withheld frames are scored against it. Folders may mix both kinds.
 """
 
 from __future__ import annotations
@@ -67,23 +75,106 @@ class PipelineConfig:
     min_fitness: float = 0.3
     max_step_m: float = 0.3  # larger frame-to-frame translations are rejected
     max_step_deg: float = 30.0
+    # focal-stack frames
+    focal_method: str = "former"  # former | classical
+    focal_weights: str = ""  # FocDepthFormer weights ("" = the shipped ones)
+    focal_work_px: int = 256
+    focal_align: bool = False  # ECC-align each stack's slices first (hand-held captures)
     extra: dict = field(default_factory=dict)
+
+
+STACK_SUFFIX = ".stack"
+FOCUS_FILE = "focus_distances.txt"
 
 
 def list_frames(root: str | Path) -> list[Path]:
     root = Path(root)
     if not root.is_dir():
         raise GeometryInputError(f"{root}: not a folder")
-    prefixes = sorted(p.with_name(p.name[: -len(".depth.png")]) for p in root.glob("*.depth.png"))
-    if not prefixes:
-        stacks = list(root.glob("*focus*")) + list(root.glob("*stack*"))
-        why = (
-            " (focal-stack frames are not wired into the pipeline yet: issue 10 open)"
-            if stacks
-            else ""
+    found = {p.with_name(p.name[: -len(".depth.png")]) for p in root.glob("*.depth.png")}
+    found |= {
+        p.with_name(p.name[: -len(STACK_SUFFIX)]) for p in root.glob("*" + STACK_SUFFIX)
+        if p.is_dir()
+    }  # fmt: skip
+    if not found:
+        raise GeometryInputError(
+            f"{root}: no frames (*.depth.png, or *{STACK_SUFFIX}/ focal-stack folders)"
         )
-        raise GeometryInputError(f"{root}: no *.depth.png frames{why}")
-    return prefixes
+    return sorted(found)
+
+
+def is_focal(prefix: Path) -> bool:
+    return prefix.with_name(prefix.name + STACK_SUFFIX).is_dir()
+
+
+def read_focal_frame(prefix: Path, cfg: PipelineConfig, model) -> tuple[RgbdFrame, dict]:
+    """One focal-stack frame: depth from its stack, colour, K, pose, and the reference
+    depth (`.depth.png` beside it) when there is one, with the predicted depth's error."""
+    import cv2
+
+    from offline_geometry.common.io import read_depth_png, read_intrinsics_pose
+    from offline_geometry.focal_depth.infer import stack_depth
+
+    sd = prefix.with_name(prefix.name + STACK_SUFFIX)
+    try:
+        r = stack_depth(
+            sd, sd / FOCUS_FILE, cfg.focal_method, model, cfg.focal_work_px, cfg.focal_align, True
+        )
+    except ValueError as e:
+        raise GeometryInputError(f"{prefix}: {e}") from None
+    lo, hi = float(r["focus"].min()), float(r["focus"].max())
+    d = np.asarray(r["depth"], np.float64)
+    # strictly inside: a peak at the first or last slice only bounds the depth
+    d = np.where(np.isfinite(d) & (d > lo) & (d < hi), d, 0.0)
+    col_p = next(
+        (prefix.with_name(prefix.name + x) for x in (".color.jpg", ".color.png")
+         if prefix.with_name(prefix.name + x).exists()),
+        None,
+    )  # fmt: skip
+    if col_p is not None:
+        bgr = cv2.imread(str(col_p), cv2.IMREAD_COLOR)
+        if bgr is None or bgr.shape[:2] != d.shape:
+            raise GeometryInputError(f"{col_p}: unreadable, or not the stack's size {d.shape}")
+        color = bgr[..., ::-1].copy()
+    else:
+        color = (np.clip(r["aif"], 0, 1) * 255).astype(np.uint8)
+    K, pose = read_intrinsics_pose(prefix)
+    info = {"predict_ms": r["predict_ms"], "slices": len(r["focus"]), "range_m": [lo, hi]}
+    ref_p = prefix.with_name(prefix.name + ".depth.png")
+    ref = None
+    if ref_p.exists():
+        ref = read_depth_png(ref_p)
+        if ref.shape != d.shape:
+            raise GeometryInputError(f"{ref_p}: {ref.shape} is not the stack's size {d.shape}")
+        both = (ref > 0) & (d > 0)
+        if both.any():
+            info["err_median_m"] = float(np.median(np.abs(d[both] - ref[both])))
+        info["coverage"] = float(both.sum() / max((ref > 0).sum(), 1))
+    info["reference"] = ref
+    return RgbdFrame(color, d, K, pose, str(prefix)), info
+
+
+def read_frames(prefixes, cfg: PipelineConfig, progress: bool):
+    """RGB-D and focal-stack frames in order, and per focal frame (by position) its
+    depth-from-focus figures and reference depth."""
+    from tqdm import tqdm
+
+    if cfg.focal_method not in ("former", "classical"):
+        raise ValueError(f"focal_method must be former or classical, not {cfg.focal_method!r}")
+    model = None
+    if cfg.focal_method == "former" and any(is_focal(p) for p in prefixes):
+        from offline_geometry.focal_depth.bench import SHIPPED
+        from offline_geometry.focal_depth.train import load_model
+
+        model = load_model(cfg.focal_weights or SHIPPED)
+    frames, focal = [], {}
+    for k, p in enumerate(tqdm(prefixes, desc="read", unit="frame", disable=not progress)):
+        if is_focal(p):
+            f, focal[k] = read_focal_frame(p, cfg, model)
+        else:
+            f = read_rgbd(p)
+        frames.append(f)
+    return frames, focal
 
 
 def frame_points(f: RgbdFrame, voxel: float, max_depth: float) -> np.ndarray:
@@ -329,8 +420,18 @@ def run_pipeline(
     t0 = perf_ns()
     prefixes = list_frames(input_dir)[:: max(1, cfg.every)]
     idx = [int("".join(ch for ch in p.name if ch.isdigit()) or k) for k, p in enumerate(prefixes)]
-    frames = [read_rgbd(p) for p in tqdm(prefixes, desc="read", unit="frame", disable=not progress)]
+    frames, focal = read_frames(prefixes, cfg, progress)
     stages["read"] = {"s": (perf_ns() - t0) * 1e-9, "frames": len(frames)}
+    refs = {i: fi.pop("reference") for i, fi in focal.items()}
+    if focal:
+        errs = [fi["err_median_m"] for fi in focal.values() if "err_median_m" in fi]
+        stages["depth_from_focus"] = {
+            "frames": len(focal),
+            "method": cfg.focal_method,
+            "s": sum(fi["predict_ms"] for fi in focal.values()) * 1e-3,
+            "err_median_m": float(np.median(errs)) if errs else None,
+            "err_against": "the .depth.png beside each stack (median of the frames' medians)",
+        }
     gt = [f.pose for f in frames]
     have_gt = all(p is not None for p in gt)
     if have_gt:
@@ -401,11 +502,14 @@ def run_pipeline(
         from offline_geometry.reconstruction.bench import withheld_depth
 
         t0 = perf_ns()
-        hf = [RgbdFrame(frames[i].color, frames[i].depth_m, K, poses[i]) for i in held]
+        ref = [refs[i] if refs.get(i) is not None else frames[i].depth_m for i in held]
+        hf = [RgbdFrame(frames[i].color, r, K, poses[i]) for i, r in zip(held, ref)]
         report["withheld"] = {
             "frames": len(held),
             **withheld_depth(mesh, hf, K, frames[0].depth_m.shape),
         }
+        if any(i in refs for i in held):
+            report["withheld"]["reference"] = "the .depth.png beside the stacks (not fused)"
         stages["withheld_depth"] = {"s": (perf_ns() - t0) * 1e-9}
     if gt_mesh:
         from offline_geometry.common.io import read_obj

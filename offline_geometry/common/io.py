@@ -255,20 +255,40 @@ def read_rgbd(prefix: str | Path, intrinsics: str | Path | None = None) -> RgbdF
     if col_p is None or not dep_p.exists():
         raise GeometryInputError(f"{pre}: no .color.jpg/.png and .depth.png frame there")
     bgr = cv2.imread(str(col_p), cv2.IMREAD_COLOR)
-    dep = cv2.imread(str(dep_p), cv2.IMREAD_UNCHANGED)
-    if bgr is None or dep is None:
+    if bgr is None:
         raise GeometryInputError(f"{pre}: unreadable colour or depth image")
+    d = read_depth_png(dep_p)
+    K, pose = read_intrinsics_pose(pre, intrinsics)
+    return RgbdFrame(bgr[..., ::-1].copy(), d, K, pose, str(pre))
+
+
+def read_depth_png(path: str | Path) -> np.ndarray:
+    """A 16-bit millimetre depth PNG as metres (0 and 65535 = invalid → 0)."""
+    import cv2
+
+    dep = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if dep is None:
+        raise GeometryInputError(f"{path}: unreadable colour or depth image")
     if dep.dtype != np.uint16:
-        raise GeometryInputError(f"{dep_p}: depth must be 16-bit millimetres, got {dep.dtype}")
+        raise GeometryInputError(f"{path}: depth must be 16-bit millimetres, got {dep.dtype}")
+    d = dep.astype(np.float64) / 1000.0
+    d[dep == 65535] = 0.0
+    return d
+
+
+def read_intrinsics_pose(
+    prefix: str | Path, intrinsics: str | Path | None = None
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """K from camera-intrinsics.txt beside the frame (or `intrinsics`), and PREFIX.pose.txt
+    (camera-to-world) when it exists."""
+    pre = Path(prefix)
     kp = Path(intrinsics) if intrinsics else pre.parent / "camera-intrinsics.txt"
     if not kp.exists():
         raise GeometryInputError(f"{kp}: no camera intrinsics")
     K = np.loadtxt(kp)
     pose_p = pre.with_name(pre.name + ".pose.txt")
     pose = np.loadtxt(pose_p) if pose_p.exists() else None
-    d = dep.astype(np.float64) / 1000.0
-    d[dep == 65535] = 0.0
-    return RgbdFrame(bgr[..., ::-1].copy(), d, K, pose, str(pre))
+    return K, pose
 
 
 def backproject(depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -169,3 +169,53 @@ def write_depth(path: str | Path, depth_m: np.ndarray) -> dict:
     npy = p.with_suffix(".npy")
     np.save(npy, d)
     return {"png": str(p), "npy": str(npy)}
+
+
+def stack_depth(
+    stack_dir: str | Path,
+    focus_file: str | Path,
+    method: str = "former",
+    model=None,
+    work_px: int = 256,
+    align: bool = False,
+    aif: bool = False,
+) -> dict:
+    """Depth from the focal stack in `stack_dir` (image files in focus order) with the focus
+    distances of `focus_file`: the one reader and predictor behind the `focal-depth` CLI
+    and the pipeline's focal-stack frames. `model` is a loaded FocDepthFormer (the shipped
+    one is loaded when None). Returns depth (H×W metres at the slices' size), the stack,
+    its focus distances, `aif` (the all-in-focus composite, when asked for or when the
+    classical method ran, else None) and predict_ms. ValueError names a bad input."""
+    from firmware_app.clock import perf_ns
+
+    stack, _ = read_stack(stack_dir)
+    focus = read_focus_distances(focus_file)
+    if len(focus) != len(stack):
+        raise ValueError(
+            f"{stack_dir}: {len(stack)} slices but {len(focus)} focus distances in {focus_file}"
+        )
+    if align:
+        stack = align_stack(stack)
+    if method not in ("former", "classical"):
+        raise ValueError(f"method must be former or classical, not {method!r}")
+    composite = None
+    if method == "former" and model is None:
+        from offline_geometry.focal_depth.bench import SHIPPED
+        from offline_geometry.focal_depth.train import load_model
+
+        model = load_model(SHIPPED)
+    t0 = perf_ns()
+    if method == "classical":
+        depth, composite, _ = predict_classical(stack, focus, work_px)
+    else:
+        depth = predict_former(model, stack, focus, work_px=work_px)
+    t1 = perf_ns()
+    if aif and composite is None:
+        composite = predict_classical(stack, focus, work_px)[1]
+    return {
+        "depth": depth,
+        "stack": stack,
+        "focus": focus,
+        "aif": composite,
+        "predict_ms": (t1 - t0) * 1e-6,
+    }

@@ -20,6 +20,12 @@
   SDF with NeuS rendering, with the wavelet prior's planes (`wavelet_sdf`) and without
   (`sdf`), scored like the TSDF mesh.
 
+- the bunny from few views (`bunny_few_views`, `FEW_VIEWS` = 6 by default): the same three
+  methods on 6 views. From 24 exact depth maps the TSDF mesh is already within 1.22× of the
+  metric's sampling floor (a perfect mesh scores 0.82× the TSDF's Chamfer), so that part
+  cannot separate the methods; from few views the TSDF leaves the surface no view saw
+  open, and the SDF's prior (Eikonal smoothness, the wavelet planes) has to close it.
+
 Time and peak memory of each stage are reported.
 """
 
@@ -414,8 +420,9 @@ def print_summary(res: dict) -> None:
     for part in PARTS:
         if not isinstance(res.get(part), dict):
             print(f"{part}: {res.get(part)}")
-    if isinstance(res.get("bunny_views"), dict):
-        _print_bunny_views(res["bunny_views"])
+    for part in ("bunny_views", "bunny_few_views"):
+        if isinstance(res.get(part), dict):
+            _print_bunny_views(res[part])
     if isinstance(res.get("bunny_points"), dict):
         bp = res["bunny_points"]
         print(_mesh_line(f"bunny range scans ({bp['points']} points): ours SDF", bp,
@@ -474,19 +481,23 @@ def _print_seven_scenes(s: dict) -> None:
     print(line)
 
 
-PARTS = ("bunny_views", "bunny_points", "7scenes")
+PARTS = ("bunny_views", "bunny_few_views", "bunny_points", "7scenes")
+FEW_VIEWS = 6
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m offline_geometry bench-recon")
     ap.add_argument("--out", default="runs/bench_recon")
     ap.add_argument("--views", type=int, default=24, help="rendered bunny views")
+    ap.add_argument(
+        "--few-views", type=int, default=FEW_VIEWS, help="bunny views of the few-view part"
+    )
     ap.add_argument("--points-iters", type=int, default=1500, help="point-path SDF steps")
     ap.add_argument("--sdf-iters", type=int, default=1000, help="triplane SDF steps per method")
     add_sdf_loss_argument(ap)
     ap.add_argument(
         "--parts",
-        default="bunny_views,bunny_points,7scenes",
+        default=",".join(PARTS),
         help="comma-separated parts to run (the others are reported as not run)",
     )
     ap.add_argument("--json", help="also write the results to this file")
@@ -499,6 +510,9 @@ def main(argv: list[str] | None = None) -> int:
     run = {
         "bunny_views": lambda: bunny_views(
             out, a.views, sdf_iters=a.sdf_iters, sdf_loss=a.sdf_loss
+        ),
+        "bunny_few_views": lambda: bunny_views(
+            out / "few_views", a.few_views, sdf_iters=a.sdf_iters, sdf_loss=a.sdf_loss
         ),
         "bunny_points": lambda: bunny_points(out, a.points_iters),
         "7scenes": lambda: seven_scenes(out, sdf_iters=a.sdf_iters, sdf_loss=a.sdf_loss),

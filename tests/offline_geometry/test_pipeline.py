@@ -112,9 +112,71 @@ def test_the_sdf_starts_with_every_camera_in_free_space():
     }
 
 
+def _octave_noise(rng):
+    """Multi-octave colour value noise."""
+    import cv2
+
+    t = np.zeros(HW + (3,), np.float32)
+    for o, s in enumerate((4, 8, 16, 32)):
+        g = rng.uniform(-1, 1, (s, s, 3)).astype(np.float32)
+        t += cv2.resize(g, HW[::-1], interpolation=cv2.INTER_CUBIC) / 1.6**o
+    return np.clip(0.5 + 0.4 * t / np.abs(t).max(), 0, 1)
+
+
+def _focal_sequence(root, n=4):
+    """The rendered walk as focal-stack frames: each frame's depth map defocuses a
+    procedural texture into 10 slices (thin lens, focus 0.4-2.5 m: the walk's depth),
+    written as PNGs in frame-N.stack/ with focus_distances.txt; the rendered depth stays
+    beside it as the reference .depth.png; no colour file (the all-in-focus composite
+    stands in)."""
+    import cv2
+
+    from offline_geometry.common.io import read_depth_png
+    from offline_geometry.focal_depth import synth
+
+    _write_sequence(root, n=n)
+    lens = synth.ThinLens(0.05, 1.4, 0.05 / 585.0).scaled(HW[1] / 640.0)
+    fd = synth.focus_distances(10, 0.4, 2.5)
+    rng = np.random.default_rng(5)
+    for i in range(n):
+        pre = root / f"frame-{i:06d}"
+        (root / f"frame-{i:06d}.color.png").unlink()
+        d = read_depth_png(str(pre) + ".depth.png")
+        tex = _octave_noise(rng)
+        st = synth.synth_stack(tex, np.where(d > 0, d, 2.5), fd, lens)
+        sd = root / f"frame-{i:06d}.stack"
+        sd.mkdir()
+        for k, sl in enumerate(st):
+            cv2.imwrite(
+                str(sd / f"{k:02d}.png"), (np.clip(sl, 0, 1)[..., ::-1] * 255).astype(np.uint8)
+            )
+        (sd / "focus_distances.txt").write_text("\n".join(f"{x:.6f}" for x in fd) + "\n")
+
+
+def test_focal_stack_frames_go_through_the_pipeline(tmp_path):
+    """Frames given as focal stacks: depth from focus (classical here, FocDepthFormer
+    below), fused at the files' poses; the reference depth beside each stack is never
+    fused but scores the predicted depth and the withheld frames."""
+    _focal_sequence(tmp_path / "seq", n=4)
+    cfg = PipelineConfig(voxel_m=0.04, holdout_every=2, focal_method="classical")
+    rep = run_pipeline(tmp_path / "seq", tmp_path / "out", cfg, progress=False)
+    dff = rep["stages"]["depth_from_focus"]
+    assert dff["frames"] == 4 and dff["method"] == "classical"
+    assert 0.0 < dff["err_median_m"] < 0.15, dff
+    assert rep["withheld"]["reference"].startswith("the .depth.png")
+    assert rep["withheld"]["depth_err_median_m"] < 0.2 and rep["stages"]["mesh"]["triangles"] > 0
+    former = run_pipeline(tmp_path / "seq", tmp_path / "out2",
+                          PipelineConfig(voxel_m=0.04, every=2), progress=False)  # fmt: skip
+    f = former["stages"]["depth_from_focus"]
+    assert f["method"] == "former" and f["frames"] == 2 and np.isfinite(f["err_median_m"])
+    (tmp_path / "seq" / "frame-000003.stack" / "focus_distances.txt").unlink()
+    with pytest.raises(GeometryInputError, match="frame-000003: .*no focus-distance file"):
+        run_pipeline(tmp_path / "seq", tmp_path / "out3", cfg, progress=False)
+
+
 def test_bad_pipeline_input_is_refused_with_a_reason(tmp_path):
     (tmp_path / "empty").mkdir()
-    with pytest.raises(GeometryInputError, match="no \\*.depth.png"):
+    with pytest.raises(GeometryInputError, match="no frames \\(\\*.depth.png, or \\*.stack/"):
         run_pipeline(tmp_path / "empty", tmp_path / "o1", progress=False)
     _write_sequence(tmp_path / "nopose", n=3, poses=False)
     with pytest.raises(GeometryInputError, match="no .pose.txt"):

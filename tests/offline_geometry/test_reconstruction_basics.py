@@ -58,6 +58,27 @@ def test_the_sampling_floor_is_what_a_perfect_mesh_scores_and_shrinks_with_sampl
     assert coarse / fine == pytest.approx(2.0, rel=0.15)
 
 
+def test_bench_recon_runs_and_prints_the_few_view_bunny_as_its_own_part(capsys):
+    """bench-recon's parts include the few-view bunny (its own views, its own line, its
+    ratio to our TSDF); an unknown part is refused with the known ones."""
+    from offline_geometry.reconstruction import bench
+
+    assert "bunny_few_views" in bench.PARTS and bench.FEW_VIEWS < 24
+    m = {"chamfer": 0.5, "f1": 0.99, "time_s": 1.0, "sdf_loss": "depth", "iters": 10}
+    part = lambda n, c: {  # noqa: E731
+        "views": n, "resolution": [240, 320], "chamfer_floor": 0.27,
+        "tsdf": {**m, "chamfer": c}, "wavelet_sdf": m, "sdf": {**m, "chamfer": 0.6},
+    }  # fmt: skip
+    bench.print_summary({"bunny_views": part(24, 0.5), "bunny_few_views": part(6, 1.0)})
+    out = capsys.readouterr().out
+    assert "bunny (24 views" in out and "bunny (6 views" in out
+    assert "ratio to our TSDF 1.00" in out and "ratio to our TSDF 0.50" in out
+    assert "bunny_points: None" in out  # parts that did not run are named
+    with pytest.raises(SystemExit):
+        bench.main(["--parts", "bunny_views,teapot"])
+    assert "unknown parts ['teapot']" in capsys.readouterr().err
+
+
 def _sphere_depth(T, K, hw, centre, r):
     """Exact ray-cast depth of a sphere seen from camera-to-world pose T."""
     h, w = hw
@@ -209,7 +230,7 @@ def test_cli_reconstruct_tsdf_and_its_errors(tmp_path, capsys):
     assert main(["reconstruct", str(tmp_path / "blank"), "--out", str(tmp_path / "b.ply")]) == 2
     assert "no valid depth" in capsys.readouterr().err
     assert main(["reconstruct", str(tmp_path), "--out", str(tmp_path / "c.ply")]) == 2
-    assert "no *.depth.png frames" in capsys.readouterr().err
+    assert "no frames (*.depth.png, or *.stack/" in capsys.readouterr().err
     # the learned methods run end to end (a few steps only: the fit itself is benchmarked)
     for method in ("sdf", "wavelet-sdf"):
         out = tmp_path / f"{method}.ply"
