@@ -20,6 +20,10 @@
   SDF with NeuS rendering, with the wavelet prior's planes (`wavelet_sdf`) and without
   (`sdf`), scored like the TSDF mesh.
 
+- real 7-Scenes as focal stacks (`7scenes_focal`): frames 150-199 as issue 9's synthetic
+  stacks through the pipeline, depth from FocDepthFormer and from the classical method,
+  fused, the withheld frames' real depth scoring the meshes (`seven_scenes_focal`).
+
 - the bunny from few views (`bunny_few_views`, `FEW_VIEWS` = 6 by default): the same three
   methods on 6 views. From 24 exact depth maps the TSDF mesh is already within 1.22× of the
   metric's sampling floor (a perfect mesh scores 0.82× the TSDF's Chamfer), so that part
@@ -286,6 +290,71 @@ def seven_scenes(
     return res
 
 
+def seven_scenes_focal(out: Path, frames=range(150, 200), holdout_every: int = 10) -> dict:
+    """The pipeline on focal-stack frames: 7-Scenes frames 150-199 (issue 9's held-out
+    frames, never trained on) at 192×144, each turned into issue 9's synthetic 10-slice
+    stack and written in the pipeline's layout (stack + focus distances + the files' pose,
+    the real Kinect depth beside it only as the reference). Depth from FocDepthFormer and
+    from the classical method, TSDF-fused at the files' poses with every tenth frame
+    withheld; the withheld frames' real depth scores the meshes, and the Kinect depth itself
+    fused at the same resolution is the reference row."""
+    import cv2
+
+    from offline_geometry.focal_depth import data as FD
+    from offline_geometry.pipeline import FOCUS_FILE, STACK_SUFFIX, PipelineConfig, run_pipeline
+
+    root = SHARED / "rgbd_7scenes"
+    t0 = perf_ns()
+    stacks = FD.held_out_stacks(FD.StackSpec(), root, frames)
+    seq, kin = out / "7scenes_focal_frames", out / "7scenes_focal_kinect"
+    K = np.loadtxt(root / "camera-intrinsics.txt")
+    sc = FD.FRAME_HW[1] / 640.0  # pixel centres at integers: c' = (c + ½)·s − ½
+    Ks = np.array([[K[0, 0] * sc, 0, (K[0, 2] + 0.5) * sc - 0.5],
+                   [0, K[1, 1] * sc, (K[1, 2] + 0.5) * sc - 0.5], [0, 0, 1]])  # fmt: skip
+    for folder in (seq, kin):
+        folder.mkdir(parents=True, exist_ok=True)
+        np.savetxt(folder / "camera-intrinsics.txt", Ks)
+    for i, st in zip(frames, stacks):
+        name = f"frame-{i:06d}"
+        rgb, d = FD.load_frame(root, i)
+        mm = np.round(np.where(d > 0, d, 0) * 1000).astype(np.uint16)
+        sd = seq / (name + STACK_SUFFIX)
+        sd.mkdir(exist_ok=True)
+        for k, im in enumerate(st.images):
+            cv2.imwrite(str(sd / f"{k:02d}.png"), im[..., ::-1])
+        (sd / FOCUS_FILE).write_text("\n".join(f"{x:.6f}" for x in st.focus) + "\n")
+        for folder in (seq, kin):
+            cv2.imwrite(str(folder / f"{name}.depth.png"), mm)
+            (folder / f"{name}.pose.txt").write_bytes((root / f"{name}.pose.txt").read_bytes())
+        cv2.imwrite(str(kin / f"{name}.color.png"), rgb[..., ::-1])
+    res = {
+        "frames": len(stacks),
+        "holdout_every": holdout_every,
+        "resolution": f"{FD.FRAME_HW[1]}x{FD.FRAME_HW[0]}",
+        "stacks": "issue 9's held-out synthesis: 10 slices, 0.7-3.5 m, f/1.4",
+        "synth_s": (perf_ns() - t0) * 1e-9,
+    }
+    runs = (
+        ("former", seq, "former"),
+        ("classical", seq, "classical"),
+        ("kinect_depth", kin, "former"),
+    )
+    for key, folder, method in runs:
+        cfg = PipelineConfig(holdout_every=holdout_every, focal_method=method)
+        t0 = perf_ns()
+        rep = run_pipeline(folder, out / f"7scenes_focal_{key}", cfg, progress=False)
+        dff = rep["stages"].get("depth_from_focus", {})
+        res[key] = {
+            "depth_err_median_m": dff.get("err_median_m"),
+            "withheld_depth_err_median_m": rep["withheld"]["depth_err_median_m"],
+            "withheld_coverage": rep["withheld"]["depth_coverage"],
+            "mesh": rep["mesh"],
+            "time_s": (perf_ns() - t0) * 1e-9,
+            "depth_from_focus_s": dff.get("s"),
+        }
+    return res
+
+
 def seven_scenes_learned(
     out: Path, fuse, held, lo, hi, iters: int, scale: int = 4, sdf_loss: str = "depth"
 ) -> dict:
@@ -429,6 +498,19 @@ def print_summary(res: dict) -> None:
                          "Open3D Poisson", bp.get("open3d_poisson")))  # fmt: skip
     if isinstance(res.get("7scenes"), dict):
         _print_seven_scenes(res["7scenes"])
+    if isinstance(res.get("7scenes_focal"), dict):
+        f = res["7scenes_focal"]
+        ref = f["kinect_depth"]["withheld_depth_err_median_m"]
+        for key in ("former", "classical", "kinect_depth"):
+            m = f[key]
+            dff = m["depth_err_median_m"]
+            per = f"{dff * 100:.2f} cm" if dff is not None else "n/a (it is the reference)"
+            print(
+                f"7-Scenes focal-stack pipeline ({f['frames']} frames, {f['resolution']}), depth"
+                f" from {key}: per-frame depth error {per},"
+                f" withheld-depth error {m['withheld_depth_err_median_m'] * 100:.2f} cm"
+                f" (ratio to fusing the Kinect depth {m['withheld_depth_err_median_m'] / ref:.2f})"
+            )
 
 
 def _print_bunny_views(b: dict) -> None:
@@ -481,7 +563,7 @@ def _print_seven_scenes(s: dict) -> None:
     print(line)
 
 
-PARTS = ("bunny_views", "bunny_few_views", "bunny_points", "7scenes")
+PARTS = ("bunny_views", "bunny_few_views", "bunny_points", "7scenes", "7scenes_focal")
 FEW_VIEWS = 6
 
 
@@ -516,6 +598,7 @@ def main(argv: list[str] | None = None) -> int:
         ),
         "bunny_points": lambda: bunny_points(out, a.points_iters),
         "7scenes": lambda: seven_scenes(out, sdf_iters=a.sdf_iters, sdf_loss=a.sdf_loss),
+        "7scenes_focal": lambda: seven_scenes_focal(out),
     }
     res = {k: run[k]() if k in parts else "not run (--parts)" for k in PARTS}
     text = json.dumps(res, indent=1, default=float)

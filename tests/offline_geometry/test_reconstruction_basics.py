@@ -3,6 +3,8 @@ surface sampling, our TSDF fusion, marching cubes and the mesh writer, and their
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -77,6 +79,23 @@ def test_bench_recon_runs_and_prints_the_few_view_bunny_as_its_own_part(capsys):
     with pytest.raises(SystemExit):
         bench.main(["--parts", "bunny_views,teapot"])
     assert "unknown parts ['teapot']" in capsys.readouterr().err
+
+
+def test_bench_recon_runs_7scenes_focal_stacks_through_the_pipeline(tmp_path):
+    """The focal-stack part on three real frames: stacks written in the pipeline's layout,
+    both depth-from-focus methods and the Kinect reference fused and scored."""
+    from offline_geometry.reconstruction import bench
+
+    if not (bench.SHARED / "rgbd_7scenes").exists():
+        pytest.skip("no 7-Scenes data")
+    r = bench.seven_scenes_focal(tmp_path, frames=range(150, 153), holdout_every=3)
+    assert r["frames"] == 3
+    assert (tmp_path / "7scenes_focal_frames" / "frame-000151.stack" / "09.png").exists()
+    for key in ("former", "classical"):
+        assert 0.0 < r[key]["depth_err_median_m"] < 0.5, r[key]
+        assert Path(r[key]["mesh"]).exists()
+    assert r["kinect_depth"]["depth_err_median_m"] is None  # its depth is the reference
+    assert r["kinect_depth"]["withheld_depth_err_median_m"] < r["classical"]["depth_err_median_m"]
 
 
 def _sphere_depth(T, K, hw, centre, r):
