@@ -430,6 +430,11 @@ def run_pipeline(
             "method": cfg.focal_method,
             "s": sum(fi["predict_ms"] for fi in focal.values()) * 1e-3,
             "err_median_m": float(np.median(errs)) if errs else None,
+            "coverage_median": (
+                float(np.median([fi["coverage"] for fi in focal.values() if "coverage" in fi]))
+                if errs
+                else None
+            ),
             "err_against": "the .depth.png beside each stack (median of the frames' medians)",
         }
     gt = [f.pose for f in frames]
@@ -508,7 +513,7 @@ def run_pipeline(
             "frames": len(held),
             **withheld_depth(mesh, hf, K, frames[0].depth_m.shape),
         }
-        if any(i in refs for i in held):
+        if any(refs.get(i) is not None for i in held):
             report["withheld"]["reference"] = "the .depth.png beside the stacks (not fused)"
         stages["withheld_depth"] = {"s": (perf_ns() - t0) * 1e-9}
     if gt_mesh:
