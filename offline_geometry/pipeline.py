@@ -112,7 +112,7 @@ def read_focal_frame(prefix: Path, cfg: PipelineConfig, model) -> tuple[RgbdFram
     depth (`.depth.png` beside it) when there is one, with the predicted depth's error."""
     import cv2
 
-    from offline_geometry.common.io import read_depth_png, read_intrinsics_pose
+    from offline_geometry.common.io import color_path, read_depth_png, read_intrinsics_pose
     from offline_geometry.focal_depth.infer import stack_depth
 
     sd = prefix.with_name(prefix.name + STACK_SUFFIX)
@@ -126,11 +126,7 @@ def read_focal_frame(prefix: Path, cfg: PipelineConfig, model) -> tuple[RgbdFram
     d = np.asarray(r["depth"], np.float64)
     # strictly inside: a peak at the first or last slice only bounds the depth
     d = np.where(np.isfinite(d) & (d > lo) & (d < hi), d, 0.0)
-    col_p = next(
-        (prefix.with_name(prefix.name + x) for x in (".color.jpg", ".color.png")
-         if prefix.with_name(prefix.name + x).exists()),
-        None,
-    )  # fmt: skip
+    col_p = color_path(prefix)
     if col_p is not None:
         bgr = cv2.imread(str(col_p), cv2.IMREAD_COLOR)
         if bgr is None or bgr.shape[:2] != d.shape:

@@ -243,14 +243,7 @@ def read_rgbd(prefix: str | Path, intrinsics: str | Path | None = None) -> RgbdF
     import cv2
 
     pre = Path(prefix)
-    col_p = next(
-        (
-            pre.with_name(pre.name + s)
-            for s in (".color.jpg", ".color.png")
-            if pre.with_name(pre.name + s).exists()
-        ),
-        None,
-    )
+    col_p = color_path(pre)
     dep_p = pre.with_name(pre.name + ".depth.png")
     if col_p is None or not dep_p.exists():
         raise GeometryInputError(f"{pre}: no .color.jpg/.png and .depth.png frame there")
@@ -260,6 +253,16 @@ def read_rgbd(prefix: str | Path, intrinsics: str | Path | None = None) -> RgbdF
     d = read_depth_png(dep_p)
     K, pose = read_intrinsics_pose(pre, intrinsics)
     return RgbdFrame(bgr[..., ::-1].copy(), d, K, pose, str(pre))
+
+
+def color_path(prefix: str | Path) -> Path | None:
+    """PREFIX.color.jpg or PREFIX.color.png, whichever exists (None if neither)."""
+    pre = Path(prefix)
+    return next(
+        (pre.with_name(pre.name + s) for s in (".color.jpg", ".color.png")
+         if pre.with_name(pre.name + s).exists()),
+        None,
+    )  # fmt: skip
 
 
 def read_depth_png(path: str | Path) -> np.ndarray:
