@@ -42,7 +42,13 @@ from pathlib import Path
 import numpy as np
 
 from firmware_app.clock import perf_ns
-from offline_geometry.common.io import GeometryInputError, RgbdFrame, backproject, read_rgbd
+from offline_geometry.common.io import (
+    GeometryInputError,
+    RgbdFrame,
+    backproject,
+    read_rgbd,
+    scale_intrinsics,
+)
 from offline_geometry.common.points import voxel_down
 from offline_geometry.common.se3 import rotmat_to_quat
 from offline_geometry.reconstruction.tsdf import (
@@ -363,11 +369,7 @@ def sdf_mesh(
             f"the wavelet prior needs the fitted frames' size to divide by 8: {W}×{H} at"
             f" 1/{scale} is {hw[1]}×{hw[0]} (choose another scale)"
         )
-    Ks = []
-    for f in frames:
-        k = f.K.copy()
-        k[:2] /= scale
-        Ks.append(k)
+    Ks = [scale_intrinsics(f.K, 1.0 / scale) for f in frames]
     V = Views(
         [cv2.resize(f.color, hw[::-1], interpolation=cv2.INTER_AREA) / 255.0 for f in frames],
         [cv2.resize(f.depth_m, hw[::-1], interpolation=cv2.INTER_NEAREST) for f in frames],

@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from firmware_app.clock import perf_ns
-from offline_geometry.common.io import read_obj, read_rgbd
+from offline_geometry.common.io import read_obj, read_rgbd, scale_intrinsics
 from offline_geometry.common.metrics import sample_surface, surface_metrics
 from offline_geometry.pipeline import add_sdf_loss_argument, list_frames, peak_rss_mb
 from offline_geometry.reconstruction.render import render_depth, sphere_poses
@@ -307,10 +307,8 @@ def seven_scenes_focal(out: Path, frames=range(150, 200), holdout_every: int = 1
     t0 = perf_ns()
     stacks = FD.held_out_stacks(FD.StackSpec(), root, frames)
     seq, kin = out / "7scenes_focal_frames", out / "7scenes_focal_kinect"
-    K = np.loadtxt(root / "camera-intrinsics.txt")
-    sc = FD.FRAME_HW[1] / 640.0  # pixel centres at integers: c' = (c + ½)·s − ½
-    Ks = np.array([[K[0, 0] * sc, 0, (K[0, 2] + 0.5) * sc - 0.5],
-                   [0, K[1, 1] * sc, (K[1, 2] + 0.5) * sc - 0.5], [0, 0, 1]])  # fmt: skip
+    # FD.load_frame resizes the depth with INTER_NEAREST
+    Ks = scale_intrinsics(np.loadtxt(root / "camera-intrinsics.txt"), FD.FRAME_HW[1] / 640.0)
     for folder in (seq, kin):
         folder.mkdir(parents=True, exist_ok=True)
         np.savetxt(folder / "camera-intrinsics.txt", Ks)
