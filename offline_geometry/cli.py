@@ -209,11 +209,13 @@ def cmd_reconstruct(a: argparse.Namespace) -> int:
         ReconstructionError,
         TSDFVolume,
         frustum_bounds,
+        mesh_format,
         write_mesh,
     )
 
     t0 = perf_ns()
     try:
+        mesh_format(a.out)
         from offline_geometry.pipeline import PipelineConfig, list_frames, read_frames
 
         prefixes = list_frames(a.views_dir)[:: max(1, a.every)]
@@ -264,10 +266,11 @@ def cmd_reconstruct(a: argparse.Namespace) -> int:
 def cmd_reconstruct_points(a: argparse.Namespace) -> int:
     from offline_geometry.common.io import GeometryInputError
     from offline_geometry.reconstruction.points_sdf import PointsSDFConfig, reconstruct_points
-    from offline_geometry.reconstruction.tsdf import ReconstructionError
+    from offline_geometry.reconstruction.tsdf import ReconstructionError, mesh_format
 
     cfg = PointsSDFConfig(iters=a.iters, resolution=a.resolution, seed=a.seed)
     try:
+        mesh_format(a.out)
         out = reconstruct_points(a.points, a.out, cfg, progress=not a.json)
     except (GeometryInputError, ReconstructionError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -208,33 +208,41 @@ def marching_cubes(field: np.ndarray, observed: np.ndarray | None, origin, voxel
     return Mesh(verts, faces.astype(np.int64), -normals)  # outward (skimage: inward)
 
 
-def write_mesh(mesh: Mesh, path) -> str:
-    """Binary PLY (vertices, optional normals, triangles) or OBJ, by the extension."""
+def mesh_format(path) -> str:
+    """'ply' or 'obj' from a mesh path's extension; anything else is refused (the CLIs ask
+    before a fit, not after)."""
     from pathlib import Path
 
     p = Path(path)
+    kind = p.suffix.lower().lstrip(".")
+    if kind not in ("ply", "obj"):
+        raise ReconstructionError(f"{p}: write a .ply or .obj mesh (got {p.suffix or 'none'})")
+    return kind
+
+
+def write_mesh(mesh: Mesh, path) -> str:
+    """PLY (binary, with the vertex normals when the mesh has them) or OBJ, by the
+    extension, through trimesh (unprocessed: the vertices and faces are written as they
+    are, in order, so indices stay valid)."""
+    from pathlib import Path
+
+    import trimesh
+
+    p = Path(path)
+    kind = mesh_format(p)
     p.parent.mkdir(parents=True, exist_ok=True)
-    v = np.asarray(mesh.vertices, dtype=np.float32)
-    f = np.asarray(mesh.faces, dtype=np.int32)
-    if p.suffix.lower() == ".obj":
-        with open(p, "w") as fh:
-            fh.writelines(f"v {a:.6f} {b:.6f} {c:.6f}\n" for a, b, c in v)
-            fh.writelines(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in f)
-        return str(p)
-    has_n = mesh.normals is not None
-    props = "property float x\nproperty float y\nproperty float z\n"
-    if has_n:
-        props += "property float nx\nproperty float ny\nproperty float nz\n"
-    head = (
-        f"ply\nformat binary_little_endian 1.0\nelement vertex {len(v)}\n{props}"
-        f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n"
+    normals = None if mesh.normals is None else np.asarray(mesh.normals, np.float64)
+    tm = trimesh.Trimesh(
+        np.asarray(mesh.vertices, np.float64),
+        np.asarray(mesh.faces, np.int64),
+        vertex_normals=normals,
+        process=False,
+        validate=False,
     )
-    vd = np.hstack([v, np.asarray(mesh.normals, np.float32)]) if has_n else v
-    fd = np.zeros(len(f), dtype=[("n", "u1"), ("i", "<i4", 3)])
-    fd["n"] = 3
-    fd["i"] = f
+    if kind == "ply":
+        data = tm.export(file_type="ply", encoding="binary", vertex_normal=normals is not None)
+    else:
+        data = tm.export(file_type="obj", include_normals=normals is not None)
     with open(p, "wb") as fh:
-        fh.write(head.encode())
-        fh.write(vd.astype("<f4").tobytes())
-        fh.write(fd.tobytes())
+        fh.write(data if isinstance(data, bytes) else data.encode())
     return str(p)

@@ -110,3 +110,6 @@ def test_cli_reconstruct_points_and_its_errors(tmp_path, capsys):
     np.save(tmp_path / "flat.npy", np.zeros((50, 3)))
     assert main(["reconstruct-points", str(tmp_path / "flat.npy"), "--out", str(out)]) == 2
     assert "error:" in capsys.readouterr().err
+    stl = str(tmp_path / "torus.stl")
+    assert main(["reconstruct-points", str(tmp_path / "torus.npy"), "--out", stl]) == 2
+    assert "write a .ply or .obj mesh" in capsys.readouterr().err

@@ -155,8 +155,11 @@ def test_reconstruction_errors_are_clear(tmp_path):
         TSDFVolume(np.zeros(3), np.full(3, 100.0), 0.001)
 
 
-def test_mesh_writer_round_trips_through_our_ply_reader(tmp_path):
-    from offline_geometry.common.io import read_cloud
+def test_mesh_writer_round_trips_through_our_readers(tmp_path):
+    """trimesh writes what the mesh holds, unprocessed: the PLY's vertices and normals and
+    the OBJ's vertices and faces read back as they were, in order; other extensions are
+    refused."""
+    from offline_geometry.common.io import read_cloud, read_obj
 
     g = (np.arange(20) + 0.5) * 0.1 - 1.0
     X, Y, Z = np.meshgrid(g, g, g, indexing="ij")
@@ -164,9 +167,14 @@ def test_mesh_writer_round_trips_through_our_ply_reader(tmp_path):
     path = write_mesh(mesh, tmp_path / "m.ply")
     cloud = read_cloud(path)
     assert np.allclose(cloud.points, mesh.vertices, atol=1e-6)
-    obj = write_mesh(mesh, tmp_path / "m.obj")
-    lines = open(obj).read().splitlines()
-    assert sum(ln.startswith("f ") for ln in lines) == len(mesh.faces)
+    assert cloud.normals is not None
+    n = mesh.normals / np.linalg.norm(mesh.normals, axis=1, keepdims=True)
+    assert np.allclose(cloud.normals, n, atol=1e-5)
+    v, f = read_obj(write_mesh(mesh, tmp_path / "sub" / "m.obj"))
+    assert np.allclose(v, mesh.vertices, atol=1e-6)
+    assert np.array_equal(f, mesh.faces)
+    with pytest.raises(ReconstructionError, match=r"\.ply or \.obj"):
+        write_mesh(mesh, tmp_path / "m.stl")
 
 
 def test_mesh_depth_rendering_matches_ray_casting():
@@ -250,6 +258,9 @@ def test_cli_reconstruct_tsdf_and_its_errors(tmp_path, capsys):
     assert "no valid depth" in capsys.readouterr().err
     assert main(["reconstruct", str(tmp_path), "--out", str(tmp_path / "c.ply")]) == 2
     assert "no frames (*.depth.png, or *.stack/" in capsys.readouterr().err
+    # a mesh format we do not write is refused before any work, not after the fit
+    assert main(["reconstruct", str(tmp_path / "views"), "--out", str(tmp_path / "m.stl")]) == 2
+    assert "write a .ply or .obj mesh" in capsys.readouterr().err
     # the learned methods run end to end (a few steps only: the fit itself is benchmarked)
     for method in ("sdf", "wavelet-sdf"):
         out = tmp_path / f"{method}.ply"
