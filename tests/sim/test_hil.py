@@ -47,6 +47,20 @@ def test_gentle_stabilize_keeps_the_camera_level(tmp_path):
     assert summ.ticks == rep["loop"]["ticks"]
 
 
+def test_the_demo_keeps_the_camera_level_through_its_first_turn(tmp_path):
+    """`make run`'s scenario, its first 20 s (the vehicle banks to about −17°): with the
+    flight controller on the link the camera stays level to a degree, where the plain
+    Madgwick estimate is off by the bank."""
+    sc = load_scenario("demo")
+    assert sc.autopilot.enabled
+    log = tmp_path / "demo.mcap"
+    run_scenario(sc, log_path=log, duration_s=20.0)
+    rep = evaluate_log(log)
+    s = rep["stabilization"]
+    assert math.degrees(s["roll_rms_rad"]) <= 1.0 and math.degrees(s["pitch_rms_rad"]) <= 1.0, s
+    assert math.degrees(rep["estimation"]["imu"]["roll_rmse_rad"]) > 4.0
+
+
 def test_hold_mode_moves_the_camera_with_the_base(tmp_path):
     sc = load_scenario("roll_test01_hold")
     log = tmp_path / "r.mcap"
