@@ -158,6 +158,34 @@ def test_training_can_start_from_an_exported_model(tmp_path, tiny_synth):
         weights_from_onnx(tmp_path / "broken.onnx")
 
 
+def test_partial_fine_tuning_trains_only_the_named_modules(tmp_path, tiny_synth):
+    """train_only: the decoder's weights move, every encoder weight and batch-norm statistic
+    stays at its start; a prefix that names nothing, or train_only without a start, is
+    refused."""
+    torch.manual_seed(4)
+    torch.save(SkySegNet().state_dict(), tmp_path / "w.pt")
+    with pytest.raises(ValueError, match="set init_weights"):
+        TrainConfig(train_only=["head"])
+    cfg = _tiny_config(
+        tiny_synth,
+        tmp_path / "run",
+        init_weights=str(tmp_path / "w.pt"),
+        train_only=["lat", "up", "head"],
+        epochs_synth=1,
+    )
+    train(cfg, progress=False)
+    start, after = torch.load(tmp_path / "w.pt"), torch.load(tmp_path / "run" / "final.pt")
+    enc = [k for k in start if k.startswith("encoder.")]
+    assert enc and all(torch.equal(after[k], start[k]) for k in enc)
+    assert not torch.equal(after["head.weight"], start["head.weight"])
+    assert not torch.equal(after["up0.conv.0.weight"], start["up0.conv.0.weight"])
+    bad = _tiny_config(
+        tiny_synth, tmp_path / "bad", init_weights=str(tmp_path / "w.pt"), train_only=["dec"]
+    )
+    with pytest.raises(ValueError, match="no parameter name starts with 'dec'"):
+        train(bad, progress=False)
+
+
 def test_roll_augmentation_rolls_the_horizon_and_invents_no_border():
     """A level horizon rolled by 20°: the mask's boundary slope is tan 20° (the mask follows
     the image), and the zoom leaves no pixel from outside the frame (a sky/ground image

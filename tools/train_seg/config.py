@@ -33,6 +33,9 @@ class TrainConfig:
     # (export_onnx.weights_from_onnx: its batch norms are folded, so it needs freeze_bn)
     init_weights: str = ""
     freeze_bn: bool = False  # batch norms keep their running statistics while training
+    # partial fine-tuning: only parameters whose names start with one of these prefixes
+    # train (e.g. ["lat", "up", "head"]: the decoder); the rest keep init_weights. Empty: all
+    train_only: list[str] = field(default_factory=list)
     # real fine-tuning data: Horizon-UAV layout, restricted to one split list
     real_root: str = DEFAULT_REAL_ROOT
     real_split: str = "finetune"  # never "test"
@@ -66,6 +69,8 @@ class TrainConfig:
                 f"init_weights {self.init_weights}: an exported model's batch norms are "
                 "folded into its convolutions; set freeze_bn = true to train from it"
             )
+        if self.train_only and not self.init_weights:
+            raise ValueError("train_only freezes the rest at init_weights: set init_weights")
         if any(v % 32 for v in self.input_hw):
             raise ValueError("input_hw must be multiples of 32 (ResNet-18 stride)")
 

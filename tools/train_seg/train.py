@@ -152,12 +152,31 @@ def initial_weights(path: str, device) -> dict:
 
 def train_mode(model: nn.Module, cfg: TrainConfig) -> None:
     """model.train(), except that with freeze_bn the batch norms normalise by their running
-    statistics and do not update them (their scale and shift still learn)."""
+    statistics and do not update them (their scale and shift still learn); so do those
+    that `train_only` froze, whose statistics belong to the frozen start."""
     model.train()
-    if cfg.freeze_bn:
-        for m in model.modules():
-            if isinstance(m, nn.BatchNorm2d):
+    for m in model.modules():
+        if isinstance(m, nn.BatchNorm2d):
+            if cfg.freeze_bn or not any(p.requires_grad for p in m.parameters()):
                 m.eval()
+
+
+def trainable(model: nn.Module, cfg: TrainConfig) -> list[nn.Parameter]:
+    """The parameters that train: all, or with `train_only` those whose names start with
+    one of its prefixes (the others get requires_grad False and keep their start values).
+    A prefix that matches nothing is an error, not a run that trains nothing."""
+    if not cfg.train_only:
+        return list(model.parameters())
+    named = list(model.named_parameters())
+    for pre in cfg.train_only:
+        if not any(n.startswith(pre) for n, _ in named):
+            raise ValueError(f"train_only: no parameter name starts with {pre!r}")
+    keep = []
+    for n, p in named:
+        p.requires_grad_(any(n.startswith(pre) for pre in cfg.train_only))
+        if p.requires_grad:
+            keep.append(p)
+    return keep
 
 
 def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
@@ -181,7 +200,7 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
         model.load_state_dict(initial_weights(cfg.init_weights, device))
     state = {"phase": "synth", "epoch": 0, "history": [], "train_s": 0.0}
     ckpt = out / "ckpt_last.pt"
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = torch.optim.AdamW(trainable(model, cfg), lr=cfg.lr, weight_decay=cfg.weight_decay)
     if resume and ckpt.exists():
         ck = torch.load(ckpt, map_location=device, weights_only=False)
         model.load_state_dict(ck["model"])
