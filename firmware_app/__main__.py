@@ -146,12 +146,24 @@ def cmd_run(a: argparse.Namespace) -> int:
         if a.report:
             rep = evaluate_log(log)
             rep["realtime_factor"] = round(summ.realtime_factor, 3)
+            if "loop" in rep:
+                rep["loop"]["timing"] = SIM_TIMING_NOTE
             Path(a.report).write_text(dumps(rep) + "\n")
             print(f"report {a.report}", file=sys.stderr)
         if a.plot:
             plot_log(log, a.plot)
             print(f"plot {a.plot}", file=sys.stderr)
     return 0
+
+
+# What the loop statistics of a `--board sim` report mean: the emulators run inside the
+# tasks that poll them, so their cost lands in those tasks' run times.
+SIM_TIMING_NOTE = (
+    "lockstep simulation: each task's run time includes the emulated devices it polls "
+    "(the camera task: MuJoCo's render, then the vision inline), so these overruns are the "
+    "simulator's cost on this machine, not the firmware's; the loop's own timing is "
+    "measured by `run --board hwsim` and bench/soak.py"
+)
 
 
 def _run_realtime(a: argparse.Namespace, table, url, key) -> int:

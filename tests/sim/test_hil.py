@@ -93,6 +93,8 @@ def test_cli_run_and_evaluate_json(tmp_path):
     )
     assert r.returncode == 0, r.stderr
     assert png.stat().st_size > 10_000
+    # the sim's report says what its loop statistics include (the emulators' cost)
+    assert json.loads(rep.read_text())["loop"]["timing"].startswith("lockstep simulation")
     r = subprocess.run(
         [sys.executable, "-m", "firmware_app", "evaluate", str(log), "--json"],
         capture_output=True,
