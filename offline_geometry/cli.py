@@ -176,9 +176,7 @@ def cmd_focal_depth(a: argparse.Namespace) -> int:
             from offline_geometry.focal_depth.train import load_model
 
             model = load_model(a.weights)
-        r = stack_depth(
-            a.stack_dir, a.focus_distances, a.method, model, a.work_px, a.align, bool(a.aif)
-        )
+        r = stack_depth(a.stack_dir, a.focus_distances, a.method, model, a.work_px, a.align)
         stack, depth = r["stack"], r["depth"]
         paths = write_depth(a.out, depth)
         if a.aif:
@@ -198,6 +196,11 @@ def cmd_focal_depth(a: argparse.Namespace) -> int:
         "depth_range_m": [float(np.nanmin(depth)), float(np.nanmax(depth))],
         "outputs": paths,
     }
+    if r["agreement"] is not None:
+        out["agreement_with_classical"] = r["agreement"]
+    if r["warning"]:
+        out["warning"] = r["warning"]
+        print(f"warning: {r['warning']}", file=sys.stderr)
     print(json.dumps(out) if a.json else json.dumps(out, indent=1))
     return 0
 

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import json
 import resource
+import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -124,7 +125,7 @@ def read_focal_frame(prefix: Path, cfg: PipelineConfig, model) -> tuple[RgbdFram
     sd = prefix.with_name(prefix.name + STACK_SUFFIX)
     try:
         r = stack_depth(
-            sd, sd / FOCUS_FILE, cfg.focal_method, model, cfg.focal_work_px, cfg.focal_align, True
+            sd, sd / FOCUS_FILE, cfg.focal_method, model, cfg.focal_work_px, cfg.focal_align
         )
     except ValueError as e:
         raise GeometryInputError(f"{prefix}: {e}") from None
@@ -142,6 +143,8 @@ def read_focal_frame(prefix: Path, cfg: PipelineConfig, model) -> tuple[RgbdFram
         color = (np.clip(r["aif"], 0, 1) * 255).astype(np.uint8)
     K, pose = read_intrinsics_pose(prefix)
     info = {"predict_ms": r["predict_ms"], "slices": len(r["focus"]), "range_m": [lo, hi]}
+    if r["agreement"] is not None:
+        info["agreement"] = r["agreement"]
     ref_p = prefix.with_name(prefix.name + ".depth.png")
     ref = None
     if ref_p.exists():
@@ -435,6 +438,25 @@ def run_pipeline(
             ),
             "err_against": "the .depth.png beside each stack (median of the frames' medians)",
         }
+        from offline_geometry.focal_depth.infer import AGREE_SLICES, disagreement_warning
+
+        rhos = [
+            fi["agreement"]
+            for fi in focal.values()
+            if "agreement" in fi and fi["slices"] >= AGREE_SLICES
+        ]
+        if rhos:
+            dff = stages["depth_from_focus"]
+            dff["agreement_with_classical_median"] = float(np.median(rhos))
+            warn = disagreement_warning(
+                float(np.median(rhos)),
+                "these stacks (the median frame)",
+                "--focal-method classical",
+            )
+            if warn:
+                dff["warning"] = warn
+                if progress:
+                    print(f"warning: {dff['warning']}", file=sys.stderr)
     gt = [f.pose for f in frames]
     have_gt = all(p is not None for p in gt)
     if have_gt:

@@ -30,9 +30,10 @@ from pathlib import Path
 import numpy as np
 
 from firmware_app.clock import perf_ns
-from offline_geometry.common.metrics import depth_metrics, mean_metrics, spearman
+from offline_geometry.common.metrics import depth_metrics, mean_metrics
 from offline_geometry.focal_depth import data as D
 from offline_geometry.focal_depth.infer import (
+    agreement,
     align_stack,
     predict_classical,
     predict_former,
@@ -93,8 +94,6 @@ def _fmt(m: dict) -> str:
 
 
 def real_stacks(model, window: int, out: Path, spec: D.StackSpec) -> dict:
-    import cv2
-
     res = {}
     figs = []
     for name, reorder, align in (("lytro_48", False, False), ("mobile_depth_balls", True, True)):
@@ -121,12 +120,7 @@ def real_stacks(model, window: int, out: Path, spec: D.StackSpec) -> dict:
             note += f"; aligned (ECC homography, {(perf_ns() - t0) * 1e-9:.1f} s)"
         dc, aif, _ = predict_classical(st, focus, 256, window)
         df = predict_former(model, st, focus, work_px=256)
-        g = cv2.cvtColor((aif * 255).astype(np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32)
-        energy = cv2.GaussianBlur(
-            np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1)), (0, 0), 3
-        )
-        tex = energy >= np.percentile(energy, 70)
-        rho = spearman(dc[tex], df[tex])
+        rho = agreement(df, dc, aif)
         paths = {
             "classical": write_depth(out / f"{name}_classical.png", dc),
             "former": write_depth(out / f"{name}_former.png", df),

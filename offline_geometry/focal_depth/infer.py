@@ -20,6 +20,13 @@ import numpy as np
 from offline_geometry.focal_depth.classical import check_stack, depth_from_focus
 
 IMAGE_EXT = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+# Spearman (textured pixels) between FocDepthFormer and the classical method below which
+# `stack_depth` warns, on stacks of at least AGREE_SLICES slices (with fewer the classical
+# method is the weaker one: bench-focal's any-length table). Set on training frames 0-149
+# (runs/foc_agree.py): the room's own colour 0.89-0.99, procedural textures on the same
+# depth 0.16-0.99, median 0.50 (docs/focal_depth.md).
+AGREE_MIN = 0.8
+AGREE_SLICES = 8
 
 
 def read_focus_distances(path: str | Path) -> np.ndarray:
@@ -156,6 +163,32 @@ def predict_classical(stack, focus, work_px: int = 192, window: int = 15):
     return d, aif, conf
 
 
+def textured(aif: np.ndarray, top: float = 0.3) -> np.ndarray:
+    """The `top` share of pixels with the most gradient energy in the all-in-focus
+    composite (Sobel magnitude, Gaussian σ 3): where depth from focus has something to
+    measure."""
+    import cv2
+
+    g = np.asarray(aif, np.float32)
+    if g.ndim == 3:
+        g = cv2.cvtColor((np.clip(g, 0, 1) * 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)
+    g = np.asarray(g, np.float32)
+    energy = cv2.GaussianBlur(
+        np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1)), (0, 0), 3
+    )
+    return energy >= np.percentile(energy, 100 * (1 - top))
+
+
+def agreement(depth: np.ndarray, classical: np.ndarray, aif: np.ndarray) -> float:
+    """Spearman rank correlation between a depth map and the classical method's on the
+    textured pixels of the composite (`textured`): the check that needs no ground truth,
+    as bench-focal reports it for the real stacks."""
+    from offline_geometry.common.metrics import spearman
+
+    tex = textured(aif) & np.isfinite(depth) & np.isfinite(classical)
+    return spearman(depth[tex], classical[tex])
+
+
 def write_depth(path: str | Path, depth_m: np.ndarray) -> dict:
     """D.png (16-bit millimetres, 0 = invalid) and D.npy (float32 metres) beside it."""
     import cv2
@@ -178,14 +211,15 @@ def stack_depth(
     model=None,
     work_px: int = 256,
     align: bool = False,
-    aif: bool = False,
 ) -> dict:
     """Depth from the focal stack in `stack_dir` (image files in focus order) with the focus
     distances of `focus_file`: the one reader and predictor behind the `focal-depth` CLI
     and the pipeline's focal-stack frames. `model` is a loaded FocDepthFormer (the shipped
     one is loaded when None). Returns depth (H×W metres at the slices' size), the stack,
-    its focus distances, `aif` (the all-in-focus composite, when asked for or when the
-    classical method ran, else None) and predict_ms. ValueError names a bad input."""
+    its focus distances, `aif` (the classical method's all-in-focus composite: it runs
+    with either method, as the former's check), predict_ms (the chosen method's), and
+    for the former its `agreement` with the classical method and a `warning` when they
+    disagree (`disagreement_warning`). ValueError names a bad input."""
     from firmware_app.clock import perf_ns
 
     stack, _ = read_stack(stack_dir)
@@ -210,12 +244,33 @@ def stack_depth(
     else:
         depth = predict_former(model, stack, focus, work_px=work_px)
     t1 = perf_ns()
-    if aif and composite is None:
-        composite = predict_classical(stack, focus, work_px)[1]
+    rho = None
+    if method == "former":  # the classical method as a check (~15 ms at 256 px)
+        classical, composite, _ = predict_classical(stack, focus, work_px)
+        rho = agreement(depth, classical, composite)
+    warn = disagreement_warning(rho) if len(focus) >= AGREE_SLICES else None
     return {
         "depth": depth,
         "stack": stack,
         "focus": focus,
         "aif": composite,
         "predict_ms": (t1 - t0) * 1e-6,
+        "agreement": rho,
+        "warning": warn,
     }
+
+
+def disagreement_warning(
+    rho: float | None, what: str = "this stack", fix: str = "--method classical"
+) -> str | None:
+    """The warning for a FocDepthFormer depth that ranks the textured pixels unlike the
+    classical method (Spearman below AGREE_MIN): the model is outside what it was trained
+    on (docs/focal_depth.md: it leans on the 7-Scenes room's appearance). The caller
+    applies it only to stacks of AGREE_SLICES or more."""
+    if rho is None or rho >= AGREE_MIN:
+        return None
+    return (
+        f"FocDepthFormer and the classical method disagree on {what}: Spearman "
+        f"{rho:.2f} < {AGREE_MIN} on textured pixels, so the model is likely outside its "
+        f"training data; try {fix}"
+    )

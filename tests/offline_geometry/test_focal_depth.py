@@ -438,6 +438,31 @@ def test_shipped_model_loads_and_runs_through_the_cli(tmp_path, capsys):
     d = np.load(out.with_suffix(".npy"))
     assert d.shape == (60, 80) and np.isfinite(d).all() and rep["slices"] == 5
     assert 0.3 < d.min() and d.max() < 6.0
+    # the classical method runs beside it as a check; 5 slices: too few to warn on
+    assert -1.0 <= rep["agreement_with_classical"] <= 1.0 and "warning" not in rep
+
+
+def test_the_former_is_checked_against_the_classical_method():
+    """agreement: Spearman on the composite's textured pixels (1 for the same ranking, −1
+    reversed, flat regions ignored); the warning below AGREE_MIN names the fix."""
+    from offline_geometry.focal_depth.infer import (
+        AGREE_MIN,
+        agreement,
+        disagreement_warning,
+        textured,
+    )
+
+    rng = np.random.default_rng(0)
+    aif = np.zeros((60, 80, 3), np.float32)
+    aif[:, 40:] = rng.random((60, 40, 3))  # texture on the right half only
+    tex = textured(aif)
+    assert tex[:, 45:75].mean() > 0.5 and tex[:, :30].mean() == 0.0
+    depth = 1.0 + rng.random((60, 80))
+    assert agreement(depth, depth, aif) == pytest.approx(1.0)
+    assert agreement(depth, 3.0 - depth, aif) == pytest.approx(-1.0)
+    assert disagreement_warning(AGREE_MIN + 0.01) is None and disagreement_warning(None) is None
+    w = disagreement_warning(0.3, "these stacks", "--focal-method classical")
+    assert "Spearman 0.30" in w and "these stacks" in w and w.endswith("--focal-method classical")
 
 
 def test_training_config_errors(tmp_path):

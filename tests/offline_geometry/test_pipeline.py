@@ -169,6 +169,9 @@ def test_focal_stack_frames_go_through_the_pipeline(tmp_path):
                           PipelineConfig(voxel_m=0.04, every=2), progress=False)  # fmt: skip
     f = former["stages"]["depth_from_focus"]
     assert f["method"] == "former" and f["frames"] == 2 and np.isfinite(f["err_median_m"])
+    # off the 7-Scenes room the model fails (docs/focal_depth.md), and the check says so
+    assert f["agreement_with_classical_median"] < 0.8 and f["err_median_m"] > dff["err_median_m"]
+    assert f["warning"].endswith("try --focal-method classical")
     (tmp_path / "seq" / "frame-000003.stack" / "focus_distances.txt").unlink()
     with pytest.raises(GeometryInputError, match="frame-000003: .*no focus-distance file"):
         run_pipeline(tmp_path / "seq", tmp_path / "out3", cfg, progress=False)
