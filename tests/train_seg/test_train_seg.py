@@ -311,7 +311,7 @@ def test_shipped_model_on_held_out_synthetic_images(held_out):
     strict=True,
     reason="open (issue 4): the shipped model is 0.975 on this set; one of its six worlds "
     "(a hazy, tinted snow world, frames 100-149) is 0.899, the other five 0.990-0.995. "
-    "Candidates that pass it (v9: 0.985, v10: 0.987, the v11 blend: 0.981) miss a real "
+    "Candidates that pass it (v9: 0.985, v10: 0.987, the v11 blend: 0.981, v12: 0.981) miss a real "
     "Horizon-UAV goal (README)",
 )
 def test_shipped_model_reaches_098_on_every_held_out_frame(held_out):
