@@ -121,6 +121,7 @@ def real_stacks(model, window: int, out: Path, spec: D.StackSpec) -> dict:
         dc, aif, _ = predict_classical(st, focus, 256, window)
         df = predict_former(model, st, focus, work_px=256)
         rho = agreement(df, dc, aif)
+        rho = float("nan") if rho is None else rho  # undefined only on a textureless stack
         paths = {
             "classical": write_depth(out / f"{name}_classical.png", dc),
             "former": write_depth(out / f"{name}_former.png", df),

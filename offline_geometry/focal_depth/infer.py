@@ -179,14 +179,22 @@ def textured(aif: np.ndarray, top: float = 0.3) -> np.ndarray:
     return energy >= np.percentile(energy, 100 * (1 - top))
 
 
-def agreement(depth: np.ndarray, classical: np.ndarray, aif: np.ndarray) -> float:
+def agreement(depth: np.ndarray, classical: np.ndarray, aif: np.ndarray) -> float | None:
     """Spearman rank correlation between a depth map and the classical method's on the
     textured pixels of the composite (`textured`): the check that needs no ground truth,
-    as bench-focal reports it for the real stacks."""
+    as bench-focal reports it for the real stacks. None when it is undefined (fewer than 3
+    such pixels, or a constant depth map)."""
+    import warnings
+
     from offline_geometry.common.metrics import spearman
 
     tex = textured(aif) & np.isfinite(depth) & np.isfinite(classical)
-    return spearman(depth[tex], classical[tex])
+    if tex.sum() < 3:
+        return None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # scipy warns on a constant input, then gives NaN
+        rho = spearman(depth[tex], classical[tex])
+    return rho if np.isfinite(rho) else None
 
 
 def write_depth(path: str | Path, depth_m: np.ndarray) -> dict:

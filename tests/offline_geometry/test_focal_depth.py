@@ -460,6 +460,8 @@ def test_the_former_is_checked_against_the_classical_method():
     depth = 1.0 + rng.random((60, 80))
     assert agreement(depth, depth, aif) == pytest.approx(1.0)
     assert agreement(depth, 3.0 - depth, aif) == pytest.approx(-1.0)
+    assert agreement(np.ones((60, 80)), depth, aif) is None  # a constant map ranks nothing
+    assert agreement(depth[:1, :2], depth[:1, :2], aif[:1, :2]) is None  # too few pixels
     assert disagreement_warning(AGREE_MIN + 0.01) is None and disagreement_warning(None) is None
     w = disagreement_warning(0.3, "these stacks", "--focal-method classical")
     assert "Spearman 0.30" in w and "these stacks" in w and w.endswith("--focal-method classical")
