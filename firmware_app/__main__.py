@@ -187,10 +187,12 @@ def _run_realtime(a: argparse.Namespace, table, url, key) -> int:
             raise CliError("--board hwsim needs --scenario", EXIT_CONFIG)
         if not os.environ.get("DISPLAY"):
             os.environ.setdefault("MUJOCO_GL", "egl")
-        from sim.hwsim import scenario_file
+        from sim.hwsim import not_emulated, scenario_file
         from sim.scenario import load_scenario
 
         sc = load_scenario(a.scenario)  # refuse a bad scenario before any process starts
+        for line in not_emulated(sc):
+            print(f"warning: {line}", file=sys.stderr)
         cfg.scenario_path = scenario_file(a.scenario)
         cfg.camera = False if a.no_camera else sc.camera.enabled
         if a.duration is None:

@@ -328,6 +328,21 @@ def start_physics(
     return PhysicsHandle(proc, parent, dxl, imu, ring, alt, stats)
 
 
+def not_emulated(sc) -> list[str]:
+    """What a scenario asks for that `--board hwsim` does not emulate, one line each (the
+    CLI prints them before the run): the virtual flight controller lives in the lockstep
+    sim only (sim/autopilot.py), so here the gimbal runs without its attitude and
+    velocity, as on a link with no autopilot."""
+    out = []
+    if sc.autopilot.enabled:
+        out.append(
+            "hwsim: the scenario's [autopilot] is not emulated here (no virtual flight "
+            "controller on the link): the gimbal runs without the autopilot's attitude and "
+            "velocity; `--board sim` has it"
+        )
+    return out
+
+
 def scenario_file(name_or_path: str) -> str:
     from sim.scenario import SCENARIO_DIR
 

@@ -97,3 +97,12 @@ def test_hwsim_with_camera_runs_vision_in_its_own_process(tmp_path):
     assert len(lines) > 20 and sum(x["skyline_valid"] for x in lines) > 10
     assert len(res.topic("/estimate/fusion")) > 100
     assert "control estimate: fusion" in texts
+
+
+def test_hwsim_says_what_a_scenario_asks_for_that_it_does_not_emulate():
+    from sim.hwsim import not_emulated
+    from sim.scenario import load_scenario
+
+    (line,) = not_emulated(load_scenario("demo"))  # the demo flies with an autopilot
+    assert "[autopilot] is not emulated" in line and "--board sim" in line
+    assert not_emulated(load_scenario("soak")) == []
