@@ -438,18 +438,16 @@ def run_pipeline(
             ),
             "err_against": "the .depth.png beside each stack (median of the frames' medians)",
         }
-        from offline_geometry.focal_depth.infer import AGREE_SLICES, disagreement_warning
+        checked = [fi for fi in focal.values() if "agreement" in fi]
+        if checked:
+            from offline_geometry.focal_depth.infer import disagreement_warning
 
-        rhos = [
-            fi["agreement"]
-            for fi in focal.values()
-            if "agreement" in fi and fi["slices"] >= AGREE_SLICES
-        ]
-        if rhos:
             dff = stages["depth_from_focus"]
-            dff["agreement_with_classical_median"] = float(np.median(rhos))
+            rho = float(np.median([fi["agreement"] for fi in checked]))
+            dff["agreement_with_classical_median"] = rho
             warn = disagreement_warning(
-                float(np.median(rhos)),
+                rho,
+                min(fi["slices"] for fi in checked),
                 "these stacks (the median frame)",
                 "--focal-method classical",
             )

@@ -256,7 +256,7 @@ def stack_depth(
     if method == "former":  # the classical method as a check (~15 ms at 256 px)
         classical, composite, _ = predict_classical(stack, focus, work_px)
         rho = agreement(depth, classical, composite)
-    warn = disagreement_warning(rho) if len(focus) >= AGREE_SLICES else None
+    warn = disagreement_warning(rho, len(focus))
     return {
         "depth": depth,
         "stack": stack,
@@ -269,13 +269,13 @@ def stack_depth(
 
 
 def disagreement_warning(
-    rho: float | None, what: str = "this stack", fix: str = "--method classical"
+    rho: float | None, slices: int, what: str = "this stack", fix: str = "--method classical"
 ) -> str | None:
     """The warning for a FocDepthFormer depth that ranks the textured pixels unlike the
-    classical method (Spearman below AGREE_MIN): the model is outside what it was trained
-    on (docs/focal_depth.md: it leans on the 7-Scenes room's appearance). The caller
-    applies it only to stacks of AGREE_SLICES or more."""
-    if rho is None or rho >= AGREE_MIN:
+    classical method (Spearman below AGREE_MIN) on a stack of AGREE_SLICES or more slices:
+    the model is outside what it was trained on (docs/focal_depth.md: it leans on the
+    7-Scenes room's appearance). None otherwise."""
+    if rho is None or rho >= AGREE_MIN or slices < AGREE_SLICES:
         return None
     return (
         f"FocDepthFormer and the classical method disagree on {what}: Spearman "

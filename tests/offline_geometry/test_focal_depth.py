@@ -462,8 +462,10 @@ def test_the_former_is_checked_against_the_classical_method():
     assert agreement(depth, 3.0 - depth, aif) == pytest.approx(-1.0)
     assert agreement(np.ones((60, 80)), depth, aif) is None  # a constant map ranks nothing
     assert agreement(depth[:1, :2], depth[:1, :2], aif[:1, :2]) is None  # too few pixels
-    assert disagreement_warning(AGREE_MIN + 0.01) is None and disagreement_warning(None) is None
-    w = disagreement_warning(0.3, "these stacks", "--focal-method classical")
+    assert disagreement_warning(AGREE_MIN + 0.01, 10) is None
+    assert disagreement_warning(None, 10) is None
+    assert disagreement_warning(0.3, 5) is None  # too few slices to judge by
+    w = disagreement_warning(0.3, 10, "these stacks", "--focal-method classical")
     assert "Spearman 0.30" in w and "these stacks" in w and w.endswith("--focal-method classical")
 
 
