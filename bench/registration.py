@@ -42,6 +42,13 @@ def summary(res: dict) -> list[str]:
         )
     if "surfels_s_per_frame_median" in s:
         lines.append(f"  surfels (SLIC) {s['surfels_s_per_frame_median']:.2f} s/frame")
+    if "encoder_flops_floor" in s:
+        f = s["encoder_flops_floor"]
+        vs = f" = {f['pair_vs_open3d']:.2f}x open3d" if f.get("pair_vs_open3d") else ""
+        lines.append(
+            f"  arithmetic floor of the two encodes: {f['gflop_per_pair']:.2f} GFLOP at "
+            f"{f['dense_gflops_measured']:.0f} GFLOP/s = {f['pair_s']:.3f} s/pair{vs}"
+        )
     for level, row in res.get("robustness", {}).items():
         rr = "  ".join(f"{m} {v['RR']:.2f}" for m, v in row.items() if "RR" in v)
         lines.append(f"robustness {level}: RR {rr}")

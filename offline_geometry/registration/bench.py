@@ -245,9 +245,48 @@ def bench_7scenes(
             r["time_vs_open3d_with_surfels"] = (r["time_s_per_pair_median"] + 2 * sf) / peer[
                 "time_s_per_pair_median"
             ]
+        # the least time the two encodes' arithmetic takes on this machine, against the
+        # peer: the time goal (≤ 0.2× Open3D) is out of reach where this alone reaches it
+        floor = encoder_flops_floor(ours.model.encoder, n_surf)
+        if peer and peer.get("time_s_per_pair_median"):
+            floor["pair_vs_open3d"] = floor["pair_s"] / peer["time_s_per_pair_median"]
+        out["encoder_flops_floor"] = floor
     out.update(max_angle_deg=max_angle_deg, max_shift_m=max_shift_m, exact=exact)
     out["n_surfels"] = n_surf
     return out
+
+
+def encoder_flops_floor(encoder, n_surfels: int, runs: int = 15) -> dict:
+    """The least time this machine can take for the arithmetic of the encodes of one pair
+    (source and target), whatever the code's layout: the dense multiply-adds every encode
+    must do (each linear map and vertex mix over the N·12 vertex rows, and each neighbour
+    contraction, per point and vertex bases × K against K × C), counted from the model's
+    shapes, at the best dense rate measured here (the largest of those products as one
+    matrix product on random tensors, the fastest of `runs`). The gathers, the kernel
+    bases, the attention, the decoder and the ICP check all come on top."""
+    import torch
+
+    rows, k, nb = n_surfels * 12, encoder.k, encoder.geom.n_bases
+    shapes = [(lin.in_features, lin.out_features) for lin in [encoder.first, *encoder.layers]]
+    shapes += [tuple(m.w.flatten(0, 1).shape) for m in encoder.mix]  # (4·C_in, C_out)
+    flops = sum(2.0 * rows * i * o for i, o in shapes)
+    flops += sum(2.0 * rows * nb * k * (lin.in_features // nb) for lin in encoder.layers)
+    i, o = max(shapes, key=lambda s: s[0] * s[1])
+    a, b = torch.randn(rows, i), torch.randn(i, o)
+    with torch.no_grad():
+        a @ b
+        ts = []
+        for _ in range(runs):
+            t0 = perf_ns()
+            a @ b
+            ts.append((perf_ns() - t0) * 1e-9)
+    rate = 2.0 * rows * i * o / min(ts)
+    return {
+        "gflop_per_pair": 2 * flops / 1e9,
+        "dense_gflops_measured": rate / 1e9,
+        "pair_s": 2 * flops / rate,
+        "threads": torch.get_num_threads(),
+    }
 
 
 ROBUSTNESS_LEVELS = ((5, 0.10), (25, 0.50), (50, 1.00), (75, 1.50), (100, 2.00))

@@ -299,3 +299,20 @@ def test_manifest_beside_the_weights(tmp_path):
     m = json.loads(write_manifest(w, RegTrainConfig(), {"steps": 1}).read_text())
     assert m["sha256"] == hashlib.sha256(b"weights").hexdigest()
     assert m["config"]["n_surfels"] == 512 and "140-199 held out" in m["data"]
+
+
+def test_the_encoder_flops_floor_counts_the_model_shapes():
+    """bench-registration's floor (issue 8's time goal): the multiply-adds of an encode,
+    counted by hand for a small encoder, and a positive time at a positive rate."""
+    from offline_geometry.registration.bench import encoder_flops_floor
+    from offline_geometry.registration.e2pn import E2PNEncoder
+
+    enc = E2PNEncoder(channels=(8, 16), k=4)
+    nb = enc.geom.n_bases  # 5 × 3 position kernel points + 3 normal ones
+    assert nb == 18
+    rows = 10 * 12
+    macs = rows * (nb * 8 + nb * 8 * 16 + 4 * 8 * 8 + 4 * 16 * 16) + rows * nb * 4 * 8
+    f = encoder_flops_floor(enc, 10, runs=2)
+    assert f["gflop_per_pair"] == pytest.approx(2 * 2 * macs / 1e9)
+    assert f["dense_gflops_measured"] > 0
+    assert f["pair_s"] == pytest.approx(f["gflop_per_pair"] / f["dense_gflops_measured"])
