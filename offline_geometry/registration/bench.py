@@ -14,6 +14,8 @@ Measures, in one run, on the same pairs:
 - the robustness table (thesis seed line 1357): held-out pairs with the source perturbed
   by exactly 5°/10 cm … 100°/200 cm (`--robust-pairs` per level);
 - the sparse-input table (seed line 1287): ours by the number of surfels (256–2048).
+- the arithmetic floor of ours' two encodes (`encoder_flops_floor`): their multiply-adds at
+  the fastest dense rate measured in the same run, and its ratio to Open3D's time.
 
 `ours` is the learned model alone (the best group hypothesis with its residual);
 `ours+icp` checks its 8 best hypotheses by coarse ICP and refines the best
