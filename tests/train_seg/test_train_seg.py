@@ -186,6 +186,32 @@ def test_partial_fine_tuning_trains_only_the_named_modules(tmp_path, tiny_synth)
         train(bad, progress=False)
 
 
+def test_the_anchor_pulls_towards_the_start_and_needs_one():
+    """anchor_weight: the soft BCE against the starting model has zero gradient at the
+    start itself and a nonzero one once the weights moved; without a start (or without
+    real images to anchor on) the config is refused."""
+    from tools.train_seg.train import anchor_loss
+
+    with pytest.raises(ValueError, match="anchors to the starting model"):
+        TrainConfig(anchor_weight=1.0)
+    torch.manual_seed(5)
+    teacher, model = SkySegNet().eval(), SkySegNet().eval()
+    model.load_state_dict(teacher.state_dict())
+    cfg = TrainConfig(input_hw=(64, 64), anchor_images=3)
+    rng = np.random.default_rng(0)
+    imgs = rng.integers(0, 255, (5, 64, 64, 3), dtype=np.uint8)
+
+    def grad_norm():
+        model.zero_grad()
+        anchor_loss(model, teacher, imgs, np.random.default_rng(1), cfg, "cpu").backward()
+        return float(model.head.weight.grad.norm())
+
+    assert grad_norm() < 1e-6
+    with torch.no_grad():
+        model.head.weight.add_(0.5)
+    assert grad_norm() > 1e-3
+
+
 def test_roll_augmentation_rolls_the_horizon_and_invents_no_border():
     """A level horizon rolled by 20°: the mask's boundary slope is tan 20° (the mask follows
     the image), and the zoom leaves no pixel from outside the frame (a sky/ground image
@@ -307,14 +333,9 @@ def test_shipped_model_on_held_out_synthetic_images(held_out):
         assert not test_names & set(man["real_images_used_for_training"])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="open (issue 4): the shipped model is 0.975 on this set; one of its six worlds "
-    "(a hazy, tinted snow world, frames 100-149) is 0.899, the other five 0.990-0.995. "
-    "Candidates that pass it (v9: 0.985, v10: 0.987, the v11 blend: 0.981, v12: 0.981) miss a real "
-    "Horizon-UAV goal (README)",
-)
 def test_shipped_model_reaches_098_on_every_held_out_frame(held_out):
+    """Issue 4's goal on all 300 frames, lakes and no-horizon views included (v13: 0.983;
+    its weakest world, a hazy tinted snow world, 0.94, where the model before it had 0.899)."""
     res, _ = held_out
     assert res["iou_dataset"] >= 0.98
 

@@ -52,6 +52,15 @@ class TrainConfig:
     dice_weight: float = 0.0  # the thesis uses BCE only
     finetune_synth_ratio: float = 1.0  # synthetic images per real image in fine-tuning
     rotate_deg: float = 0.0  # roll augmentation: half the images rolled by up to ± this
+    # function-space anchor (Learning without Forgetting, Li & Hoiem 2016), for runs that
+    # start from init_weights: each step adds `anchor_images` real images of the allowed
+    # split, augmented (photometric set, roll up to ± anchor_rotate_deg), with the
+    # starting model's own sky probabilities as soft targets, weighted by anchor_weight.
+    # It holds the start's answers on real-looking input while the rest of the batch
+    # teaches what the start gets wrong. 0: off
+    anchor_weight: float = 0.0
+    anchor_images: int = 8
+    anchor_rotate_deg: float = 30.0
     device: str = "auto"  # auto | cpu | cuda
     num_threads: int = 0  # 0: torch default
     extra: dict[str, Any] = field(default_factory=dict)
@@ -69,6 +78,8 @@ class TrainConfig:
                 f"init_weights {self.init_weights}: an exported model's batch norms are "
                 "folded into its convolutions; set freeze_bn = true to train from it"
             )
+        if self.anchor_weight > 0 and not self.init_weights:
+            raise ValueError("anchor_weight anchors to the starting model: set init_weights")
         if self.train_only and not self.init_weights:
             raise ValueError("train_only freezes the rest at init_weights: set init_weights")
         if any(v % 32 for v in self.input_hw):

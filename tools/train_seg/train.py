@@ -141,6 +141,18 @@ def _batches(rng, n, bs):
     return [idx[i : i + bs] for i in range(0, n - bs + 1, bs)]
 
 
+def anchor_loss(model, teacher, images: np.ndarray, rng, cfg: TrainConfig, device):
+    """Soft BCE of the model against the starting model (`teacher`) on `cfg.anchor_images`
+    augmented real images (TrainConfig.anchor_weight)."""
+    pick = rng.choice(len(images), min(cfg.anchor_images, len(images)), replace=False)
+    dummy = np.zeros(images.shape[1:3], bool)
+    xb = [augment(images[i], dummy, rng, cfg.anchor_rotate_deg)[0] for i in pick]
+    xt = to_tensor(np.stack(xb), cfg).to(device)
+    with torch.no_grad():
+        target = torch.sigmoid(teacher(xt))
+    return F.binary_cross_entropy_with_logits(model(xt), target)
+
+
 def initial_weights(path: str, device) -> dict:
     """A state dict from a run's .pt file or from an exported .onnx model."""
     if path.endswith(".onnx"):
@@ -198,6 +210,15 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
     model = SkySegNet().to(device)
     if cfg.init_weights:
         model.load_state_dict(initial_weights(cfg.init_weights, device))
+    teacher = anchor_images = None
+    if cfg.anchor_weight > 0:
+        names = real_split_names(cfg)[0]
+        if not names:
+            raise ValueError("anchor_weight needs real images of the allowed split to anchor on")
+        anchor_images = load_arrays(list_pairs(cfg.real_root, names), cfg.input_hw)[0]
+        teacher = SkySegNet().to(device)
+        teacher.load_state_dict(model.state_dict())
+        teacher.eval().requires_grad_(False)
     state = {"phase": "synth", "epoch": 0, "history": [], "train_s": 0.0}
     ckpt = out / "ckpt_last.pt"
     opt = torch.optim.AdamW(trainable(model, cfg), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -240,6 +261,10 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
                 xt = to_tensor(np.stack(xb), cfg).to(device)
                 yt = torch.from_numpy(np.stack(yb)[:, None].astype(np.float32)).to(device)
                 loss = loss_fn(model(xt), yt, cfg.dice_weight)
+                if teacher is not None:
+                    loss = loss + cfg.anchor_weight * anchor_loss(
+                        model, teacher, anchor_images, rng, cfg, device
+                    )
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
