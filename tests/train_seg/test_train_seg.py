@@ -102,6 +102,19 @@ def test_export_parity_manifest_round_trip_and_sha_check(tmp_path, tiny_synth, t
         Segmenter(tampered_copy(onnx_path))
 
 
+def test_parity_images_top_up_a_small_validation_set(tiny_synth, tmp_path):
+    """The export's parity check gets its full count: the run's 6 validation images, then
+    fresh renders of a seed no run trains on."""
+    from tools.train_seg.export_onnx import parity_images
+
+    cfg = _tiny_config(tiny_synth, tmp_path / "run")
+    x = parity_images(cfg, n=8)
+    assert x.shape == (8, 64, 96, 3) and x.dtype == np.uint8
+    own = parity_images(cfg, n=6)
+    assert np.array_equal(x[:6], own)  # the run's own first, as they are
+    assert not any(np.array_equal(x[k], own[j]) for k in (6, 7) for j in range(6))
+
+
 def test_training_can_start_from_an_exported_model(tmp_path, tiny_synth):
     """weights_from_onnx gives back the network an export folded (its batch norms as
     identities plus the folded bias), and a frozen-BN run from it trains the weights while

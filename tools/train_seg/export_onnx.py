@@ -19,6 +19,8 @@ from tools.train_seg.model import SkySegNet
 MODELS = Path(__file__).resolve().parents[2] / "firmware_app" / "models"
 INPUT_NAME, OUTPUT_NAME = "image", "sky_logit"
 PARITY_MIN_IOU = 0.995
+PARITY_IMAGES = 200  # held-out synthetic images the parity check needs (issue 4)
+PARITY_TOPUP_SEED = 424_242  # renders that top up a run whose validation set is smaller
 
 
 class ExportError(RuntimeError):
@@ -182,14 +184,31 @@ def weights_from_onnx(path: str | Path) -> dict[str, torch.Tensor]:
     return model.state_dict()
 
 
+def parity_images(cfg: TrainConfig, n: int = PARITY_IMAGES) -> np.ndarray:
+    """n held-out synthetic images for the parity check: the run's own validation images,
+    topped up with fresh renders (seed PARITY_TOPUP_SEED, never trained on) when the run
+    has fewer (a run on 1 000 renders keeps 100 for validation)."""
+    import tempfile
+
+    from tools.train_seg.data import SynthSpec, list_pairs, render_synthetic
+    from tools.train_seg.train import load_arrays, synth_val_arrays
+
+    vx, _ = synth_val_arrays(cfg)
+    if len(vx) >= n:
+        return vx[:n]
+    with tempfile.TemporaryDirectory() as d:
+        spec = SynthSpec(n_images=n - len(vx), seed=PARITY_TOPUP_SEED)
+        render_synthetic(Path(d), spec, progress=False)
+        ex, _ = load_arrays(list_pairs(d), cfg.input_hw)
+    return np.concatenate([vx, ex])
+
+
 def export_run(
     run_dir: str | Path,
     out_path: Path | None = None,
     weights: str = "final.pt",
     extra: dict[str, Any] | None = None,
 ) -> dict:
-    from tools.train_seg.train import synth_val_arrays
-
     run = Path(run_dir)
     cfg = TrainConfig(**json.loads((run / "config.json").read_text()))
     model = SkySegNet()
@@ -197,8 +216,7 @@ def export_run(
     out_path = out_path or MODELS / "skyseg_fp16.onnx"
     out_path.parent.mkdir(parents=True, exist_ok=True)
     export_fp16(model, cfg.input_hw, out_path)
-    vx, _vy = synth_val_arrays(cfg)
-    par = parity(model, out_path, vx[:200], cfg)
+    par = parity(model, out_path, parity_images(cfg), cfg)
     if par["iou_mean"] < PARITY_MIN_IOU:
         out_path.unlink()
         raise ExportError(
