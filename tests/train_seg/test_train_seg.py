@@ -201,8 +201,8 @@ def test_partial_fine_tuning_trains_only_the_named_modules(tmp_path, tiny_synth)
 
 def test_the_anchor_pulls_towards_the_start_and_needs_one():
     """anchor_weight: the soft BCE against the starting model has zero gradient at the
-    start itself and a nonzero one once the weights moved; without a start (or without
-    real images to anchor on) the config is refused."""
+    start itself and a nonzero one once the weights moved; without a start the config is
+    refused."""
     from tools.train_seg.train import anchor_loss
 
     with pytest.raises(ValueError, match="anchors to the starting model"):
