@@ -410,7 +410,7 @@ def _fake_real(tiny_synth, root):
 
 def _fine_tune_cfg(tiny_synth, root, out, **kw) -> TrainConfig:
     """One quick fine-tune epoch on the fake real folder (no synthetic phase)."""
-    return TrainConfig(
+    base = dict(
         out_dir=str(out),
         input_hw=(64, 96),
         synth_dir=str(tiny_synth),
@@ -421,8 +421,8 @@ def _fine_tune_cfg(tiny_synth, root, out, **kw) -> TrainConfig:
         epochs_synth=0,
         epochs_finetune=1,
         batch_size=4,
-        **kw,
     )
+    return TrainConfig(**{**base, **kw})
 
 
 def test_a_held_out_video_is_never_trained_on_and_is_scored(tiny_synth, tmp_path):
@@ -467,3 +467,25 @@ def test_cross_validation_scores_every_video_with_a_model_that_never_saw_it(tiny
     assert (tmp_path / "cv" / "cv.json").exists()
     with pytest.raises(ValueError, match="no real_holdout"):
         cross_validate(TrainConfig(real_root=str(root), real_holdout=["v1"]))
+
+
+def test_an_anchored_run_trains_and_lists_the_real_images_it_anchored_on(tiny_synth, tmp_path):
+    """anchor_weight with no fine-tune epochs: the run still reads the real split, trains,
+    and the summary (so the manifest) lists those images as used for training."""
+    root, names = _fake_real(tiny_synth, tmp_path / "real")
+    torch.manual_seed(6)
+    torch.save(SkySegNet().state_dict(), tmp_path / "w.pt")
+    cfg = _fine_tune_cfg(
+        tiny_synth,
+        root,
+        tmp_path / "run",
+        init_weights=str(tmp_path / "w.pt"),
+        epochs_synth=1,
+        epochs_finetune=0,
+        anchor_weight=1.0,
+        anchor_images=4,
+    )
+    summ = train(cfg, progress=False)
+    assert sorted(summ["real_images"]) == sorted(names)
+    after = torch.load(tmp_path / "run" / "final.pt")
+    assert not torch.equal(after["head.weight"], torch.load(tmp_path / "w.pt")["head.weight"])

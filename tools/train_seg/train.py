@@ -203,19 +203,20 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
     rng = np.random.default_rng(cfg.seed)
     device = pick_device(cfg.device)
     (sx, sy), (vx, vy) = synth_arrays(cfg)
-    real_names = real_split_names(cfg)[0] if cfg.epochs_finetune > 0 else []
+    # the real images of the allowed split, loaded once: for the fine-tune phase and for
+    # the anchor (either one makes them training images, listed in the manifest)
+    uses_real = cfg.epochs_finetune > 0 or cfg.anchor_weight > 0
+    real_names = real_split_names(cfg)[0] if uses_real else []
     rx = ry = None
     if real_names:
         rx, ry = load_arrays(list_pairs(cfg.real_root, real_names), cfg.input_hw)
     model = SkySegNet().to(device)
     if cfg.init_weights:
         model.load_state_dict(initial_weights(cfg.init_weights, device))
-    teacher = anchor_images = None
+    teacher = None
     if cfg.anchor_weight > 0:
-        names = real_split_names(cfg)[0]
-        if not names:
+        if rx is None:
             raise ValueError("anchor_weight needs real images of the allowed split to anchor on")
-        anchor_images = load_arrays(list_pairs(cfg.real_root, names), cfg.input_hw)[0]
         teacher = SkySegNet().to(device)
         teacher.load_state_dict(model.state_dict())
         teacher.eval().requires_grad_(False)
@@ -263,7 +264,7 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
                 loss = loss_fn(model(xt), yt, cfg.dice_weight)
                 if teacher is not None:
                     loss = loss + cfg.anchor_weight * anchor_loss(
-                        model, teacher, anchor_images, rng, cfg, device
+                        model, teacher, rx, rng, cfg, device
                     )
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
