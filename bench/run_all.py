@@ -18,6 +18,7 @@ BENCHES = [
     "servo_port.py",
     "focal_depth.py",
     "registration.py",
+    "sdf_step_time.py",
     f"soak.py --minutes {os.environ.get('SOAK_MINUTES') or 1}",
 ]
 

@@ -346,10 +346,12 @@ def fit_views(
     wave_planes=None,
     progress=False,
     depths=None,
+    step_callback=None,
 ):
     """Per-scene optimisation on posed colour images (each H×W×3 in [0, 1]), and on their
     depth maps (H×W, world units, 0 = none) when the config's depth weights are set.
-    Returns the model and its history."""
+    `step_callback(step)`, if given, is called after each optimiser step (a timing or
+    progress hook). Returns the model and its history."""
     from firmware_app.clock import perf_ns
 
     if cfg.threads:
@@ -403,6 +405,8 @@ def fit_views(
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        if step_callback is not None:
+            step_callback(step)
         if step % 50 == 0 or step == cfg.iters - 1:
             psnr = -10 * math.log10(max(float(l_rgb.detach()), 1e-10))
             history.append(

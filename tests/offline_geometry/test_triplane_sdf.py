@@ -113,9 +113,13 @@ def test_a_short_fit_lowers_the_photometric_loss():
         iters=40,
         threads=2,
     )
-    _, info = fit_views(imgs, [K] * 6, poses, SceneBox(np.zeros(3), 0.5), cfg)
+    seen: list[int] = []
+    _, info = fit_views(
+        imgs, [K] * 6, poses, SceneBox(np.zeros(3), 0.5), cfg, step_callback=seen.append
+    )
     h = info["history"]
     assert h[-1]["rgb"] < 0.7 * h[0]["rgb"], h
+    assert seen == list(range(cfg.iters))  # the timing hook sees every step, in order
 
 
 def test_depth_supervision_pulls_the_surface_onto_the_depth_points():
