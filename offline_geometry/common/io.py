@@ -91,13 +91,17 @@ def _read_ply(path: Path) -> Cloud:
             if e[0] == "vertex":
                 break
             skip += e[1]
-        rows = lines[skip : skip + n]
+        rows = [r.split()[: len(names)] for r in lines[skip : skip + n]]
+        short = next((i for i, r in enumerate(rows) if len(r) < len(names)), len(rows))
+        if short < n:
+            raise GeometryInputError(
+                f"{path}: truncated ASCII PLY: the header declares {n} vertices of "
+                f"{len(names)} values, vertex {short} is missing or short"
+            )
         try:
-            arr = np.array([r.split()[: len(names)] for r in rows], dtype=np.float64)
+            arr = np.array(rows, dtype=np.float64)
         except ValueError as e:
             raise GeometryInputError(f"{path}: bad ASCII vertex data ({e})") from None
-        if arr.shape != (n, len(names)):
-            raise GeometryInputError(f"{path}: expected {n} vertices, got {len(arr)}")
         cols = {nm: arr[:, i] for i, nm in enumerate(names)}
     else:
         if elements[0][0] != "vertex":

@@ -157,6 +157,10 @@ def test_bad_clouds_are_refused_with_the_reason(tmp_path):
     )
     with pytest.raises(GeometryInputError, match="truncated"):
         read_cloud(tmp_path / "t.ply")
+    ascii_hdr = b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+    (tmp_path / "a.ply").write_bytes(ascii_hdr + b"end_header\n1 2\n3\n")  # row 1 short, row 2 gone
+    with pytest.raises(GeometryInputError, match="truncated ASCII PLY.*vertex 1"):
+        read_cloud(tmp_path / "a.ply")
     with pytest.raises(GeometryInputError, match="unknown point-cloud format"):
         read_cloud(tmp_path / "x.xyz") if (tmp_path / "x.xyz").write_text("1 2 3") else None
 
