@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -387,6 +388,17 @@ def cmd_replay(a: argparse.Namespace) -> int:
     return 0
 
 
+def _seconds(text: str) -> float:
+    """argparse type: a finite duration > 0 (s)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"must be > 0 s, not {text}")
+    return v
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m firmware_app", description="skyline-gimbal firmware"
@@ -400,7 +412,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--log", help="flight log (MCAP) to write")
     r.add_argument("--seed", type=int, help="override the scenario seed")
     r.add_argument("--params", help="parameter overrides (TOML)")
-    r.add_argument("--duration", type=float, help="override the duration (s)")
+    r.add_argument("--duration", type=_seconds, help="override the duration (s, > 0)")
     r.add_argument("--no-camera", action="store_true", help="do not render the camera")
     r.add_argument(
         "--sim-bus",

@@ -25,7 +25,7 @@ from sim.devices.bno055 import Bno055Emulator, Bno055Noise, Bno055UartPort, Bno0
 from sim.devices.dynamixel import DynamixelBusEmulator, PtyBridge, SimPortHandler, Xm430
 from sim.devices.i2c import SimI2cBus
 from sim.physics import PHYSICS_HZ, STEP_NS, GimbalSim
-from sim.scenario import Scenario
+from sim.scenario import Scenario, ScenarioError
 from sim.terrain import sun_direction
 
 BASE_RATE_HZ = 200
@@ -297,6 +297,15 @@ def run_scenario(
 
     validate_faults(scenario.faults, scenario.source or scenario.name)
     board = make_board("sim", cfg)
+    # Boot took sim time (driver init waits): the loop starts at the first tick after it.
+    first_tick = -(-board.boot_ns // TICK_NS)
+    if n_ticks(scenario.duration_s) <= first_tick:
+        board.close()
+        raise ScenarioError(
+            f"{scenario.source or scenario.name}: duration {scenario.duration_s:g} s ends "
+            f"before the drivers have booted ({first_tick / BASE_RATE_HZ:g} s of sim time): "
+            "nothing would run"
+        )
     world: SimWorld = board.sim
     faults = FaultInjector(world, scenario.faults)
     log = None
@@ -343,8 +352,6 @@ def run_scenario(
         from firmware_app.clock import MonotonicClock
 
         pacer = MonotonicClock(spin_ns=0)  # sleep only: the sim need not be µs-exact
-    # Boot took sim time (driver init waits): bring physics up to the first tick after it.
-    first_tick = -(-board.boot_ns // TICK_NS)
     world.advance(first_tick * STEPS_PER_TICK)
     total = n_ticks(scenario.duration_s)
     t0 = perf_ns()

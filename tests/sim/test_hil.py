@@ -122,6 +122,21 @@ def test_cli_errors_are_one_line(tmp_path):
         text=True,
     )
     assert r.returncode == 1 and r.stderr.startswith("error:")
+    r = subprocess.run(
+        cli_run_command("gentle", "--duration", "-3", "--no-camera"),
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 2 and "--duration: must be > 0 s" in r.stderr, r.stderr
+
+
+def test_a_run_shorter_than_the_boot_is_refused(tmp_path):
+    """A duration that ends before the drivers have booted would run no tick (and once
+    printed a negative simulated time, then failed in evaluate): it is a scenario error."""
+    sc = load_scenario("gentle")
+    with pytest.raises(ScenarioError, match="before the drivers have booted"):
+        run_scenario(sc, log_path=tmp_path / "x.mcap", duration_s=0.005, camera=False)
+    assert not (tmp_path / "x.mcap").exists()  # refused before any log is opened
 
 
 def test_scenario_validation():
