@@ -305,6 +305,22 @@ def test_config_refuses_the_test_split():
         TrainConfig(real_split="test")
 
 
+def test_a_bad_split_file_is_named_not_a_key_error(tmp_path):
+    from tools.train_seg.data import split_names
+
+    with pytest.raises(FileNotFoundError, match="no split file"):
+        split_names(tmp_path, "finetune")
+    (tmp_path / "split.json").write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        split_names(tmp_path, "finetune")
+    (tmp_path / "split.json").write_text(json.dumps({"finetune": ["a.jpg"], "test": 3}))
+    assert split_names(tmp_path, "finetune") == ["a.jpg"]
+    with pytest.raises(ValueError, match=r"no split 'val' \(it has finetune, test\)"):
+        split_names(tmp_path, "val")
+    with pytest.raises(ValueError, match="not a list of image names"):
+        split_names(tmp_path, "test")
+
+
 @pytest.fixture(scope="module")
 def held_out(tmp_path_factory):
     """300 rendered images from a seed never used for training, scored by the shipped model."""

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from tools.train_seg.config import TrainConfig
-from tools.train_seg.data import list_pairs, load_pair, video_of
+from tools.train_seg.data import list_pairs, load_pair, split_names, video_of
 
 
 @torch.no_grad()
@@ -58,7 +58,7 @@ def cross_validate(
         raise ValueError("cross-validation chooses the held-out video itself: no real_holdout")
     if not cfg.init_weights:
         warnings.warn("no init_weights: each fold trains from scratch (slow)", stacklevel=2)
-    names = json.loads((Path(cfg.real_root) / "split.json").read_text())[cfg.real_split]
+    names = split_names(cfg.real_root, cfg.real_split)
     videos = sorted({video_of(n) for n in names})
     if len(videos) < 2:
         raise ValueError(f"split {cfg.real_split!r} has {len(videos)} video: nothing to hold out")

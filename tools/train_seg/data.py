@@ -165,6 +165,24 @@ def video_of(name: str) -> str:
     return name.split(".mp4")[0].removesuffix("-converted")
 
 
+def split_names(root: str | Path, split: str) -> list[str]:
+    """The image names of one split in a dataset's `split.json` (Horizon-UAV's layout)."""
+    path = Path(root) / "split.json"
+    try:
+        splits = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no split file (the dataset's split.json)") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(splits, dict) or split not in splits:
+        have = sorted(splits) if isinstance(splits, dict) else []
+        raise ValueError(f"{path}: no split {split!r} (it has {', '.join(have) or 'none'})")
+    names = splits[split]
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise ValueError(f"{path}: split {split!r} is not a list of image names")
+    return names
+
+
 def list_pairs(root: str | Path, names: list[str] | None = None) -> list[tuple[Path, Path]]:
     """(image, sky mask) pairs of a Horizon-UAV-style folder, optionally restricted."""
     root = Path(root)

@@ -9,7 +9,6 @@ Per image: mask IoU (sky) at the label resolution, and the horizon line in Hesse
 from __future__ import annotations
 
 import csv
-import json
 import math
 import time
 from pathlib import Path
@@ -17,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from firmware_app.estimation.skyline import clean_mask
-from tools.train_seg.data import list_pairs
+from tools.train_seg.data import list_pairs, split_names
 
 
 def boundary_points(sky: np.ndarray) -> np.ndarray:
@@ -126,7 +125,7 @@ def evaluate(
     root = Path(data)
     names = None
     if split:
-        names = json.loads((root / "split.json").read_text())[split]
+        names = split_names(root, split)
     pairs = list_pairs(root, names)
     if limit:
         pairs = pairs[:limit]

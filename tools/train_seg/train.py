@@ -25,6 +25,7 @@ from tools.train_seg.data import (
     list_pairs,
     load_pair,
     render_synthetic,
+    split_names,
     video_of,
 )
 from tools.train_seg.model import SkySegNet
@@ -47,8 +48,7 @@ def load_arrays(pairs, hw) -> tuple[np.ndarray, np.ndarray]:
 
 def real_split_names(cfg: TrainConfig) -> tuple[list[str], list[str]]:
     """(trained on, held out) names of the real split: `real_holdout` names whole videos."""
-    split = json.loads((Path(cfg.real_root) / "split.json").read_text())
-    names = list(split[cfg.real_split])
+    names = list(split_names(cfg.real_root, cfg.real_split))
     held = set(cfg.real_holdout)
     unknown = held - {video_of(n) for n in names}
     if unknown:
