@@ -19,3 +19,10 @@ def test_protocol_short_writes_the_table_and_the_checks(tmp_path, capsys):
     rep = json.loads((out / "roll_test01.json").read_text())
     assert rep["duration_s"] < 21 and (out / "roll_test01.mcap").exists()
     assert "| roll_test01 |" in capsys.readouterr().out
+
+
+def test_an_unknown_run_name_is_refused_before_anything_runs(tmp_path, capsys):
+    out = tmp_path / "proto"
+    assert main(["protocol", "--out", str(out), "--only", "roll_test01", "rol_test02"]) == 2
+    assert "unknown protocol run ['rol_test02']" in capsys.readouterr().err
+    assert not out.exists()  # it ran nothing (it used to run nothing and exit 0)
