@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from firmware_app.clock import SimClock
-from firmware_app.flightlog import read_log
+from firmware_app.flightlog import FlightLogError, read_log
 from firmware_app.records import BaroSample, ImuSample, ServoCommand, ServoState, from_dict
 
 
@@ -64,9 +64,13 @@ class ReplaySource:
         imu = [from_dict("ImuSample", m.data) for m in res.messages if m.topic == "/imu"]
         baro = [from_dict("BaroSample", m.data) for m in res.messages if m.topic == "/baro"]
         loops = [from_dict("LoopRecord", m.data) for m in res.messages if m.topic == "/loop"]
+        if not loops:
+            # nothing to re-run: say so rather than write an empty replay and exit 0
+            why = f" ({self.problem})" if self.problem else ""
+            raise FlightLogError(f"{path}: no loop records to replay{why}")
         states = [lr.servo for lr in loops if lr.servo is not None]
         self.ticks = [lr.tick for lr in loops]
-        self.start_ns = loops[0].t_ns if loops else 0
+        self.start_ns = loops[0].t_ns
         self.imu = ReplayImu(imu, clock)
         self.baro = ReplayBaro(baro, clock)
         self.servos = ReplayServos(states, clock)
