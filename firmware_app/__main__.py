@@ -340,12 +340,8 @@ def cmd_protocol(a: argparse.Namespace) -> int:
     if not os.environ.get("DISPLAY"):
         os.environ.setdefault("MUJOCO_GL", "egl")
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    from firmware_app.protocol import check_only, run_protocol
+    from firmware_app.protocol import run_protocol
 
-    try:
-        check_only(a.only)
-    except ValueError as e:
-        raise CliError(str(e), EXIT_CONFIG) from None
     res = run_protocol(
         a.out, short=a.short, only=a.only, progress=lambda s: print(s, file=sys.stderr)
     )

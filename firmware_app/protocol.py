@@ -74,18 +74,15 @@ def _run(name: str, scenario: str, out: Path, duration: float | None, params: di
     return rep
 
 
-def check_only(only: list[str] | None) -> None:
-    """Refuse a name in `--only` that is no run of the protocol (ValueError, naming them)."""
-    known = [seq for _, seq, _ in SEQUENCES] + ["turning"]
-    unknown = [n for n in only or [] if n not in known]
-    if unknown:
-        raise ValueError(f"unknown protocol run {unknown} (known: {', '.join(known)})")
-
-
 def run_protocol(
     out: str | Path, short: bool = False, only: list[str] | None = None, progress=print
 ) -> dict[str, Any]:
-    check_only(only)
+    from sim.scenario import ScenarioError
+
+    known = [seq for _, seq, _ in SEQUENCES] + ["turning"]
+    unknown = [n for n in only or [] if n not in known]
+    if unknown:  # a configuration error (the CLI's exit 2), before anything runs
+        raise ScenarioError(f"unknown protocol run {unknown} (known: {', '.join(known)})")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     results: dict[str, Any] = {"short": short, "sequences": {}, "stabilise": {}}
