@@ -88,7 +88,7 @@ def soak(
 
     def on_stats(tick: int, app) -> None:
         samples.append((tick, rss_mb()))
-        seen["frames"] = app._frames
+        seen["frames"] = app.camera.frames
         seen["vision_dropped"] = getattr(app.vision, "dropped", 0)
         seen["vision_errors"] = getattr(app.vision, "errors", 0)
         seen["control_source"] = app.status.control_source

@@ -150,7 +150,7 @@ class FaultInjector:
         if app is None:
             raise ScenarioError(f"fault {k!r} needs the firmware attached (attach_app)")
         if k == "segmenter_error" and app.vision is not None:
-            seg = app.vision.pipeline.seg
+            seg = app.vision.backend.pipeline.seg
             if on:
                 self._saved[k] = seg.segment
 

@@ -139,7 +139,7 @@ class PhysicsHandle:
     stats: Any  # shared: [ticks, late ticks, max lateness µs]
 
     def stop(self) -> None:
-        from firmware_app.vision_proc import stop_child
+        from firmware_app.vision.process import stop_child
 
         stop_child(self.proc, self.conn, "stop", 5.0)
         if self.ring is not None:

@@ -1,4 +1,4 @@
-"""The vision pipeline in its own process (firmware_app/vision_proc.py): frames through
+"""The vision pipeline in its own process (firmware_app/vision/process.py): frames through
 shared memory, results and the tracker's state back, the app's reference applied before
 the next frame, a dead child reported and vision off. Waits are bounded polls."""
 
@@ -12,7 +12,7 @@ import pytest
 from firmware_app.app import build_param_table
 from firmware_app.records import Frame
 from firmware_app.vision import VisionResult
-from firmware_app.vision_proc import VisionProcess
+from firmware_app.vision.process import VisionProcess
 
 
 def _frame(seq: int, tilt_px: float = 12.0) -> Frame:
@@ -53,14 +53,14 @@ def test_results_come_back_with_the_tracker_state_and_a_reference_reaches_the_ch
     assert vp.dropped == 1
     (res,) = _result(vp)
     assert isinstance(res, VisionResult) and res.t_ns == 50_000_000
-    st = vp.pipeline.tracker.state
+    st = vp.reference_view()
     assert st.ref is None and st.last_fit is not None  # a line, no reference yet
     assert abs(st.last_fit.m) > 0.02  # the tilted boundary
-    vp.pipeline.tracker.set_reference(st.last_fit, 0.0, 0.0, 120.0, 0.3)
-    assert vp.pipeline.tracker.state.ref is not None  # pending: not captured twice
+    vp.set_reference(st.last_fit, 0.0, 0.0, 120.0, 0.3)
+    assert vp.reference_view().ref is not None  # pending: not captured twice
     vp.submit(1, _frame(3), None, 120.0, 0.3)  # carries the reference to the child
     (res,) = _result(vp)
-    st = vp.pipeline.tracker.state
+    st = vp.reference_view()
     assert st.ref is not None and st.ref != ("pending",) and st.ref_yaw == pytest.approx(0.3)
     assert res.skyline.valid  # relative to the reference: same boundary, level
     assert abs(res.skyline.roll_rad) < 0.01 and abs(res.skyline.pitch_rad) < 0.01

@@ -10,8 +10,8 @@ p99 1.6-2.8 ms. In a process the pipeline shares no GIL with the loop.
 Protocol: one frame in flight. `submit` copies the frame into a shared-memory slot and
 sends its header with the commands queued since the last frame (a new skyline reference,
 new parameter values); the child applies them, runs `VisionPipeline.process` and sends the
-`VisionResult` back with a mirror of the tracker's state (reference set, last fit, this
-frame's fit, reference heading), which is what the app reads between frames. `released`
+`VisionResult` back with a `TrackerView` of the tracker's state (reference set, last fit,
+this frame's fit, reference heading), which the reference policy reads between frames. `released`
 takes a finished result at the first call after it arrived. The tracker lives only in
 the child, so the app's `set_reference` is applied before the next frame, never during
 one (the thread version had that race). A dead child is reported through `errors` and
@@ -22,46 +22,12 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-from dataclasses import dataclass
 from multiprocessing import shared_memory
-from typing import Any
 
 import numpy as np
 
 from firmware_app.records import Frame
-
-
-@dataclass
-class TrackerMirror:
-    """The child's tracker state as of its last result (SkylineState's fields the app reads)."""
-
-    ref: Any = None
-    last_fit: Any = None
-    frame_fit: Any = None
-    ref_yaw: float | None = None
-    psi: float | None = None
-    psi_yaw: float | None = None
-
-
-class _TrackerProxy:
-    def __init__(self, owner: VisionProcess) -> None:
-        self._owner = owner
-        self.state = TrackerMirror()
-
-    def set_reference(self, fit, roll_rad, pitch_rad, alt_m, yaw_rad=None) -> None:
-        self._owner._cmds.append(("ref", fit, roll_rad, pitch_rad, alt_m, yaw_rad))
-        # until the child confirms it, the app must not capture it again
-        self.state.ref = ("pending",)
-        self.state.ref_yaw = yaw_rad
-        self.state.psi = 0.0 if yaw_rad is not None else None
-        self.state.psi_yaw = yaw_rad
-
-
-class _PipelineProxy:
-    """What the app touches of `VisionPipeline` (vision.py), as the process sees it."""
-
-    def __init__(self, owner: VisionProcess) -> None:
-        self.tracker = _TrackerProxy(owner)
+from firmware_app.vision.pipeline import TrackerView, pending_view
 
 
 def _vision_main(cmd_conn, res_conn, values: dict, seed: int, nice: int) -> None:
@@ -71,9 +37,9 @@ def _vision_main(cmd_conn, res_conn, values: dict, seed: int, nice: int) -> None
             os.nice(nice)
         except OSError:
             pass
-    from firmware_app.app import build_param_table
     from firmware_app.estimation import segmenter as seg_mod
-    from firmware_app.vision import VisionPipeline
+    from firmware_app.param_table import build_param_table
+    from firmware_app.vision.pipeline import VisionPipeline
 
     table = build_param_table()
 
@@ -123,12 +89,9 @@ def _vision_main(cmd_conn, res_conn, values: dict, seed: int, nice: int) -> None
             shm.close()
 
 
-def _mirror(pipe) -> TrackerMirror:
+def _mirror(pipe) -> TrackerView:
     t = pipe.tracker
-    if t is None:
-        return TrackerMirror()
-    s = t.state
-    return TrackerMirror(s.ref, s.last_fit, s.frame_fit, s.ref_yaw, s.psi, s.psi_yaw)
+    return TrackerView() if t is None else TrackerView.of(t.state)
 
 
 class VisionProcess:
@@ -152,7 +115,7 @@ class VisionProcess:
             daemon=True,
         )
         self.proc.start()
-        self.pipeline = _PipelineProxy(self)
+        self._view = TrackerView()
         self._cmds: list[tuple] = []
         self._shm: shared_memory.SharedMemory | None = None
         self._busy = False
@@ -201,6 +164,23 @@ class VisionProcess:
         """Live tunables: the child applies them before its next frame."""
         self._cmds.append(("params", table.values()))
 
+    def reference_view(self) -> TrackerView:
+        """The child's tracker state as of its last result (or a reference pending)."""
+        return self._view
+
+    def set_reference(self, fit, roll_rad, pitch_rad, alt_m, yaw_rad=None) -> None:
+        """Sent to the child with the next frame; until it confirms, the view says a
+        reference is pending, so the policy does not take it again."""
+        self._cmds.append(("ref", fit, roll_rad, pitch_rad, alt_m, yaw_rad))
+        self._view = pending_view(self._view, yaw_rad)
+
+    def take_notice(self) -> str | None:
+        """Once, when the child has loaded the segmenter: which providers it runs on."""
+        if self.notice is None:
+            return None
+        self.notice = None
+        return "ready"
+
     def submit(self, tick: int, frame: Frame, rng, alt_m, yaw_rad=None) -> None:
         self._check_start()
         if self._busy or self._dead or not self.ready:
@@ -244,7 +224,7 @@ class VisionProcess:
                 queued = [c for c in self._cmds if c[0] == "ref"]
                 if queued:  # a reference the child gets with the next frame
                     mirror.ref, mirror.ref_yaw = ("pending",), queued[-1][5]
-                self.pipeline.tracker.state = mirror
+                self._view = mirror
                 if msg[0] == "result":
                     out.append(msg[1])
                 else:

@@ -1,18 +1,14 @@
-"""The vision pipeline of one frame (segmenter → skyline cue) and how it is scheduled.
+"""The vision pipeline of one frame: segmenter → skyline cue and ground-plane cue.
 
-On the wall-clock boards it runs in its own process by default (vision_proc.py,
-SYS_VIS_PROC: in a thread its numpy phases held the GIL against the loop) or in a worker
-thread here; its result is taken at the first tick after it completes. In sim and replay it
-runs synchronously and its result is released FUS_LAT_TICKS ticks later, so a run stays a
-pure function of
-(scenario, seed, params). Either way each result keeps its frame's capture time.
+How it is scheduled (in the tick, a thread, or a process) is `scheduler.py` and
+`process.py`; each result keeps its frame's capture time.
 """
 
 from __future__ import annotations
 
 import math
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -134,64 +130,31 @@ class VisionPipeline:
         )
 
 
-class VisionScheduler:
-    """Lockstep (declared latency) or threaded (first tick after completion)."""
+@dataclass
+class TrackerView:
+    """The tracker state the reference policy reads (SkylineState's fields of that name):
+    what the vision process sends back with each result, and what a backend shows
+    while a new reference is on its way to the tracker."""
 
-    def __init__(self, pipeline: VisionPipeline, threaded: bool, latency_ticks: int) -> None:
-        self.pipeline = pipeline
-        self.threaded = threaded
-        self.latency_ticks = latency_ticks
-        self._pending: list[tuple[int, VisionResult]] = []
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="vision") if threaded else None
-        self._future: Future | None = None
-        self.dropped = 0
-        self.errors = 0
-        self.last_error = ""
+    ref: Any = None
+    last_fit: Any = None
+    frame_fit: Any = None
+    ref_yaw: float | None = None
+    psi: float | None = None
+    psi_yaw: float | None = None
 
-    def submit(
-        self,
-        tick: int,
-        frame: Frame,
-        rng: np.random.Generator,
-        alt_m: float | None,
-        yaw_rad: float | None = None,
-    ) -> None:
-        if self._pool is not None:
-            # Busy, or finished with its result not taken yet (it completed between this
-            # tick's IMU task and this camera task): skip this frame. Replacing the future
-            # here would lose that result.
-            if self._future is not None:
-                self.dropped += 1
-                return
-            self._future = self._pool.submit(self.pipeline.process, frame, rng, alt_m, yaw_rad)
-            return
-        try:
-            res = self.pipeline.process(frame, rng, alt_m, yaw_rad)
-        except Exception as e:  # a vision failure degrades to IMU-only, never stops the loop
-            self.errors += 1
-            self.last_error = f"{type(e).__name__}: {e}"
-            return
-        self._pending.append((tick + self.latency_ticks, res))
+    @classmethod
+    def of(cls, state) -> TrackerView:
+        return cls(state.ref, state.last_fit, state.frame_fit, state.ref_yaw, state.psi,
+                   state.psi_yaw)
 
-    def apply_params(self, table) -> None:
-        self.pipeline.apply_params(table)
 
-    def released(self, tick: int) -> list[VisionResult]:
-        if self._pool is not None:
-            f = self._future
-            if f is None or not f.done():
-                return []
-            self._future = None
-            try:
-                return [f.result()]
-            except Exception as e:
-                self.errors += 1
-                self.last_error = f"{type(e).__name__}: {e}"
-            return []
-        out = [r for t, r in self._pending if t <= tick]
-        self._pending = [(t, r) for t, r in self._pending if t > tick]
-        return out
-
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
+def pending_view(state, yaw_rad: float | None) -> TrackerView:
+    """`state` with a reference set but not yet applied: the policy must not take it
+    again, and the heading counts from the new reference's."""
+    v = TrackerView.of(state)
+    v.ref = ("pending",)
+    v.ref_yaw = yaw_rad
+    v.psi = 0.0 if yaw_rad is not None else None
+    v.psi_yaw = yaw_rad
+    return v

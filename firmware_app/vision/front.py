@@ -1,0 +1,192 @@
+"""Vision as the app sees it: one object over the backend, the skyline reference policy and
+the hand-off of each result to the fusion and the log.
+
+Backends (`scheduler.VisionScheduler` in the tick or a thread, `process.VisionProcess` in
+a process of its own) share one interface: `submit`, `released`, `reference_view`,
+`set_reference`, `apply_params`, `take_notice`, `close`, and the `errors` / `last_error`
+counters. The policy reads the tracker through `reference_view()`, a SkylineState or the
+process's `TrackerView` of it, and changes it only through `set_reference`.
+
+Reference policy. The first reference is the last good fit taken while the IMU says the
+camera is static and level (CAM_REF_LEVEL, no earlier than CAM_REF_AFTER_S). Once the
+view has turned from it by more than SKY_MAX_YAW (as the registration measures it,
+skyline.heading_since_reference), the current skyline becomes the new reference, at the
+fused attitude of its frame's capture. Each hand-over adds the fused error of that
+moment; the IMU's absolute level in the filter (FUS_IMU_SIGMA) keeps the chain from
+drifting.
+"""
+
+from __future__ import annotations
+
+from firmware_app.estimation import segmenter as seg_mod
+from firmware_app.estimation import skyline as sky_mod
+from firmware_app.events import Emit, Severity
+from firmware_app.records import AttitudeEstimate
+
+
+def providers_text(providers: list[str], missing: list[str]) -> str:
+    short = [p.replace("ExecutionProvider", "") for p in missing]
+    return providers[0].replace("ExecutionProvider", "") + (
+        f" ({', '.join(short)} not usable here)" if short else ""
+    )
+
+
+def start_vision(board, params, rng, emit: Emit) -> VisionFrontEnd | None:
+    """The backend this board wants, or None (vision disabled: the reason is emitted and
+    the gimbal runs IMU-only)."""
+    from firmware_app.vision.pipeline import VisionPipeline
+    from firmware_app.vision.scheduler import VisionScheduler
+
+    oracle = getattr(board, "oracle_masks", None)
+    if board.realtime and params.get("SYS_VIS_PROC") and oracle is None:
+        # The segmenter is loaded (model, sha256, providers) in the vision process only.
+        # The loop does not wait: it runs on the IMU until the process says it is ready.
+        from firmware_app.vision.process import VisionProcess
+
+        vision_rng = rng.spawn(1)[0]
+        try:
+            vp = VisionProcess(
+                params.values(), int(vision_rng.integers(2**63)), nice=params.get("SYS_VIS_NICE")
+            )
+        except Exception as e:
+            emit("vision", Severity.ERROR, f"vision disabled: {e}")
+            return None
+        emit("vision", Severity.INFO, "vision process starting (IMU-only until it is ready)")
+        return VisionFrontEnd(vp, params, vision_rng, emit)
+    try:
+        if oracle is not None:  # sim diagnosis: ground-truth masks, no network
+            seg = seg_mod.OracleSegmenter(oracle, params.snapshot("SEG_"))
+            emit("vision", Severity.NOTICE, "vision on ORACLE masks (simulator ground truth)")
+        else:
+            seg = seg_mod.Segmenter(params=params.snapshot("SEG_"))
+            emit("vision", Severity.INFO, "vision on " + providers_text(seg.providers, seg.missing))
+    except Exception as e:
+        emit("vision", Severity.ERROR, f"vision disabled: {e}")
+        return None
+    vision_rng = rng.spawn(1)[0]  # the worker never shares the loop's generator
+    pipe = VisionPipeline(
+        seg, params.snapshot("SKY_"), params.get("CAM_FOVY"), params.snapshot("GND_")
+    )
+    sched = VisionScheduler(
+        pipe, threaded=board.realtime, latency_ticks=params.get("FUS_LAT_TICKS")
+    )
+    return VisionFrontEnd(sched, params, vision_rng, emit)
+
+
+class VisionFrontEnd:
+    def __init__(self, backend, params, rng, emit: Emit) -> None:
+        self.backend = backend
+        self.params = params
+        self.rng = rng  # the vision's own generator
+        self._emit = emit
+        self._errors_seen = 0
+        self.rerefs = 0
+        self.seg_reason = ""  # the segmenter's verdict on the last frame ("" when usable)
+
+    # ----- camera task: a new frame ---------------------------------------------------------
+    def on_frame(self, f, tick: int, t_ns: int, start_ns: int | None, status, fusion, log):
+        view = self.backend.reference_view()
+        if view is not None and view.ref is None:
+            self._maybe_reference(view, t_ns, start_ns, status, fusion, log)
+        elif view is not None and self.params.get("SKY_REREF"):
+            self._maybe_rereference(view, t_ns, status, fusion, log)
+        yaw = status.imu_estimate.yaw_rad if status.imu_estimate else None
+        att = fusion.attitude_at(f.t_ns) if yaw is not None else None
+        if att is not None:
+            yaw = att[2]  # the heading at the frame's capture, as the references take it
+        self.backend.submit(tick, f, self.rng, status.baro_alt_m, yaw)
+
+    def _maybe_reference(self, view, t_ns, start_ns, status, fusion, log) -> None:
+        est = status.imu_estimate
+        fit = view.last_fit
+        lim = self.params.get("CAM_REF_LEVEL")
+        if est is None or fit is None or start_ns is None:
+            return
+        if t_ns - start_ns < self.params.get("CAM_REF_AFTER_S") * 1e9:
+            return
+        if abs(est.roll_rad) < lim and abs(est.pitch_rad) < lim:
+            r, p = (est.roll_rad, est.pitch_rad) if self.params.get("CAM_REF_IMU") else (0.0, 0.0)
+            self.backend.set_reference(fit, r, p, status.baro_alt_m, est.yaw_rad)
+            self._new_reference("initial", r, p, est.yaw_rad, t_ns, fusion, log)
+            self._emit("vision", Severity.INFO, "skyline reference captured")
+
+    def _maybe_rereference(self, st, t_ns, status, fusion, log) -> None:
+        est, fused = status.imu_estimate, status.fused
+        if est is None or fused is None or not fused.valid or st.frame_fit is None:
+            return
+        if st.ref_yaw is None:
+            return
+        dyaw = sky_mod.heading_since_reference(st, est.yaw_rad)
+        if dyaw is None or abs(dyaw) <= self.params.get("SKY_MAX_YAW"):
+            return
+        fit = st.frame_fit
+        # The fit is of a frame captured a vision latency ago: the reference takes the
+        # attitude and heading of that moment (the fused estimate carried back by the
+        # gyro), not today's; in a turn they differ by the rates × the latency.
+        att = fusion.attitude_at(fit.t_ns) if fit.t_ns is not None else None
+        r, p, y = att if att is not None else (fused.roll_rad, fused.pitch_rad, est.yaw_rad)
+        self.backend.set_reference(fit, r, p, status.baro_alt_m, y)
+        self._new_reference("heading", r, p, y, t_ns, fusion, log)
+        self.rerefs += 1
+        if self.rerefs in (1, 10, 100) or self.rerefs % 1000 == 0:
+            self._emit(
+                "vision", Severity.INFO, f"skyline re-referenced (#{self.rerefs}) at a new heading"
+            )
+
+    @staticmethod
+    def _new_reference(why, roll, pitch, yaw, t_ns, fusion, log) -> None:
+        """The fusion restarts its offset tracking, and the log records the hand-over
+        (tools/fusion_replay.py replays them from it)."""
+        fusion.new_reference(chained=why != "initial")
+        if log is not None:
+            rec = {"t_ns": t_ns, "why": why, "roll_rad": roll, "pitch_rad": pitch}
+            rec["yaw_rad"] = yaw
+            log.write_json("/vision/reference", "SkylineReference", rec, t_ns)
+
+    # ----- IMU task: results released by now into the fusion -----------------------------
+    def update(self, tick: int, now_ns: int, fusion, app_rng, log) -> None:
+        vp = self.backend
+        if vp.take_notice() is not None:
+            self._emit(
+                "vision",
+                Severity.INFO,
+                f"vision on {providers_text(vp.providers, vp.missing)}, own process",
+            )
+        if vp.errors != self._errors_seen:
+            self._errors_seen = vp.errors
+            if vp.errors in (1, 10, 100) or vp.errors % 1000 == 0:
+                self._emit("vision", Severity.WARNING, f"vision error #{vp.errors}: {vp.last_error}")
+        for res in vp.released(tick):
+            self.seg_reason = res.seg_reason
+            cues = [res.skyline] + ([res.ground] if res.ground is not None else [])
+            fusion.on_cues(cues, app_rng)
+            if log is None:
+                continue
+            f = res.fit
+            log.write_json(
+                "/vision/line",
+                "VisionLine",
+                {
+                    "t_ns": res.t_ns,
+                    "m": f.m if f is not None else None,
+                    "b": f.b if f is not None else None,
+                    "rms_px": f.rms_px if f is not None else None,
+                    "n": f.n if f is not None else 0,
+                    "skyline_valid": res.skyline.valid,
+                    "ground_valid": bool(res.ground is not None and res.ground.valid),
+                    "seg_reason": res.seg_reason,
+                },
+                now_ns,
+            )
+            for ob in cues:
+                if ob.valid:
+                    est = AttitudeEstimate(
+                        ob.t_ns, ob.cue, ob.roll_rad, ob.pitch_rad, 0.0, ob.var_rad2
+                    )
+                    log.write(f"/estimate/{ob.cue}", est, log_time_ns=now_ns)
+
+    def apply_params(self, table) -> None:
+        self.backend.apply_params(table)
+
+    def close(self) -> None:
+        self.backend.close()
