@@ -110,7 +110,7 @@ def per_message_cost(n: int = 20000) -> tuple[float, float]:
             self.params = build_param_table()
             self.params.set_now("MAV_RX_MAX", 200, "bench")
             self.params.set_now("MAV_RX_BYTES", 65536, "bench")
-            self.status = AppStatus(messages=[])
+            self.status = AppStatus()
             self.setpoint = (0.0, 0.0)
             self.last_gyro = (0.0, 0.0, 0.0)
 
@@ -118,8 +118,10 @@ def per_message_cost(n: int = 20000) -> tuple[float, float]:
             self.setpoint = (r, p)
             self.status.mode = mode
 
-        def note(self, text):
-            self.status.messages.append(text)
+        def emit(self, kind, severity, text, origin="app"):
+            from firmware_app.events import StatusEvent
+
+            self.status.events.append(StatusEvent(0, kind, severity, text, origin))
 
         def save_params(self):
             return None
@@ -133,7 +135,7 @@ def per_message_cost(n: int = 20000) -> tuple[float, float]:
         link.feed(data[i : i + chunk])
         while link.inbox_bytes or gim.mav.buf_len():
             before = gim.mav.buf_len() + link.inbox_bytes
-            gim._receive()
+            gim.endpoint.receive()
             if gim.mav.buf_len() + link.inbox_bytes == before:
                 break
     c = gim.counters

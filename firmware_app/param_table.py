@@ -175,7 +175,7 @@ SRV_PARAMS = ParamGroup(
 
 def param_groups() -> list[ParamGroup]:
     """Every declared parameter group, in the fixed order that gives MAVLink indices."""
-    from firmware_app.telemetry.mavlink_gimbal import PARAMS as MAV_PARAMS
+    from firmware_app.telemetry.endpoint import PARAMS as MAV_PARAMS
     from firmware_app.vision import CAM_PARAMS
 
     return [

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from firmware_app.control.pid import Pid, PidParams
-from firmware_app.estimation.geometry import rot_x, rot_y, up_in_body
+from firmware_app.estimation.geometry import up_in_base, up_in_body
 from firmware_app.params import Param, ParamGroup
 from firmware_app.records import ServoCommand
 
@@ -214,7 +214,7 @@ class GimbalController:
         if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in vals) or dt_s <= 0:
             return None
         # World up in base coordinates: u_b = Rx(qr) Ry(qp) u_cam.
-        up_base = rot_x(jr) @ rot_y(jp) @ up_in_body(est_roll, est_pitch)
+        up_base = up_in_base(jr, jp, est_roll, est_pitch)
         qr_ff, qp_ff = solve_joints(up_base, roll_sp, pitch_sp)
         # Lead the servo lag with the body rate: a camera rotating at ω needs the joints to
         # counter-rotate ω·FF_T further (gyro axes x = roll, y = pitch, FLU).

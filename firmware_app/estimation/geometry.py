@@ -184,6 +184,12 @@ def up_in_body(roll: float, pitch: float) -> np.ndarray:
     return np.array([-sp, cp * sr, cp * cr])
 
 
+def up_in_base(joint_roll: float, joint_pitch: float, roll: float, pitch: float) -> np.ndarray:
+    """World up in the gimbal base's coordinates, from the joint angles and the camera's
+    (roll, pitch): u_base = Rx(joint_roll) Ry(joint_pitch) u_cam."""
+    return rot_x(joint_roll) @ rot_y(joint_pitch) @ up_in_body(roll, pitch)
+
+
 def roll_pitch_from_up(up_body: np.ndarray) -> tuple[float, float]:
     """Inverse of `up_in_body`: (roll, pitch) of a body whose up vector is `up_body`."""
     u = np.asarray(up_body, dtype=float)
