@@ -38,7 +38,7 @@ deps:
 	fi
 
 run: $(STAMP)
-	$(PY) -m firmware_app run --board sim --scenario demo --log runs/demo.mcap \
+	$(PY) -m skyline_gimbal run --board sim --scenario demo --log runs/demo.mcap \
 	  --report runs/demo.json --plot runs/demo.png
 	@cat runs/demo.json
 

@@ -65,8 +65,8 @@ def soak(
     from canary import Canary
 
     from firmware_app.app import build_param_table
-    from firmware_app.board import BoardConfig
     from firmware_app.runner import run_hw
+    from sim.boards import SimBoardConfig, make_hwsim_board
     from sim.hwsim import scenario_file
 
     table = build_param_table()
@@ -76,7 +76,7 @@ def soak(
     if rt_io is not None:
         over["SYS_RT_IO"] = rt_io
     table.apply_mapping(over, "soak", "soak")
-    cfg = BoardConfig(
+    cfg = SimBoardConfig(
         seed=0,
         scenario_path=scenario_file("soak"),
         camera=camera,
@@ -89,8 +89,8 @@ def soak(
     def on_stats(tick: int, app) -> None:
         samples.append((tick, rss_mb()))
         seen["frames"] = app.camera.frames
-        seen["vision_dropped"] = getattr(app.vision, "dropped", 0)
-        seen["vision_errors"] = getattr(app.vision, "errors", 0)
+        seen["vision_dropped"] = getattr(app.vision.backend, "dropped", 0) if app.vision else 0
+        seen["vision_errors"] = getattr(app.vision.backend, "errors", 0) if app.vision else 0
         seen["control_source"] = app.status.control_source
 
     steal0 = cpu_steal_s()
@@ -102,6 +102,7 @@ def soak(
         None,
         minutes * 60.0,
         kind="hwsim",
+        board_factory=make_hwsim_board,
         cpu=cpu,
         rt_priority=rt or None,
         on_stats=on_stats,

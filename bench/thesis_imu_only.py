@@ -26,7 +26,7 @@ THESIS_IMU = {  # rad, thesis Table "Average RMSE of roll and pitch angles"
 
 
 def run_one(name: str, out_dir: str, short: float | None) -> dict:
-    from firmware_app.evaluate import evaluate_log
+    from sim.evaluate import evaluate_log
     from sim.hil import run_scenario
     from sim.scenario import load_scenario
 

@@ -41,8 +41,18 @@ class HealthMonitor:
         self._servo_msg_seen: str | None = None
         self._log_error_reported = False
 
-    def evaluate(self, t: int, start_ns: int | None, board, log, imu_ok: bool, sys, camera,
-                 seg_reason: str, on_fusion: bool) -> int:
+    def evaluate(
+        self,
+        t: int,
+        start_ns: int | None,
+        board,
+        log,
+        imu_ok: bool,
+        sys,
+        camera,
+        seg_reason: str,
+        on_fusion: bool,
+    ) -> int:
         """The health bits at tick time `t`; `camera` is the app's CameraInput."""
         h = 0
         if not imu_ok:

@@ -78,7 +78,9 @@ class ImuPath:
                 )
             elif cal.failed:
                 self._emit(
-                    "calibration", Severity.WARNING, "gyro calibration: never still; offset not removed"
+                    "calibration",
+                    Severity.WARNING,
+                    "gyro calibration: never still; offset not removed",
                 )
         gyro = np.asarray(s.gyro_rad_s) - cal.bias
         accel = np.asarray(s.accel_m_s2)

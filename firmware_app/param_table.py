@@ -172,7 +172,6 @@ SRV_PARAMS = ParamGroup(
 )
 
 
-
 def param_groups() -> list[ParamGroup]:
     """Every declared parameter group, in the fixed order that gives MAVLink indices."""
     from firmware_app.telemetry.endpoint import PARAMS as MAV_PARAMS

@@ -6,6 +6,7 @@ from __future__ import annotations
 import gc
 import signal
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -14,9 +15,8 @@ from firmware_app.board import BoardConfig, make_board
 from firmware_app.clock import perf_ns, thread_cpu_ns
 from firmware_app.flightlog import FlightLogWriter
 from firmware_app.params import ParamTable
-from firmware_app.scheduler import BASE_RATE_HZ
+from firmware_app.scheduler import BASE_RATE_HZ, TICK_NS
 
-TICK_NS = 1_000_000_000 // BASE_RATE_HZ
 SWITCH_INTERVAL_S = 5e-4  # 2e-4 and 1e-4 measured no better on the soak (more switching)
 # Garbage collection on the loop's terms (see run_hw): the young generations once a
 # second, everything once a minute, each right after a tick's tasks (in its slack).
@@ -62,6 +62,23 @@ def apply_realtime(cpu: int | None, priority: int | None, io_threads: bool = Fal
 IO_THREAD_NAMES = ("imu-io", "servo-io", "camera")
 
 
+@contextmanager
+def stop_on_signals():
+    """SIGTERM and Ctrl-C (SIGINT) set `flag` in the yielded dict instead of ending the
+    process, so a run ends cleanly: the log finalised, the servos' torque off."""
+    stop = {"flag": False}
+
+    def _stop(signum: int, frame: Any) -> None:
+        stop["flag"] = True
+
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield stop
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
 def run_hw(
     params: ParamTable,
     cfg: BoardConfig,
@@ -74,14 +91,17 @@ def run_hw(
     cpu: int | None = None,
     rt_priority: int | None = None,
     on_stats=None,
+    board_factory=None,
 ) -> dict:
     """Real-time loop on MonotonicClock (`kind` hw, or hwsim: the same loop on emulated
     devices in wall-clock time). SIGTERM/SIGINT end it cleanly: the log is finalised and
     the servos' torque turned off. `mavlink` is an open telemetry transport.
-    `on_stats(tick, app)` is called once a second (the soak samples memory with it)."""
-    board = make_board(kind, cfg)
+    `on_stats(tick, app)` is called once a second (the soak samples memory with it).
+    `board_factory(cfg)` builds the board (the simulator passes its hwsim board); by
+    default `make_board(kind, cfg)`."""
+    board = board_factory(cfg) if board_factory is not None else make_board(kind, cfg)
     meta = {"board": kind}
-    if cfg.scenario_path:
+    if getattr(cfg, "scenario_path", None):
         meta["scenario"] = cfg.scenario_path
     log = FlightLogWriter(log_path, metadata=meta) if log_path else None
     app = GimbalApp(board, params, log, timer=perf_ns)
@@ -91,12 +111,8 @@ def run_hw(
         app.note(note)
     if mavlink is not None:
         app.attach_mavlink(mavlink, signing_key)
-    stop = {"flag": False}
-
-    def _stop(signum: int, frame: Any) -> None:
-        stop["flag"] = True
-
-    old = {s: signal.signal(s, _stop) for s in (signal.SIGTERM, signal.SIGINT)}
+    signals = stop_on_signals()
+    stop = signals.__enter__()
     # The vision thread holds the GIL between its numpy calls: with CPython's default 5 ms
     # switch interval the loop thread would wake up to 5 ms late. 0.5 ms bounds that wait.
     old_switch = sys.getswitchinterval()
@@ -139,8 +155,7 @@ def run_hw(
                 on_stats(tick, app)
             tick += 1
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+        signals.__exit__(None, None, None)
         sys.setswitchinterval(old_switch)
         if gc_was_enabled:
             gc.enable()

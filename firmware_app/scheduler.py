@@ -15,6 +15,7 @@ import numpy as np
 from firmware_app.records import LoopStats, TaskStats
 
 BASE_RATE_HZ = 200
+TICK_NS = 1_000_000_000 // BASE_RATE_HZ  # one base tick
 _WINDOW = 8192  # samples kept per task for medians and percentiles
 _HIST_BIN_US = 10.0
 _HIST_BINS = 10_000

@@ -81,9 +81,9 @@ def _load_surfels(arg: str, n: int, voxel: float):
 
 
 def cmd_register(a: argparse.Namespace) -> int:
-    from firmware_app.clock import perf_ns
     from offline_geometry.common.io import GeometryInputError
     from offline_geometry.common.points import voxel_down
+    from offline_geometry.common.timing import perf_ns
     from offline_geometry.registration.icp import estimate_normals, icp_point_to_plane
 
     learned = a.method != "icp"
@@ -166,7 +166,7 @@ def cmd_register(a: argparse.Namespace) -> int:
 
 
 def cmd_focal_depth(a: argparse.Namespace) -> int:
-    from firmware_app.clock import perf_ns
+    from offline_geometry.common.timing import perf_ns
     from offline_geometry.focal_depth.infer import stack_depth, write_depth
 
     t0 = perf_ns()
@@ -206,8 +206,8 @@ def cmd_focal_depth(a: argparse.Namespace) -> int:
 
 
 def cmd_reconstruct(a: argparse.Namespace) -> int:
-    from firmware_app.clock import perf_ns
     from offline_geometry.common.io import GeometryInputError
+    from offline_geometry.common.timing import perf_ns
     from offline_geometry.reconstruction.tsdf import (
         ReconstructionError,
         TSDFVolume,

@@ -42,7 +42,6 @@ from pathlib import Path
 
 import numpy as np
 
-from firmware_app.clock import perf_ns
 from offline_geometry.common.io import (
     GeometryInputError,
     RgbdFrame,
@@ -52,6 +51,7 @@ from offline_geometry.common.io import (
 )
 from offline_geometry.common.points import voxel_down
 from offline_geometry.common.se3 import rotmat_to_quat
+from offline_geometry.common.timing import perf_ns
 from offline_geometry.reconstruction.tsdf import (
     ReconstructionError,
     TSDFVolume,

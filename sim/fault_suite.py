@@ -466,10 +466,9 @@ def _run_hil(case: FaultCase, work: Path) -> CaseRun:
 
     def on_tick(tick: int, app: Any, world: Any) -> None:
         t = world.t_ns * 1e-9
-        msgs = app.status.messages
-        while seen["n"] < len(msgs):
-            run.messages.append((t, msgs[seen["n"]]))
-            seen["n"] += 1
+        events, lost = app.status.events.since(seen["n"])
+        seen["n"] += lost + len(events)
+        run.messages.extend((t, e.text) for e in events)
         if peer is not None:
             peer.tick(t)
         if tick % SAMPLE_EVERY:

@@ -138,6 +138,9 @@ class PhysicsHandle:
     alt: Any
     stats: Any  # shared: [ticks, late ticks, max lateness µs]
 
+    def close(self) -> None:
+        self.stop()
+
     def stop(self) -> None:
         from firmware_app.vision.process import stop_child
 
@@ -165,10 +168,10 @@ def _render_main(conn, scenario_path: str, seed: int, ring_name: str, t0: int) -
     import mujoco
 
     from sim.devices.camera import CameraEmulator
-    from sim.hil import DEFAULT_CACHE
     from sim.physics import GimbalSim
     from sim.scenario import load_scenario
     from sim.terrain import sun_direction
+    from sim.world import DEFAULT_CACHE
 
     sc = load_scenario(scenario_path)
     phys = GimbalSim(sc, DEFAULT_CACHE)
@@ -223,8 +226,8 @@ def _physics_main(
     # The pty threads answer the firmware's bus transactions: they must get the GIL within
     # a fraction of a millisecond, not CPython's default 5 ms switch interval.
     sys.setswitchinterval(1e-4)
-    from sim.hil import SimWorld
     from sim.scenario import load_scenario
+    from sim.world import SimWorld
 
     sc = load_scenario(scenario_path)
     if cpus:  # keep the emulators (and the renderer, which inherits it) off the loop's CPU

@@ -12,7 +12,6 @@ Nothing here blocks, reads a clock or raises into the loop: bad input is counted
 from __future__ import annotations
 
 import hashlib
-import math
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass

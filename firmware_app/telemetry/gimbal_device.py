@@ -37,7 +37,7 @@ from firmware_app.estimation.geometry import (
 from firmware_app.events import Severity
 from firmware_app.health import CRITICAL
 from firmware_app.records import HEALTH_ESTIMATOR, HEALTH_IMU, HEALTH_SERVO
-from firmware_app.telemetry.endpoint import COMP_ID, PARAMS, MavEndpoint, mavlink
+from firmware_app.telemetry.endpoint import PARAMS, MavEndpoint, mavlink
 from firmware_app.telemetry.vehicle_state import VehicleState
 
 VENDOR = b"skyline-gimbal"
@@ -338,7 +338,9 @@ class GimbalDevice:
             f |= mavlink.GIMBAL_DEVICE_ERROR_FLAGS_CALIBRATION_RUNNING
         cmd = st.command
         if cmd is not None:
-            at_roll, at_pitch = MountLimits.of(self.app.params).at_limit(cmd.roll_rad, cmd.pitch_rad)
+            at_roll, at_pitch = MountLimits.of(self.app.params).at_limit(
+                cmd.roll_rad, cmd.pitch_rad
+            )
             if at_roll:
                 f |= mavlink.GIMBAL_DEVICE_ERROR_FLAGS_AT_ROLL_LIMIT
             if at_pitch:

@@ -13,7 +13,12 @@ from typing import Any
 
 import numpy as np
 
-from firmware_app.estimation.geometry import euler_zyx_to_quat, ned_to_enu, quat_to_euler_zyx, wrap_pi
+from firmware_app.estimation.geometry import (
+    euler_zyx_to_quat,
+    ned_to_enu,
+    quat_to_euler_zyx,
+    wrap_pi,
+)
 from firmware_app.telemetry.endpoint import MavEndpoint, mavlink
 
 VEL_MAX_M_S = 150.0  # a 286 velocity faster than this is a corrupt field

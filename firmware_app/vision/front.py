@@ -155,7 +155,9 @@ class VisionFrontEnd:
         if vp.errors != self._errors_seen:
             self._errors_seen = vp.errors
             if vp.errors in (1, 10, 100) or vp.errors % 1000 == 0:
-                self._emit("vision", Severity.WARNING, f"vision error #{vp.errors}: {vp.last_error}")
+                self._emit(
+                    "vision", Severity.WARNING, f"vision error #{vp.errors}: {vp.last_error}"
+                )
         for res in vp.released(tick):
             self.seg_reason = res.seg_reason
             cues = [res.skyline] + ([res.ground] if res.ground is not None else [])

@@ -145,8 +145,9 @@ class TrackerView:
 
     @classmethod
     def of(cls, state) -> TrackerView:
-        return cls(state.ref, state.last_fit, state.frame_fit, state.ref_yaw, state.psi,
-                   state.psi_yaw)
+        return cls(
+            state.ref, state.last_fit, state.frame_fit, state.ref_yaw, state.psi, state.psi_yaw
+        )
 
 
 def pending_view(state, yaw_rad: float | None) -> TrackerView:

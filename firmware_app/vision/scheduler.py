@@ -18,7 +18,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 import numpy as np
 
 from firmware_app.records import Frame
-from firmware_app.vision.pipeline import VisionPipeline, VisionResult
+from firmware_app.vision.pipeline import VisionPipeline, VisionResult, pending_view
 
 
 class VisionScheduler:

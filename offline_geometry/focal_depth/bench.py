@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from firmware_app.clock import perf_ns
 from offline_geometry.common.metrics import depth_metrics, mean_metrics
+from offline_geometry.common.timing import perf_ns
 from offline_geometry.focal_depth import data as D
 from offline_geometry.focal_depth.infer import (
     agreement,

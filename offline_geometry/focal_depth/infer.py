@@ -228,7 +228,7 @@ def stack_depth(
     with either method, as the former's check), predict_ms (the chosen method's), and
     for the former its `agreement` with the classical method and a `warning` when they
     disagree (`disagreement_warning`). ValueError names a bad input."""
-    from firmware_app.clock import perf_ns
+    from offline_geometry.common.timing import perf_ns
 
     stack, _ = read_stack(stack_dir)
     focus = read_focus_distances(focus_file)

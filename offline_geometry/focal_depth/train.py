@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from firmware_app.clock import perf_ns
+from offline_geometry.common.timing import perf_ns
 from offline_geometry.common.training import pick_device, resume_checkpoint, save_checkpoint
 from offline_geometry.focal_depth.data import DEFAULT_ROOT, StackSpec, training_bank
 from offline_geometry.focal_depth.model import FocalModelConfig, FocDepthFormer

@@ -292,8 +292,8 @@ def render_maps(n: int, hw: tuple[int, int], seed: int, progress: bool = False) 
 
 # ----- training ----------------------------------------------------------------------------
 def train(cfg: WaveletAEConfig, out_dir: Path, resume: bool = True, progress: bool = True) -> dict:
-    from firmware_app.clock import perf_ns
     from offline_geometry.common.manifest import write_manifest
+    from offline_geometry.common.timing import perf_ns
     from offline_geometry.common.training import resume_checkpoint, save_checkpoint
 
     out_dir = Path(out_dir)

@@ -42,9 +42,9 @@ from pathlib import Path
 
 import numpy as np
 
-from firmware_app.clock import perf_ns
 from offline_geometry.common.io import read_obj, read_rgbd, scale_intrinsics
 from offline_geometry.common.metrics import sample_surface, surface_metrics
+from offline_geometry.common.timing import perf_ns
 from offline_geometry.pipeline import add_sdf_loss_argument, list_frames, peak_rss_mb
 from offline_geometry.reconstruction.render import render_depth, sphere_poses
 from offline_geometry.reconstruction.tsdf import Mesh, TSDFVolume, frustum_bounds, write_mesh

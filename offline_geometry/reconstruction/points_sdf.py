@@ -125,7 +125,7 @@ def fit_points_sdf(
     import torch
     from scipy.spatial import cKDTree
 
-    from firmware_app.clock import perf_ns
+    from offline_geometry.common.timing import perf_ns
 
     cfg = cfg or PointsSDFConfig()
     check_cloud(cloud, min_points=16)
@@ -277,7 +277,7 @@ def reconstruct_points(
     path: str | Path, out: str | Path, cfg: PointsSDFConfig | None = None, progress: bool = True
 ) -> dict:
     """File → oriented points → fitted SDF → mesh written to `out`; returns a report."""
-    from firmware_app.clock import perf_ns
+    from offline_geometry.common.timing import perf_ns
     from offline_geometry.reconstruction.tsdf import write_mesh
 
     cfg = cfg or PointsSDFConfig()

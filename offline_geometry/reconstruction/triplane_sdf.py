@@ -352,7 +352,7 @@ def fit_views(
     depth maps (H×W, world units, 0 = none) when the config's depth weights are set.
     `step_callback(step)`, if given, is called after each optimiser step (a timing or
     progress hook). Returns the model and its history."""
-    from firmware_app.clock import perf_ns
+    from offline_geometry.common.timing import perf_ns
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -467,7 +467,7 @@ def reconstruct_views(
 ):
     """Posed colour (and, for the wavelet prior, depth) views → fitted SDF → mesh; returns
     (mesh, info) with the fit's history and timings."""
-    from firmware_app.clock import perf_ns
+    from offline_geometry.common.timing import perf_ns
 
     t0 = perf_ns()
     wp = wavelet_planes_for(views, box, cfg.res, ae_weights) if cfg.use_wavelet else None

@@ -35,10 +35,10 @@ from pathlib import Path
 
 import numpy as np
 
-from firmware_app.clock import perf_ns
 from offline_geometry.common import se3
 from offline_geometry.common.io import backproject, read_cloud, read_rgbd
 from offline_geometry.common.points import voxel_down
+from offline_geometry.common.timing import perf_ns
 from offline_geometry.registration.icp import estimate_normals, icp_point_to_plane
 from offline_geometry.registration.register import SHIPPED, TOP_K, LearnedRegistration
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from firmware_app.clock import perf_ns
+from offline_geometry.common.timing import perf_ns
 from offline_geometry.common.training import pick_device, resume_checkpoint, save_checkpoint
 from offline_geometry.registration import data as D
 from offline_geometry.registration.model import (

@@ -3,9 +3,9 @@ import json
 import pytest
 
 from firmware_app.app import build_param_table
-from firmware_app.evaluate import evaluate_log
 from firmware_app.flightlog import FlightLogError, read_log
 from firmware_app.runner import run_replay
+from sim.evaluate import evaluate_log
 from sim.hil import run_scenario
 from sim.scenario import load_scenario
 

@@ -5,8 +5,8 @@ import sys
 
 import pytest
 
-from firmware_app.evaluate import evaluate_log
 from firmware_app.flightlog import read_log
+from sim.evaluate import evaluate_log
 from sim.hil import cli_run_command, run_scenario
 from sim.scenario import ScenarioError, load_scenario, parse_scenario
 
@@ -96,7 +96,7 @@ def test_cli_run_and_evaluate_json(tmp_path):
     # the sim's report says what its loop statistics include (the emulators' cost)
     assert json.loads(rep.read_text())["loop"]["timing"].startswith("lockstep simulation")
     r = subprocess.run(
-        [sys.executable, "-m", "firmware_app", "evaluate", str(log), "--json"],
+        [sys.executable, "-m", "skyline_gimbal", "evaluate", str(log), "--json"],
         capture_output=True,
         text=True,
     )
@@ -117,7 +117,7 @@ def test_cli_errors_are_one_line(tmp_path):
     )
     assert r.returncode != 0 and "Traceback" not in r.stderr and r.stderr.count("\n") == 1
     r = subprocess.run(
-        [sys.executable, "-m", "firmware_app", "evaluate", str(tmp_path / "x.mcap")],
+        [sys.executable, "-m", "skyline_gimbal", "evaluate", str(tmp_path / "x.mcap")],
         capture_output=True,
         text=True,
     )
@@ -251,11 +251,11 @@ def test_vision_runs_in_the_loop_and_a_missing_model_degrades_to_imu(tmp_path, m
 
 def test_param_change_applies_at_a_tick_boundary_and_is_logged(tmp_path):
     from firmware_app.app import GimbalApp, build_param_table
-    from firmware_app.board import BoardConfig, make_board
     from firmware_app.flightlog import FlightLogWriter
+    from sim.boards import SimBoardConfig, make_sim_board
 
     sc = load_scenario("gentle")
-    board = make_board("sim", BoardConfig(scenario=sc, camera=False))
+    board = make_sim_board(SimBoardConfig(scenario=sc, camera=False))
     table = build_param_table()
     log = FlightLogWriter(tmp_path / "p.mcap")
     app = GimbalApp(board, table, log)

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import cv2
 
-from firmware_app.__main__ import main
 from firmware_app.flightlog import read_log
 from sim.hil import run_scenario
 from sim.scenario import parse_scenario
+from skyline_gimbal.cli import main
 
 
 def test_overlay_video_from_a_vision_run(tmp_path):
@@ -52,7 +52,7 @@ def test_oracle_masks_feed_the_cues_ground_truth(tmp_path):
     log = tmp_path / "or.mcap"
     summ = run_scenario(sc, log_path=log, oracle_masks=True)
     assert any("ORACLE" in n for n in summ.notes)
-    from firmware_app.evaluate import evaluate_log
+    from sim.evaluate import evaluate_log
 
     sky = evaluate_log(log)["estimation"]["skyline"]
     assert sky is not None and sky["samples"] >= 10

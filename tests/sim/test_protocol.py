@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from firmware_app.__main__ import main
+from skyline_gimbal.cli import main
 
 
 def test_protocol_short_writes_the_table_and_the_checks(tmp_path, capsys):

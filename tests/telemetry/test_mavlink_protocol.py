@@ -473,7 +473,7 @@ def test_serial_link_over_a_pty():
 
 
 def test_cli_mavlink_settings_from_config(tmp_path, capsys):
-    from firmware_app.__main__ import main
+    from skyline_gimbal.cli import main
 
     cfg = tmp_path / "c.toml"
     cfg.write_text('[mavlink]\nurl = "udpout:127.0.0.1:1"\nsigning_key = "pass"\nbogus = 1\n')

@@ -56,7 +56,7 @@ def mean_rmse(cue: dict | None) -> float | None:
 
 def _run(name: str, scenario: str, out: Path, duration: float | None, params: dict | None):
     from firmware_app.app import build_param_table
-    from firmware_app.evaluate import evaluate_log
+    from sim.evaluate import evaluate_log
     from sim.hil import run_scenario
     from sim.scenario import load_scenario
 

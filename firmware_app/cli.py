@@ -1,0 +1,305 @@
+"""The firmware's command line: `run --board hw`, `replay`, `params`, and the machinery
+the simulator's commands plug into (`sim/cli.py`; the `skyline-gimbal` console script
+composes both).
+
+Errors print one line and exit non-zero (2 for bad configuration or usage); --debug
+shows the traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+EXIT_CONFIG = 2
+
+# A board's run command: (args, parameter table, MAVLink URL, signing key) -> exit code.
+BoardRunner = Callable[[argparse.Namespace, object, "str | None", "bytes | None"], int]
+
+
+class CliError(Exception):
+    def __init__(self, msg: str, code: int = 1) -> None:
+        super().__init__(msg)
+        self.code = code
+
+
+def load_params(path: str | None):
+    from firmware_app.param_table import build_param_table
+
+    table = build_param_table()
+    if path:
+        table.load_toml(path)
+    return table
+
+
+def cmd_params(a: argparse.Namespace) -> int:
+    table = load_params(a.params)
+    if a.markdown:
+        sys.stdout.write(table.to_markdown())
+    else:
+        for n in table.names():
+            print(f"{table.index(n):3d} {n:<16} = {table.get(n)}")
+    return 0
+
+
+def mavlink_settings(a: argparse.Namespace) -> tuple[str | None, bytes | None]:
+    """Link URL and signing key: the command line wins over the config's [mavlink] table."""
+    from firmware_app.params import ConfigError, read_settings
+    from firmware_app.telemetry.endpoint import signing_key_from_config
+
+    cfg = read_settings(a.params).get("mavlink", {}) if a.params else {}
+    unknown = sorted(set(cfg) - {"url", "signing_key"})
+    if unknown:
+        raise ConfigError(a.params, [f"[mavlink]: unknown setting {k!r}" for k in unknown])
+    url = a.mavlink if a.mavlink is not None else cfg.get("url")
+    key = None
+    raw = a.mavlink_key if a.mavlink_key is not None else cfg.get("signing_key")
+    if raw is not None:
+        if not isinstance(raw, str):
+            raise CliError("[mavlink] signing_key must be a string", EXIT_CONFIG)
+        if raw.startswith("@"):
+            try:
+                raw = Path(raw[1:]).read_text(encoding="utf-8")
+            except OSError as e:
+                raise CliError(f"signing key file: {e}", EXIT_CONFIG) from None
+        try:
+            key = signing_key_from_config(raw)
+        except ValueError as e:
+            raise CliError(str(e), EXIT_CONFIG) from None
+        if url is None:
+            raise CliError("a signing key was given but no MAVLink link", EXIT_CONFIG)
+    if url is not None and url.lower() == "none":
+        url = None
+    return url, key
+
+
+def open_mavlink(url: str | None):
+    if url is None:
+        return None
+    from firmware_app.telemetry.links import LinkError, open_link
+
+    try:
+        return open_link(url)
+    except LinkError as e:
+        raise CliError(str(e), EXIT_CONFIG) from None
+
+
+def cmd_run(a: argparse.Namespace) -> int:
+    table = load_params(a.params)
+    url, key = mavlink_settings(a)
+    for p in (a.log, getattr(a, "report", None), getattr(a, "plot", None)):
+        if p:
+            Path(p).parent.mkdir(parents=True, exist_ok=True)
+    runner = a.boards.get(a.board)
+    if runner is None:
+        raise CliError(f"unknown board {a.board!r}", EXIT_CONFIG)
+    return runner(a, table, url, key)
+
+
+def run_hw_board(a: argparse.Namespace, table, url, key) -> int:
+    """`--board hw`: the gimbal on its hardware; MAVLink on by default."""
+    from firmware_app.board import BoardConfig
+    from firmware_app.telemetry.links import DEFAULT_URL
+
+    cfg = BoardConfig(seed=a.seed or 0)
+    apply_board_settings(cfg, a.params)
+    link_url = url if a.mavlink is not None or url else DEFAULT_URL
+    return run_realtime(a, table, cfg, link_url, key)
+
+
+def run_realtime(a, table, cfg, url, key, board_factory=None) -> int:
+    """The wall-clock loop (hw, or the simulator's hwsim board) and its one-line summary."""
+    from firmware_app.runner import run_hw
+
+    cfg.set_servo_mapping(table.snapshot("SRV_"))
+    log = log_path(a, a.board)
+    res = run_hw(
+        table,
+        cfg,
+        log,
+        a.duration,
+        mavlink=open_mavlink(url),
+        signing_key=key,
+        config_path=a.params,
+        kind=a.board,
+        cpu=a.cpu,
+        rt_priority=a.rt_priority,
+        board_factory=board_factory,
+    )
+    st = res["stats"]
+    loop = next((t for t in st.tasks if t.name == "control"), None)
+    out = {
+        "board": a.board,
+        "ticks": st.ticks,
+        "tick_overruns": st.overruns,
+        "overruns": {t.name: t.overruns for t in st.tasks},
+        "jitter_us": (
+            {"p50": loop.jitter_us_p50, "p99": loop.jitter_us_p99, "max": loop.jitter_us_max}
+            if loop
+            else None
+        ),
+        "log": log,
+        "stopped_by_signal": res["stopped_by_signal"],
+    }
+    print(json.dumps(out))
+    return 0
+
+
+BOARD_SETTINGS = {  # [board] table of the config file: where the hardware is
+    "i2c_bus": int,  # /dev/i2c-N (Jetson Nano pins 3/5: 1; Orin Nano pins 3/5: 7)
+    "imu_address": int,  # 0x28 (0x29 with COM3 high)
+    "baro_address": int,  # 0x76 (0x77 with SDO high)
+    "imu_uart": str,  # e.g. "/dev/ttyTHS1": the BNO055 in UART mode (PS1 high)
+    "dxl_port": str,  # "/dev/opencr" (udev rule) or "/dev/ttyACM0"
+    "dxl_baudrate": int,
+    "camera": (int, str),  # a V4L2 index, or a GStreamer pipeline (CSI: docs/jetson.md)
+}
+
+
+def apply_board_settings(cfg, path: str | None) -> None:
+    from firmware_app.params import ConfigError, read_settings
+
+    if not path:
+        return
+    tbl = read_settings(path).get("board", {})
+    problems = []
+    for k, v in tbl.items():
+        want = BOARD_SETTINGS.get(k)
+        if want is None:
+            problems.append(f"[board]: unknown setting {k!r} (known: {', '.join(BOARD_SETTINGS)})")
+        elif not isinstance(v, want) or isinstance(v, bool):
+            problems.append(f"[board]: {k} has the wrong type ({type(v).__name__})")
+    if problems:
+        raise ConfigError(path, problems)
+    for k, v in tbl.items():
+        setattr(cfg, "camera_source" if k == "camera" else k, v)
+
+
+def log_path(a: argparse.Namespace, board: str) -> str | None:
+    """--log FILE, or --log-dir DIR: DIR/<board>-YYYYmmdd-HHMMSS.mcap (the systemd unit)."""
+    if a.log:
+        return a.log
+    if getattr(a, "log_dir", None):
+        import datetime
+
+        d = Path(a.log_dir)
+        d.mkdir(parents=True, exist_ok=True)
+        stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+        return str(d / f"{board}-{stamp}.mcap")
+    return None
+
+
+def cmd_replay(a: argparse.Namespace) -> int:
+    from firmware_app.runner import run_replay
+
+    if not Path(a.log_in).exists():
+        raise CliError(f"no such log: {a.log_in}")
+    res = run_replay(load_params(a.params), a.log_in, a.log)
+    print(json.dumps(res))
+    return 0
+
+
+def seconds(text: str) -> float:
+    """argparse type: a finite duration > 0 (s)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"must be > 0 s, not {text}")
+    return v
+
+
+def build_parser(
+    boards: dict[str, BoardRunner] | None = None,
+    extend_run: Callable[[argparse.ArgumentParser], None] | None = None,
+    add_commands: Callable[[argparse._SubParsersAction], None] | None = None,
+    prog: str = "python -m firmware_app",
+) -> argparse.ArgumentParser:
+    """The firmware's parser; `boards` adds boards to `run` (the simulator's sim and
+    hwsim), `extend_run` their options, `add_commands` more commands."""
+    all_boards: dict[str, BoardRunner] = {"hw": run_hw_board, **(boards or {})}
+    p = argparse.ArgumentParser(prog=prog, description="skyline-gimbal firmware")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    r = sub.add_parser("run", help="run the loop on a board")
+    default = "sim" if "sim" in all_boards else "hw"
+    r.add_argument("--board", choices=tuple(all_boards), default=default)
+    r.add_argument("--log", help="flight log (MCAP) to write")
+    r.add_argument("--seed", type=int, help="seed of the run's random generators")
+    r.add_argument("--params", help="parameter overrides (TOML)")
+    r.add_argument("--duration", type=seconds, help="run this long (s, > 0)")
+    r.add_argument("--log-dir", help="hw/hwsim: log to DIR/<board>-<date>-<time>.mcap")
+    r.add_argument("--cpu", type=int, help="hw/hwsim: pin the loop's process to this CPU")
+    r.add_argument(
+        "--rt-priority", type=int, help="hw/hwsim: SCHED_FIFO priority (needs CAP_SYS_NICE)"
+    )
+    r.add_argument("--quiet", action="store_true")
+    r.add_argument(
+        "--mavlink",
+        nargs="?",
+        const="udpout:127.0.0.1:14550",
+        metavar="URL",
+        help="MAVLink link: udpout:HOST:PORT (default udpout:127.0.0.1:14550, where QGC "
+        "listens), udpin:HOST:PORT, /dev/NAME:BAUD, or none. Sim: off unless given; "
+        "hw: on by default",
+    )
+    r.add_argument(
+        "--mavlink-key",
+        metavar="KEY",
+        help="MAVLink 2 signing key: 64 hex digits, a passphrase (SHA-256), or @FILE; "
+        "overrides [mavlink] signing_key in --params",
+    )
+    if extend_run is not None:
+        extend_run(r)
+    r.set_defaults(func=cmd_run, boards=all_boards)
+
+    rp = sub.add_parser("replay", help="re-run the estimators over a log")
+    rp.add_argument("log_in")
+    rp.add_argument("--log", required=True, help="output log")
+    rp.add_argument("--params", help="parameter overrides (TOML)")
+    rp.set_defaults(func=cmd_replay)
+
+    pa = sub.add_parser("params", help="list the parameters")
+    pa.add_argument("--markdown", action="store_true", help="print the parameter table")
+    pa.add_argument("--params", help="check and apply this TOML first")
+    pa.set_defaults(func=cmd_params)
+    if add_commands is not None:
+        add_commands(sub)
+    return p
+
+
+def main(argv: list[str] | None = None, parser: argparse.ArgumentParser | None = None) -> int:
+    from firmware_app.params import ConfigError, ParamError
+
+    a = (parser or build_parser()).parse_args(argv)
+    try:
+        return a.func(a)
+    except ConfigError as e:
+        if a.debug:
+            raise
+        for prob in e.problems:
+            print(f"error: {e.path}: {prob}", file=sys.stderr)
+        return EXIT_CONFIG
+    except CliError as e:
+        if a.debug:
+            raise
+        print(f"error: {e}", file=sys.stderr)
+        return e.code
+    except KeyboardInterrupt:
+        return 130
+    except Exception as e:  # one line, never a traceback, unless --debug
+        if a.debug:
+            raise
+        code = EXIT_CONFIG if _is_config_error(e) or isinstance(e, ParamError) else 1
+        print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
+        return code
+
+
+def _is_config_error(e: Exception) -> bool:
+    return type(e).__name__ in ("ScenarioError", "SchedulerError")
