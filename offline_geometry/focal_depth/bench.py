@@ -41,10 +41,9 @@ from offline_geometry.focal_depth.infer import (
     read_stack,
     write_depth,
 )
+from offline_geometry.focal_depth.model import SHIPPED
 
 REPO = Path(__file__).resolve().parents[2]
-MODELS = REPO / "offline_geometry" / "models"
-SHIPPED = MODELS / "focdepthformer.pt"
 REAL = REPO.parent / "shared" / "data" / "focal_stacks"
 LENGTHS = (2, 4, 6, 8, 10)
 WINDOWS = (5, 9, 15, 21)

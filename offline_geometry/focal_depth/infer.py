@@ -242,7 +242,7 @@ def stack_depth(
         raise ValueError(f"method must be former or classical, not {method!r}")
     composite = None
     if method == "former" and model is None:
-        from offline_geometry.focal_depth.bench import SHIPPED
+        from offline_geometry.focal_depth.model import SHIPPED
         from offline_geometry.focal_depth.train import load_model
 
         model = load_model(SHIPPED)

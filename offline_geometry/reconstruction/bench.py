@@ -47,17 +47,11 @@ from offline_geometry.common.metrics import sample_surface, surface_metrics
 from offline_geometry.common.timing import perf_ns
 from offline_geometry.pipeline import add_sdf_loss_argument, list_frames, peak_rss_mb
 from offline_geometry.reconstruction.render import render_depth, sphere_poses
+from offline_geometry.reconstruction.scores import mesh_scores, withheld_depth
 from offline_geometry.reconstruction.tsdf import Mesh, TSDFVolume, frustum_bounds, write_mesh
 
 REPO = Path(__file__).resolve().parents[2]
 SHARED = REPO.parent / "shared" / "data"
-
-
-def mesh_scores(mesh: Mesh, gt_v, gt_f, tau: float, n: int = 200_000) -> dict:
-    rng = np.random.default_rng(0)
-    p, pn = sample_surface(mesh.vertices, mesh.faces, n, rng)
-    g, gn = sample_surface(gt_v, gt_f, n, rng)
-    return surface_metrics(p, g, tau, pred_normals=pn, gt_normals=gn)
 
 
 def sampling_floor(gt_v, gt_f, n: int = 200_000) -> float:
@@ -450,26 +444,6 @@ def open3d_trajectory(frames, cfg) -> list[np.ndarray] | None:
         poses.append(poses[-1] @ rel)
         vel, prev = rel, cur
     return poses
-
-
-def withheld_depth(mesh: Mesh, frames, K, hw) -> dict:
-    """The mesh's depth rendered at the withheld poses against the real depth: the median
-    absolute error over pixels valid in both, and the coverage (the share of the real
-    depth's valid pixels where the mesh has a surface; a mesh that covers little could
-    otherwise score a small error)."""
-    errs, n_real, n_both = [], 0, 0
-    for f in frames:
-        d = render_depth(mesh.vertices, mesh.faces, K, f.pose, hw)
-        real = f.depth_m > 0
-        both = (d > 0) & real
-        n_real += int(real.sum())
-        n_both += int(both.sum())
-        errs.append(np.abs(d[both] - f.depth_m[both]))
-    e = np.concatenate(errs)
-    return {
-        "depth_err_median_m": float(np.median(e)) if len(e) else float("nan"),
-        "depth_coverage": n_both / max(n_real, 1),
-    }
 
 
 def _mesh_line(head: str, ours: dict, peer_name: str, peer: dict | None) -> str:

@@ -63,7 +63,7 @@ class LearnedRegistration:
 
         from offline_geometry.common.io import GeometryInputError
         from offline_geometry.common.manifest import ManifestError, read_manifest
-        from offline_geometry.registration.train import RegTrainConfig, build_model
+        from offline_geometry.registration.config import RegTrainConfig, build_model
 
         weights = Path(weights)
         try:

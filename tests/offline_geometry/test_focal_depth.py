@@ -411,7 +411,7 @@ def test_shipped_model_loads_and_runs_through_the_cli(tmp_path, capsys):
     former method end to end on a small stack of another size and length."""
     from offline_geometry.cli import main
     from offline_geometry.common.manifest import read_manifest
-    from offline_geometry.focal_depth.bench import SHIPPED
+    from offline_geometry.focal_depth.model import SHIPPED
 
     if not SHIPPED.exists():
         pytest.skip("no shipped FocDepthFormer weights")

@@ -119,7 +119,7 @@ def test_training_can_start_from_an_exported_model(tmp_path, tiny_synth):
     """weights_from_onnx gives back the network an export folded (its batch norms as
     identities plus the folded bias), and a frozen-BN run from it trains the weights while
     the batch norms' statistics stay put; without freeze_bn the config is refused."""
-    from tools.train_seg.export_onnx import ExportError, weights_from_onnx
+    from tools.train_seg.model import ExportError, weights_from_onnx
 
     torch.manual_seed(3)
     model = SkySegNet().eval()

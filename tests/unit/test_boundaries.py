@@ -90,3 +90,35 @@ def test_ruff_catches_a_banned_call(tmp_path):
     finally:
         f.unlink()
     assert r.returncode != 0 and "TID251" in r.stdout
+
+
+# ----- layers and cycles (docs/architecture.md, "Layers") --------------------------------
+from tests.unit.import_graph import build_graph, cycles, layer_violations  # noqa: E402
+
+
+def test_layers_import_one_way():
+    """The firmware imports nothing from the simulator, the tools, the offline geometry or
+    the benchmarks; the offline geometry nothing from the firmware; the simulator composes
+    the firmware and nothing above it."""
+    assert layer_violations(build_graph(ROOT)) == []
+
+
+def test_the_project_has_no_import_cycle():
+    assert cycles(build_graph(ROOT)) == []
+
+
+def test_the_rules_catch_an_added_import_and_a_cycle(tmp_path):
+    """The guards are live: a firmware module that imports the simulator, and two modules
+    that import each other, are both reported."""
+    for pkg in ("firmware_app", "sim", "offline_geometry"):
+        (tmp_path / pkg).mkdir()
+        (tmp_path / pkg / "__init__.py").write_text("")
+    (tmp_path / "firmware_app" / "board.py").write_text("from sim.world import SimWorld\n")
+    (tmp_path / "sim" / "world.py").write_text("import numpy\n")
+    (tmp_path / "offline_geometry" / "a.py").write_text("from offline_geometry import b\n")
+    (tmp_path / "offline_geometry" / "b.py").write_text(
+        "def f():\n    from offline_geometry.a import g\n"
+    )
+    g = build_graph(tmp_path, ("firmware_app", "sim", "offline_geometry"))
+    assert layer_violations(g) == ["firmware_app.board -> sim.world"]
+    assert cycles(g) == [["offline_geometry.a", "offline_geometry.b"]]

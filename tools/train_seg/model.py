@@ -5,9 +5,16 @@ for sky at the input resolution (thesis Ch. 3: "lightweight ResNet-18 ... from s
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
+
+
+class ExportError(RuntimeError):
+    pass
 
 
 class BasicBlock(nn.Module):
@@ -98,3 +105,61 @@ class SkySegNet(nn.Module):
 
 def count_params(m: nn.Module) -> int:
     return sum(p.numel() for p in m.parameters())
+
+
+def weights_from_onnx(path: str | Path) -> dict[str, torch.Tensor]:
+    """A SkySegNet state dict from an exported model, so that training can start from a
+    shipped ONNX file whose torch weights were not kept. The export folds each batch norm
+    into the convolution before it, so every BN comes back as an identity plus the folded
+    bias (weight 1, running mean 0, running variance 1 − eps); train from it with
+    `freeze_bn = true` (batch statistics would replace the folded scale). FP16 weights
+    come back as float32. ONNX convolutions are matched to the torch ones in the order
+    they run, and every shape is checked."""
+    import onnx
+    from onnx import numpy_helper
+
+    try:
+        m = onnx.load(str(path))
+    except Exception as e:  # a truncated or foreign file
+        raise ExportError(f"{path}: not a readable ONNX model ({e})") from None
+    inits = {i.name: numpy_helper.to_array(i).astype(np.float32) for i in m.graph.initializer}
+    onnx_convs = [n for n in m.graph.node if n.op_type == "Conv"]
+    model = SkySegNet().eval()
+    order: list[torch.nn.Conv2d] = []
+    hooks = [
+        c.register_forward_hook(lambda mod, _i, _o: order.append(mod))
+        for c in model.modules()
+        if isinstance(c, torch.nn.Conv2d)
+    ]
+    with torch.no_grad():
+        model(torch.zeros(1, 3, 64, 64))
+    for h in hooks:
+        h.remove()
+    if len(order) != len(onnx_convs):
+        raise ExportError(f"{path}: {len(onnx_convs)} convolutions, the segmenter has {len(order)}")
+    bn_after: dict[int, torch.nn.BatchNorm2d] = {}
+    mods = list(model.modules())
+    for a, b in zip(mods, mods[1:]):
+        if isinstance(a, torch.nn.Conv2d) and isinstance(b, torch.nn.BatchNorm2d):
+            bn_after[id(a)] = b
+    with torch.no_grad():
+        for conv, node in zip(order, onnx_convs):
+            w = inits.get(node.input[1])
+            b = inits.get(node.input[2]) if len(node.input) > 2 else None
+            if w is None or tuple(w.shape) != tuple(conv.weight.shape):
+                raise ExportError(f"{path}: convolution {node.name} does not match {conv}")
+            conv.weight.copy_(torch.from_numpy(w))
+            bias = torch.from_numpy(b) if b is not None else torch.zeros(conv.out_channels)
+            bn = bn_after.get(id(conv))
+            if bn is not None:
+                bn.weight.fill_(1.0)
+                bn.bias.copy_(bias)
+                bn.running_mean.zero_()
+                bn.running_var.fill_(1.0 - bn.eps)
+            elif conv.bias is not None:
+                conv.bias.copy_(bias)
+            elif b is not None and np.any(b):
+                raise ExportError(
+                    f"{path}: {node.name} has a bias the segmenter has nowhere to put"
+                )
+    return model.state_dict()

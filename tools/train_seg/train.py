@@ -156,7 +156,7 @@ def anchor_loss(model, teacher, images: np.ndarray, rng, cfg: TrainConfig, devic
 def initial_weights(path: str, device) -> dict:
     """A state dict from a run's .pt file or from an exported .onnx model."""
     if path.endswith(".onnx"):
-        from tools.train_seg.export_onnx import weights_from_onnx
+        from tools.train_seg.model import weights_from_onnx
 
         return weights_from_onnx(path)
     return torch.load(path, map_location=device)
