@@ -2,7 +2,7 @@
 default against the thesis's scale (`triplane_sdf.THESIS_SCALE`: 1024 rays × 64 + 64
 samples, a 256-wide decoder), with the thesis's photometric + Eikonal loss, on rendered
 bunny views. It projects the thesis's 100 000 steps to hours a fit and prints the ratio to
-the thesis's own fit time (1–2 h a DTU scene on an RTX 3090, seed line 2347): why the
+the thesis's own fit time (1–2 h a DTU scene on an RTX 3090, the thesis): why the
 thesis's photometric training, where its wavelet ablation gap is measured, cannot be run
 here. Median of `--steps` timed steps after `--warmup` untimed ones, one model each."""
 
@@ -17,7 +17,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-THESIS_FIT_H = (1.0, 2.0)  # seed line 2347: DTU per-scene SDF training on an RTX 3090
+THESIS_FIT_H = (1.0, 2.0)  # the thesis: DTU per-scene SDF training on an RTX 3090
 
 
 def step_times(cfg, views, box, steps: int, warmup: int) -> list[float]:
@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     res["ratio_to_thesis_gpu_fit"] = [h / THESIS_FIT_H[1], h / THESIS_FIT_H[0]]
     print(
         f"ratio: the thesis's fit on this CPU {h:.0f} h against {THESIS_FIT_H[0]:.0f}–"
-        f"{THESIS_FIT_H[1]:.0f} h on an RTX 3090 (seed line 2347) = "
+        f"{THESIS_FIT_H[1]:.0f} h on an RTX 3090 (the thesis) = "
         f"{h / THESIS_FIT_H[1]:.0f}–{h / THESIS_FIT_H[0]:.0f}×; thesis/default scale a step "
         f"{res['thesis']['s_per_step'] / res['default']['s_per_step']:.1f}×"
     )

@@ -1,5 +1,5 @@
 """IMU-only (Madgwick) RMSE on the 9 thesis sequences in `hold` mode, beside the thesis's
-Madgwick column (seed lines 922-944). The camera is off: only the IMU cue is scored here
+Madgwick column (the thesis). The camera is off: only the IMU cue is scored here
 (issue 5 adds the vision cues and `python -m firmware_app protocol`)."""
 
 from __future__ import annotations

@@ -77,7 +77,7 @@ class ParamGroup:
     def snapshot_class(self) -> type:
         """The group's frozen, typed snapshot: one field per param (lower-case name), the
         declared defaults as defaults. Components take it as their Params dataclass, so a
-        tunable is declared once (STYLE rule 6)."""
+        tunable is declared once."""
         cls = _SNAPSHOT_CLASSES.get(id(self))
         if cls is None:
             cls = make_dataclass(

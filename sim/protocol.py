@@ -32,7 +32,7 @@ SEQUENCES = [
 ]
 SHORT_S = {"roll": 20.0, "pitch": 20.0, "mixed": 40.0}
 
-# Thesis Table "Average RMSE of roll and pitch angles (in radians)", seed lines 922-952.
+# Thesis Table "Average RMSE of roll and pitch angles (in radians)", the thesis.
 THESIS = {
     "roll_test01": {"imu": 0.0121, "skyline": 0.0182, "ground": 0.0344, "fusion": 0.0090},
     "roll_test02": {"imu": 0.0147, "skyline": 0.0236, "ground": 0.0457, "fusion": 0.0126},

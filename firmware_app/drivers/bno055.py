@@ -242,7 +242,7 @@ class Bno055:
         return self.stats.consecutive_failures < 10 and self._ready_at_ns is None
 
 
-def Bno055I2C(  # noqa: N802 (class-like factory, the name ARCHITECTURE.md uses)
+def Bno055I2C(  # noqa: N802 (class-like factory, the name docs/architecture.md uses)
     bus: Any, address: int = R.I2C_ADDR_PRIMARY, *, clock: Clock, **kw: Any
 ) -> Bno055:
     """BNO055 on an I2C bus (any object with smbus2.SMBus's methods)."""

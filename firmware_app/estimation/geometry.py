@@ -1,6 +1,6 @@
 """Every rotation, camera and frame conversion of the project, in one place.
 
-Conventions (ARCHITECTURE.md "Conventions"):
+Conventions (docs/architecture.md, "Conventions"):
 - quaternions are stored (w, x, y, z), Hamilton product, active rotations;
 - `R_a_b` maps coordinates in frame b to frame a (p_a = R_a_b @ p_b);
 - world is ENU (z up); the gimbal body is FLU (x forward along the optical axis, y left,

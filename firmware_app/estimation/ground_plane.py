@@ -2,7 +2,7 @@
 
 The thesis's printed equations (eqs. 5-12) build ground points from the gravity direction
 itself, so the fitted normal just returns that direction: they are degenerate. The sound
-version (ARCHITECTURE.md) takes the information from the image instead: the far boundary
+version (docs/architecture.md) takes the information from the image instead: the far boundary
 of a flat ground region is the plane's vanishing line l (homogeneous, l·x = 0), and the
 plane normal in the camera frame is n ∝ Kᵀ l.
 

@@ -1,5 +1,5 @@
 """Adaptive multi-resolution particle filter on the roll/pitch manifold (thesis Algorithm 1,
-seed line 835, and eq. 21, line 873), in the sound form ARCHITECTURE.md describes.
+the thesis, and eq. 21, line 873), in the sound form docs/architecture.md describes.
 
 - A particle is born at the centre of a cell at one of three resolutions Ω1 > Ω2 > Ω3 and
   carries its resolution and birth time. It then moves continuously with the gyro.

@@ -8,7 +8,7 @@ dark, saturated or uniform are flagged invalid rather than guessed.
 
 Inference takes longer than a control tick: on hardware it runs in the vision worker
 thread (ONNX Runtime releases the GIL); in sim and replay it runs synchronously and its
-result is released after a declared latency (ARCHITECTURE.md, "The loop").
+result is released after a declared latency (docs/architecture.md, "The tick").
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Skyline cue: relative roll and pitch from the sky/ground boundary (thesis eqs. 1-4).
 
-The sound version ARCHITECTURE.md asks for:
+The sound version (docs/architecture.md, "Cues"):
 - the mask is cleaned first: the largest sky region touching the top edge and the largest
   ground region, each with its holes filled, so clouds, aircraft and dark corners do not
   break the boundary (`clean_mask`);

@@ -22,9 +22,9 @@ from offline_geometry.focal_depth.classical import check_stack, depth_from_focus
 IMAGE_EXT = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 # Spearman (textured pixels) between FocDepthFormer and the classical method below which
 # `stack_depth` warns, on stacks of at least AGREE_SLICES slices (with fewer the classical
-# method is the weaker one: bench-focal's any-length table). Set on training frames 0-149
-# (runs/foc_agree.py): the room's own colour 0.89-0.99, procedural textures on the same
-# depth 0.16-0.99, median 0.50 (docs/focal_depth.md).
+# method is the weaker one: bench-focal's any-length table). A judgment threshold: the
+# real stacks read 0.93 (Lytro, no warning) and 0.48 (phone, warned) in bench-focal
+# (docs/focal_depth.md).
 AGREE_MIN = 0.8
 AGREE_SLICES = 8
 

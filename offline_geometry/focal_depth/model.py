@@ -2,7 +2,7 @@
 the slices, a latent LSTM along the stack, and a DPT-style decoder. Plain torch, CPU-sized
 by default; `THESIS_CONFIG` is the thesis's ViT-B/16 at 384².
 
-Per slice (seed lines 1496–1520):
+Per slice (the thesis):
 - three parallel convolutions (kernel sizes `early_kernels`), concatenated, then a spatial
   3×3 depthwise convolution and a 1×1 convolution across channels (stride 2 overall);
 - patches of 16×16 image pixels (8×8 on the stride-2 features) linearly embedded, plus a
@@ -10,7 +10,7 @@ Per slice (seed lines 1496–1520):
   token* (an MLP of the pooled feature map of the whole image) added to every patch token;
 - `depth` pre-norm transformer blocks.
 
-Across the stack (seed lines 1540–1556): a token is *activated* when its RMS norm
+Across the stack (the thesis): a token is *activated* when its RMS norm
 ‖t‖₂/√D exceeds `token_threshold` (0.4, the thesis's value; the thesis does not say
 which normalisation its 0.4 refers to, and on LayerNorm-ed tokens the RMS is the one that is
 scale-free). Activated tokens go through an LSTM in focus order (its state is updated only

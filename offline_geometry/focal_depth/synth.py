@@ -1,6 +1,6 @@
 """Physically based focal-stack synthesis from an all-in-focus image and its metric depth.
 
-Thin lens (thesis eq. at seed line 1570): the circle of confusion of a point at depth z,
+Thin lens (thesis eq. at the thesis): the circle of confusion of a point at depth z,
 with the lens focused at d_f, is C = f² / (N (d_f − f)) · |1 − d_f / z| (metres on the
 sensor), i.e. C / r pixels for a pixel pitch r; the thesis's confusion radius is
 σ = C / (2r). The point-spread function here is the geometric-optics one, a uniform disc

@@ -7,7 +7,7 @@ Seeded; tqdm; a checkpoint (model, optimiser, RNG states, step) every `ckpt_ever
 resumed unless --no-resume; the resolved config saved beside it; `final.pt` and its
 manifest (`final.json`: sha256, config, data, training summary) at the end.
 
-Loss (thesis eq. at seed line 1566): MSE(D̂, D) + α · L_log with α = 0.2, where the thesis
+Loss (thesis eq. at the thesis): MSE(D̂, D) + α · L_log with α = 0.2, where the thesis
 prints L_log = log(var(ΔD̂) / var(ΔD)) (Δ the Laplacian, var over the image). As printed
 it is *unbounded below*: the network lowers it without limit by smoothing its output
 (var(ΔD̂) → 0), the opposite of the sharpness it is meant to reward. We use its magnitude,

@@ -1,5 +1,5 @@
 """The wavelet prior of issue 10: a LiteVAE-like autoencoder of wavelet-transformed depth
-(thesis Ch. 6, seed lines 2146-2160 and 2340-2352), pre-trained offline and then frozen.
+(thesis Ch. 6, the thesis), pre-trained offline and then frozen.
 
 - Input: a depth map normalised by its largest valid value (so the prior is scale-free),
   holes filled from the nearest valid pixel; its single-level Haar decompositions at three
@@ -11,7 +11,7 @@
   triplane model projects).
 - Decoder: fully convolutional, from Z up to the finest Haar sub-bands (H/2, 4 channels),
   then the exact inverse Haar transform gives the depth.
-- Loss (seed lines 2340-2352): reconstruction L1 on the depth, an L1 between Gaussian-
+- Loss (the thesis): reconstruction L1 on the depth, an L1 between Gaussian-
   blurred low bands (LL), a Charbonnier loss on the three high bands, and LiteVAE's small KL
   regulariser. The thesis adds an adversarial term; we leave it out (it sharpens images for
   people, and it is not in the issue's list).

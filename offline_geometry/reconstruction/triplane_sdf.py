@@ -1,6 +1,6 @@
 """Wavelet-conditioned triplane SDF with NeuS volume rendering (thesis Ch. 6, issue 10).
 
-Model (seed lines 2190-2290):
+Model (the thesis):
 - learnable triplanes F_xy, F_xz, F_yz, 3 × C × R × R (C = 16, R = 64 by default);
 - the frozen wavelet prior's features projected onto the same planes with cosine weights
   (`wavelet_planes.project_to_planes`, 4 channels), concatenated to each plane;
@@ -95,7 +95,7 @@ class TriplaneSDFConfig:
     threads: int = 0
 
 
-# The thesis's scale (seed lines 2340-2352: the same 64×64×16 planes; SDFStudio-like ray
+# The thesis's scale (the thesis: the same 64×64×16 planes; SDFStudio-like ray
 # budgets and a GPU's iteration count). The default above is sized for a 2-core CPU.
 THESIS_SCALE = dict(rays=1024, n_samples=64, n_importance=64, iters=100_000, hidden=256)
 # The depth-supervised fit: the same model and renderer, with the views' depth in the loss.

@@ -85,7 +85,7 @@ def inverse_pyramid(bands: list[torch.Tensor]) -> torch.Tensor:
 
 
 def multiscale_haar(x: torch.Tensor, scales: int = 3) -> list[torch.Tensor]:
-    """The thesis's input to the wavelet encoder (seed lines 2146-2160): a single-level Haar
+    """The thesis's input to the wavelet encoder (the thesis): a single-level Haar
     decomposition of the depth map at each of `scales` resolutions (the map, then its 2×2
     and 4×4 area averages), so W_k is (B, 4C, H/2^k, W/2^k) for k = 1..scales. Each W_k's
     LL band is the 2^k-block mean ×2; its detail bands are that scale's edges. (The

@@ -1,4 +1,4 @@
-"""Wavelet features projected onto the three triplane planes (thesis eq. at seed line 2228):
+"""Wavelet features projected onto the three triplane planes (thesis eq. at the thesis):
 
     {Z_xy, Z_xz, Z_yz} = P·Z_wave · cos({α, β, γ})
 

@@ -11,9 +11,9 @@ Measures, in one run, on the same pairs:
 - on real 3DMatch redkitchen fragments 0↔4: success under the 3DMatch-style rule and the
   official one (RMSE under gt.info < 0.2 m), RE, TE;
 - on the real Stanford bunny scans, each → bun000;
-- the robustness table (thesis seed line 1357): held-out pairs with the source perturbed
+- the robustness table (thesis the thesis): held-out pairs with the source perturbed
   by exactly 5°/10 cm … 100°/200 cm (`--robust-pairs` per level);
-- the sparse-input table (seed line 1287): ours by the number of surfels (256–2048).
+- the sparse-input table (the thesis): ours by the number of surfels (256–2048).
 - the arithmetic floor of ours' two encodes (`encoder_flops_floor`): their multiply-adds at
   the fastest dense rate measured in the same run, and its ratio to Open3D's time.
 
@@ -295,7 +295,7 @@ ROBUSTNESS_LEVELS = ((5, 0.10), (25, 0.50), (50, 1.00), (75, 1.50), (100, 2.00))
 
 
 def bench_robustness(n_pairs: int, ours, have_o3d: bool, progress=None) -> dict:
-    """The thesis's robustness table (seed line 1357): each source perturbed by exactly
+    """The thesis's robustness table (the thesis): each source perturbed by exactly
     the level's angle and shift, on held-out 7-Scenes pairs (overlap 0.3–0.7) — so on top
     of the pair's own motion, which the thesis's same-scan pairs do not have."""
     out = {}
@@ -318,7 +318,7 @@ def bench_robustness(n_pairs: int, ours, have_o3d: bool, progress=None) -> dict:
 
 def bench_sparse(n_pairs: int, ours, counts=(256, 512, 1024, 2048), progress=None) -> dict:
     """RR of ours / ours+ICP by the number of surfels the model sees (the thesis's table
-    at seed line 1287); the ICP check always uses the same dense clouds."""
+    at the thesis); the ICP check always uses the same dense clouds."""
     return {
         str(n): {
             k: v

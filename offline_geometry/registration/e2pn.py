@@ -1,7 +1,7 @@
 """An E2PN-style SE(3)-equivariant surfel encoder in plain torch (CPU), written here.
 
 Features live on the 12 vertices of the icosahedron (the discretised sphere S²' of
-E2PN, thesis seed lines 1160–1170): a point's feature is a 12 × C array, one C-vector per
+E2PN, thesis the thesis): a point's feature is a 12 × C array, one C-vector per
 vertex direction v_k. Rotating the input by any of the 60 icosahedral rotations g permutes
 the 12 vectors by g's vertex permutation (`icosahedral.VERTEX_PERM`), exactly, by
 construction:

@@ -1,4 +1,4 @@
-"""The surfel registration model (thesis §4.3–4.4, seed lines 1146–1190): a shared E2PN-style
+"""The surfel registration model (thesis §4.3–4.4, the thesis): a shared E2PN-style
 encoder for source and target, linear maps to Q, K, V, the 12 × 12 cross-attention
 
     α_ij = softmax_j(Q_iᵀ K_j),  V̂_i = Σ_j α_ij V_j   (seed eq. at line 1174),
@@ -11,7 +11,7 @@ residual Δt, and the translation is t = c_tgt − R·c_src + Δt with c the (1 
 centroids. The thesis's FC head predicts t outright, from features that (in E2PN) are
 centred the same way; this makes that explicit.
 
-Loss (seed line 1183): Huber, on the source surfels moved by the estimate against their
+Loss (the thesis): Huber, on the source surfels moved by the estimate against their
 ground-truth correspondences (nearest target surfel under the true pose, within a
 radius), δ a parameter scaled to the scene units (0.5 m of the thesis's ablation at the
 scale of outdoor scans; `delta` here).

@@ -1,4 +1,4 @@
-"""Surfels: the registration model's input (thesis §4, seed lines 1095–1144).
+"""Surfels: the registration model's input (thesis §4, the thesis).
 
 From an RGB-D frame: SLIC superpixels on the colour image (valid depth only); each
 superpixel gives one surfel, the mean of its pixels' position, normal and colour (seed
@@ -7,7 +7,7 @@ eq. at line 1101). Normals come from Sobel gradients of the back-projected point
 
     ε = C · e^(−ρ̂) / (1 + e^(−tan θ)),   ρ̂ = clip(1/z, ρ_min, ρ_max),
 
-θ the angle between the pixel's ray and the principal axis (seed lines 1133–1144). The
+θ the angle between the pixel's ray and the principal axis (the thesis). The
 thesis leaves C as "the normalisation factor"; we take C = e^(ρ_min), so ε ∈ (0, 1] and
 the encoder's weight (1 − ε) stays in [0, 1). Near, central surfels are the most certain.
 

@@ -1,5 +1,5 @@
 """Issue 10: wavelet features projected onto the triplanes with cosine weights (thesis eq.
-at seed line 2228): locations, weights and read-back."""
+at the thesis): locations, weights and read-back."""
 
 from __future__ import annotations
 
