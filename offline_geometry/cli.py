@@ -236,7 +236,7 @@ def cmd_reconstruct(a: argparse.Namespace) -> int:
                 vol.integrate(f.depth_m, K, f.pose)
             mesh = vol.extract()
         else:
-            from offline_geometry.pipeline import sdf_loss_overrides, sdf_mesh
+            from offline_geometry.reconstruction.sdf_frames import sdf_loss_overrides, sdf_mesh
 
             mesh, _ = sdf_mesh(
                 frames,
@@ -313,7 +313,7 @@ def cmd_pipeline(a: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from offline_geometry.pipeline import add_sdf_loss_argument
+    from offline_geometry.reconstruction.sdf_frames import add_sdf_loss_argument
 
     p = argparse.ArgumentParser(prog="python -m offline_geometry")
     sub = p.add_subparsers(dest="cmd", required=True)

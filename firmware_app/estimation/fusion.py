@@ -286,17 +286,14 @@ class Fusion:
         """The gyro's residual offset after the boot calibration (its in-run drift, the
         calibration's own error) makes the prediction run ahead of every cue by the same
         sign, and the particle filter, a proportional correction, then sits behind the
-        cues: 0.2 mrad of pitch on the hold sequences, a fused estimate worse than the
-        skyline alone. Between two updates the prediction departs from the cues by the
-        residual offset × Δt, so −ν/Δt (ν: the inverse-variance mean innovation, cue −
-        prior) measures it; low-passed with time constant FUS_BIAS_TAU that is
+        cues. Between two updates the prediction departs from the cues by the residual
+        offset × Δt, so −ν/Δt (ν: the inverse-variance mean innovation, cue − prior)
+        measures it; low-passed with time constant FUS_BIAS_TAU that is
         b += −ν / FUS_BIAS_TAU per update: the integral term of a PI (Mahony-style)
         observer. Mapped to body rates through the ZYX kinematics, bounded by
-        FUS_BIAS_MAX. Slow (300 s), because ν carries the cue's noise: on the hold replays
-        40 s left roll_test02 worse than the skyline, 100-300 s put all six below it. A
-        constant reference error gives no steady innovation, so it is not taken for a
-        bias. Not while the IMU level is velocity-aided: Madgwick's ζ term learns the bias
-        there (in the turning scenario this term on top changed nothing in replay)."""
+        FUS_BIAS_MAX. Slow (minutes), because ν carries the cue's noise. A constant
+        reference error gives no steady innovation, so it is not taken for a bias. Not
+        while the IMU level is velocity-aided: Madgwick's ζ term learns the bias there."""
         tau = self.params.bias_tau
         t_last, self._bias_ns = self._bias_ns, self.t_ns
         if tau <= 0 or self.aided or t_last is None:
@@ -340,13 +337,11 @@ class Fusion:
         Without aiding the IMU level is absolute only on average (vehicle accelerations),
         and the first reference, taken static and level, is better than it: nothing is
         tracked until the skyline has been handed over at a new heading; from then on a
-        chain of references has no better anchor, and FUS_CHAIN_TAU applies
-        (mixed_test01, a hovering rig that yaws: fusion 0.0240 → 0.0065 rad with 20 s).
-        A few seconds, not tens: in the hovering rig the IMU's error is mostly gusts
-        (mixed_test03: 9-11 mrad raw, 4 mrad after a 2 s average, 1.5-3 mrad after 10 s),
-        while a chain's error wanders as fast (13-17 mrad below 0.1 Hz), so a 4 s
-        crossover takes the best of each (replays that redo the hand-overs: mixed_test02
-        6.4 → 5.8, mixed_test03 12.9 → 6.3 mrad against 20 s)."""
+        chain of references has no better anchor, and FUS_CHAIN_TAU applies. Its default
+        is a few seconds, not tens: in a hovering rig the IMU's error is mostly gusts,
+        which a few seconds of averaging remove, while a chain's error wanders below
+        0.1 Hz, so a crossover of a few seconds takes the better of each (the figures
+        behind the default: docs/results/vision.md)."""
         if self.aided:
             tau = self.params.ref_tau
         else:

@@ -13,8 +13,6 @@ result is released after a declared latency (docs/architecture.md, "The tick").
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from firmware_app.params import Param, ParamGroup
+from skyline_common.manifest import ManifestError, read_manifest
 
 MODEL_DIR = Path(__file__).resolve().parents[1] / "models"
 DEFAULT_MODEL = MODEL_DIR / "skyseg_fp16.onnx"
@@ -85,27 +84,16 @@ class SkyMask:
     reason: str = ""
 
 
+MANIFEST_KEYS = ("input_name", "output_name", "input_size", "mean", "std", "color")
+
+
 def load_manifest(model_path: str | Path) -> dict:
-    p = Path(model_path)
-    mp = p.with_suffix(".json")
-    if not p.exists():
-        raise SegmenterError(f"segmenter model not found: {p}")
-    if not mp.exists():
-        raise SegmenterError(f"segmenter manifest not found: {mp}")
+    """The segmenter's manifest, with the keys the firmware needs to run the model;
+    SegmenterError if it is missing, incomplete or does not match the model's bytes."""
     try:
-        manifest = json.loads(mp.read_text())
-    except json.JSONDecodeError as e:
-        raise SegmenterError(f"segmenter manifest {mp} is not valid JSON: {e}") from None
-    for key in ("sha256", "input_name", "output_name", "input_size", "mean", "std", "color"):
-        if key not in manifest:
-            raise SegmenterError(f"segmenter manifest {mp} lacks {key!r}")
-    digest = hashlib.sha256(p.read_bytes()).hexdigest()
-    if digest != manifest["sha256"]:
-        raise SegmenterError(
-            f"segmenter model {p.name} does not match its manifest "
-            f"(sha256 {digest[:12]}… != {manifest['sha256'][:12]}…): refusing to run it"
-        )
-    return manifest
+        return read_manifest(model_path, MANIFEST_KEYS, what="segmenter model")
+    except ManifestError as e:
+        raise SegmenterError(str(e)) from None
 
 
 def choose_providers(available: list[str], force: int = 0) -> list[str]:

@@ -4,17 +4,13 @@ Loaders check the sha256, so weights and manifest cannot drift apart silently.""
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
+from skyline_common.manifest import ManifestError, sha256_file
+from skyline_common.manifest import read_manifest as _read
 
-class ManifestError(ValueError):
-    pass
-
-
-def sha256_file(path: str | Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+__all__ = ["ManifestError", "add_metrics", "read_manifest", "sha256_file", "write_manifest"]
 
 
 def write_manifest(
@@ -36,20 +32,8 @@ def write_manifest(
 
 def read_manifest(weights: str | Path) -> dict:
     """The manifest of `weights`; ManifestError if it is missing, unreadable or its sha256
-    does not match the file."""
-    w = Path(weights)
-    mp = w.with_suffix(".json")
-    if not w.exists():
-        raise ManifestError(f"{w}: no such weights file")
-    if not mp.exists():
-        raise ManifestError(f"{w}: no manifest {mp.name} beside it")
-    try:
-        man = json.loads(mp.read_text())
-    except json.JSONDecodeError as e:
-        raise ManifestError(f"{mp}: not valid JSON ({e})") from None
-    if man.get("sha256") != sha256_file(w):
-        raise ManifestError(f"{w}: sha256 does not match its manifest {mp.name}")
-    return man
+    does not match the file (skyline_common.manifest)."""
+    return _read(weights, what="weights")
 
 
 def add_metrics(weights: str | Path, metrics: dict) -> Path:

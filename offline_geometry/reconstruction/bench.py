@@ -43,61 +43,20 @@ from pathlib import Path
 import numpy as np
 
 from offline_geometry.common.io import read_obj, read_rgbd, scale_intrinsics
-from offline_geometry.common.metrics import sample_surface, surface_metrics
 from offline_geometry.common.timing import perf_ns
-from offline_geometry.pipeline import add_sdf_loss_argument, list_frames, peak_rss_mb
+from offline_geometry.pipeline import list_frames, peak_rss_mb
+from offline_geometry.reconstruction.open3d_peers import (
+    open3d_poisson,
+    open3d_trajectory,
+    open3d_tsdf,
+)
 from offline_geometry.reconstruction.render import render_depth, sphere_poses
-from offline_geometry.reconstruction.scores import mesh_scores, withheld_depth
-from offline_geometry.reconstruction.tsdf import Mesh, TSDFVolume, frustum_bounds, write_mesh
+from offline_geometry.reconstruction.scores import mesh_scores, sampling_floor, withheld_depth
+from offline_geometry.reconstruction.sdf_frames import add_sdf_loss_argument
+from offline_geometry.reconstruction.tsdf import TSDFVolume, frustum_bounds, write_mesh
 
 REPO = Path(__file__).resolve().parents[2]
 SHARED = REPO.parent / "shared" / "data"
-
-
-def sampling_floor(gt_v, gt_f, n: int = 200_000) -> float:
-    """The Chamfer a perfect mesh scores: two independent n-sample sets of the ground truth
-    against each other (the nearest-sample distance never reaches 0; ≈ 0.27 mm on the
-    bunny at 200k samples). Read every Chamfer here against it."""
-    rng = np.random.default_rng(1)
-    p, _ = sample_surface(gt_v, gt_f, n, rng)
-    g, _ = sample_surface(gt_v, gt_f, n, rng)
-    return float(surface_metrics(p, g, 1.0)["chamfer"])
-
-
-def open3d_tsdf(depths, poses, K, voxel: float, trunc: float, hw) -> Mesh | None:
-    try:
-        import open3d as o3d
-        import open3d.core as o3c
-    except ImportError:
-        return None
-    h, w = hw
-    vbg = o3d.t.geometry.VoxelBlockGrid(
-        attr_names=("tsdf", "weight", "color"),
-        attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
-        attr_channels=((1), (1), (3)),
-        voxel_size=voxel,
-        block_resolution=16,
-        block_count=100_000,
-    )
-    # Open3D's integration reads the pixel floor(u) (a cast), ours and OpenCV's convention the
-    # nearest, rint(u): half a pixel apart. The peer gets cx, cy + ½ so that both read the
-    # same pixel (without it the exact rendered bunny costs it ~0.2 mm of Chamfer).
-    Kp = np.array(K, dtype=np.float64)
-    Kp[0, 2] += 0.5
-    Kp[1, 2] += 0.5
-    intr = o3c.Tensor(Kp, o3c.Dtype.Float64)
-    mult = trunc / voxel  # Open3D takes the truncation in voxels
-    grey = o3d.t.geometry.Image(o3c.Tensor(np.full((h, w, 3), 0.5, np.float32)))
-    for d, T in zip(depths, poses):
-        ext = o3c.Tensor(np.linalg.inv(T), o3c.Dtype.Float64)
-        dimg = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d, dtype=np.float32)))
-        dmax = float(d.max()) + trunc
-        coords = vbg.compute_unique_block_coordinates(dimg, intr, ext, 1.0, dmax, mult)
-        vbg.integrate(coords, dimg, grey, intr, intr, ext, 1.0, dmax, mult)
-    m = vbg.extract_triangle_mesh().to_legacy()
-    if len(m.triangles) == 0:
-        return None
-    return Mesh(np.asarray(m.vertices), np.asarray(m.triangles))
 
 
 def bunny_views(
@@ -150,7 +109,7 @@ def learned_views(
     """The triplane SDF on colour renders of the bunny (procedural texture), with and
     without the wavelet prior's planes (the depth of the same views feeds the prior and,
     with `sdf_loss` "depth", the loss, with the empty background as free space)."""
-    from offline_geometry.pipeline import sdf_loss_overrides
+    from offline_geometry.reconstruction.sdf_frames import sdf_loss_overrides
     from offline_geometry.reconstruction.triplane_sdf import (
         SceneBox,
         TriplaneSDFConfig,
@@ -179,23 +138,6 @@ def learned_views(
         )
         res[key] = m
     return res
-
-
-def open3d_poisson(cloud, depth: int = 8) -> Mesh | None:
-    """The peer of the point path: Open3D's screened Poisson reconstruction of the same
-    oriented points, trimmed at the 5 % lowest-density vertices (its tutorial's recipe)."""
-    try:
-        import open3d as o3d
-    except ImportError:
-        return None
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points))
-    pc.normals = o3d.utility.Vector3dVector(cloud.normals)
-    m, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pc, depth=depth)
-    dens = np.asarray(dens)
-    m.remove_vertices_by_mask(dens < np.quantile(dens, 0.05))
-    if len(m.triangles) == 0:
-        return None
-    return Mesh(np.asarray(m.vertices), np.asarray(m.triangles))
 
 
 def bunny_points(out: Path, iters: int = 1500) -> dict:
@@ -354,7 +296,7 @@ def seven_scenes_learned(
     resolution (160×120; `pipeline.sdf_mesh`: started inside out, a room seen from within),
     its mesh scored like the TSDF's: depth rendered at the 20 withheld poses (full
     resolution) against the real depth."""
-    from offline_geometry.pipeline import sdf_loss_overrides, sdf_mesh
+    from offline_geometry.reconstruction.sdf_frames import sdf_loss_overrides, sdf_mesh
 
     H, W = fuse[0].depth_m.shape
     res = {}
@@ -409,41 +351,6 @@ def seven_scenes_pipeline(root: Path, out: Path) -> dict:
             "time_s": (perf_ns() - t0) * 1e-9,
         }
     return res
-
-
-def open3d_trajectory(frames, cfg) -> list[np.ndarray] | None:
-    """Open3D's pairwise point-to-plane ICP chained frame to frame (its multiway-registration
-    tutorial's odometry), coarse to fine on the same voxel schedule and the same points."""
-    try:
-        import open3d as o3d
-    except ImportError:
-        return None
-    from offline_geometry.pipeline import frame_points
-
-    reg = o3d.pipelines.registration
-
-    def cloud(f, v):
-        pc = o3d.geometry.PointCloud(
-            o3d.utility.Vector3dVector(frame_points(f, v, cfg.max_depth_m))
-        )
-        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * v, max_nn=30))
-        pc.orient_normals_towards_camera_location(np.zeros(3))
-        return pc
-
-    poses, vel = [np.eye(4)], np.eye(4)
-    prev = {v: cloud(frames[0], v) for v in cfg.icp_voxels_m}
-    for f in frames[1:]:
-        cur = {v: cloud(f, v) for v in cfg.icp_voxels_m}
-        rel = vel
-        for v, md in zip(cfg.icp_voxels_m, cfg.icp_max_dist_m):
-            r = reg.registration_icp(
-                cur[v], prev[v], md, rel, reg.TransformationEstimationPointToPlane(),
-                reg.ICPConvergenceCriteria(max_iteration=cfg.icp_iters),
-            )  # fmt: skip
-            rel = np.asarray(r.transformation)
-        poses.append(poses[-1] @ rel)
-        vel, prev = rel, cur
-    return poses
 
 
 def _mesh_line(head: str, ours: dict, peer_name: str, peer: dict | None) -> str:

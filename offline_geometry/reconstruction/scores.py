@@ -37,3 +37,13 @@ def withheld_depth(mesh: Mesh, frames, K, hw) -> dict:
         "depth_err_median_m": float(np.median(e)) if len(e) else float("nan"),
         "depth_coverage": n_both / max(n_real, 1),
     }
+
+
+def sampling_floor(gt_v, gt_f, n: int = 200_000) -> float:
+    """The Chamfer a perfect mesh scores: two independent n-sample sets of the ground truth
+    against each other (the nearest-sample distance never reaches 0; ≈ 0.27 mm on the
+    bunny at 200k samples). Read every Chamfer here against it."""
+    rng = np.random.default_rng(1)
+    p, _ = sample_surface(gt_v, gt_f, n, rng)
+    g, _ = sample_surface(gt_v, gt_f, n, rng)
+    return float(surface_metrics(p, g, 1.0)["chamfer"])

@@ -493,4 +493,4 @@ def test_cli_hands_benchmark_options_to_the_benchmark(tmp_path, capsys):
 
     rc = main(["bench-focal", "--weights", str(tmp_path / "none.pt"), "--out", str(tmp_path)])
     assert rc == 2
-    assert "no such weights file" in capsys.readouterr().err
+    assert "weights not found" in capsys.readouterr().err

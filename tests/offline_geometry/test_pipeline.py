@@ -93,7 +93,7 @@ def test_the_sdf_starts_with_every_camera_in_free_space():
     7-Scenes', up to 1.3 half-sizes from its centre); the inside-out start sphere is
     centred on them and holds each with a margin (f > 0). An object seen from around it:
     the usual sphere at the box's centre."""
-    from offline_geometry.pipeline import start_sphere
+    from offline_geometry.reconstruction.sdf_frames import start_sphere
     from offline_geometry.reconstruction.triplane_sdf import SceneBox
 
     box = SceneBox(np.zeros(3), 2.0)

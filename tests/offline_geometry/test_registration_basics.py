@@ -248,7 +248,7 @@ def test_register_cli_icp_and_bad_inputs(tmp_path):
         assert p.returncode == 2 and msg in p.stderr and "Traceback" not in p.stderr
     s_t = (str(tmp_path / "s.npy"), str(tmp_path / "t.npy"))
     p = _cli("register", *s_t, "--method", "surfel", "--weights", str(tmp_path / "none.pt"))
-    assert p.returncode == 2 and "no such weights file" in p.stderr
+    assert p.returncode == 2 and "weights not found" in p.stderr
     p = _cli("register", *s_t, "--method", "surfel+icp", "--init", str(tmp_path / "x.txt"))
     assert p.returncode == 2 and "--init applies to --method icp only" in p.stderr
 

@@ -10,9 +10,18 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-PACKAGES = ("skyline_gimbal", "firmware_app", "sim", "tools", "offline_geometry", "bench")
+PACKAGES = (
+    "skyline_gimbal",
+    "skyline_common",
+    "firmware_app",
+    "sim",
+    "tools",
+    "offline_geometry",
+    "bench",
+)
 # (importer's top package, imported top packages it must never reach)
 LAYER_RULES = (
+    ("skyline_common", PACKAGES),
     ("firmware_app", ("sim", "tools", "offline_geometry", "bench", "skyline_gimbal")),
     ("offline_geometry", ("firmware_app", "sim", "tools", "bench", "skyline_gimbal")),
     ("sim", ("tools", "offline_geometry", "bench", "skyline_gimbal")),

@@ -5,7 +5,6 @@ synthetic images, and write the model and its manifest. The export fails if pari
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -13,6 +12,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from skyline_common.manifest import sha256_file
 from tools.train_seg.config import TrainConfig
 from tools.train_seg.model import ExportError, SkySegNet
 
@@ -21,10 +21,6 @@ INPUT_NAME, OUTPUT_NAME = "image", "sky_logit"
 PARITY_MIN_IOU = 0.995
 PARITY_IMAGES = 200  # held-out synthetic images the parity check needs (issue 4)
 PARITY_TOPUP_SEED = 424_242  # renders that top up a run whose validation set is smaller
-
-
-def sha256_of(path: str | Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def export_fp16(model: SkySegNet, hw: tuple[int, int], out_path: Path, opset: int = 17) -> None:
@@ -83,7 +79,7 @@ def parity(model: SkySegNet, onnx_path: Path, x_uint8: np.ndarray, cfg: TrainCon
 
 def write_manifest(onnx_path: Path, cfg: TrainConfig, extra: dict[str, Any]) -> Path:
     manifest = {
-        "sha256": sha256_of(onnx_path),
+        "sha256": sha256_file(onnx_path),
         "file": onnx_path.name,
         "input_name": INPUT_NAME,
         "output_name": OUTPUT_NAME,
@@ -186,7 +182,7 @@ def add_metrics(onnx_path: str | Path, metrics: dict[str, Any]) -> Path:
     p = Path(onnx_path)
     mp = p.with_suffix(".json")
     man = json.loads(mp.read_text())
-    if man["sha256"] != sha256_of(p):
+    if man["sha256"] != sha256_file(p):
         raise ExportError(f"{p} does not match its manifest; re-export it")
     man.setdefault("metrics", {}).update(metrics)
     mp.write_text(json.dumps(man, indent=2) + "\n")
