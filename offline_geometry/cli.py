@@ -173,7 +173,7 @@ def cmd_focal_depth(a: argparse.Namespace) -> int:
     try:
         model = None
         if a.method == "former" and a.weights:
-            from offline_geometry.focal_depth.train import load_model
+            from offline_geometry.focal_depth.config import load_model
 
             model = load_model(a.weights)
         r = stack_depth(a.stack_dir, a.focus_distances, a.method, model, a.work_px, a.align)

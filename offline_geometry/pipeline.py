@@ -168,8 +168,8 @@ def read_frames(prefixes, cfg: PipelineConfig, progress: bool):
         raise ValueError(f"focal_method must be former or classical, not {cfg.focal_method!r}")
     model = None
     if cfg.focal_method == "former" and any(is_focal(p) for p in prefixes):
+        from offline_geometry.focal_depth.config import load_model
         from offline_geometry.focal_depth.model import SHIPPED
-        from offline_geometry.focal_depth.train import load_model
 
         model = load_model(cfg.focal_weights or SHIPPED)
     frames, focal = [], {}

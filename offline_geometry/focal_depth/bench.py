@@ -175,7 +175,7 @@ def speed(model, window: int, runs: int = 5) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from offline_geometry.focal_depth.train import load_model
+    from offline_geometry.focal_depth.config import load_model
 
     ap = argparse.ArgumentParser(prog="python -m offline_geometry bench-focal")
     ap.add_argument("--weights", default=str(SHIPPED))

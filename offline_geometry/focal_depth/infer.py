@@ -242,8 +242,8 @@ def stack_depth(
         raise ValueError(f"method must be former or classical, not {method!r}")
     composite = None
     if method == "former" and model is None:
+        from offline_geometry.focal_depth.config import load_model
         from offline_geometry.focal_depth.model import SHIPPED
-        from offline_geometry.focal_depth.train import load_model
 
         model = load_model(SHIPPED)
     t0 = perf_ns()

@@ -22,7 +22,7 @@ from __future__ import annotations
 import json
 import math
 import sys
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -31,44 +31,11 @@ from torch.nn import functional as F
 
 from offline_geometry.common.timing import perf_ns
 from offline_geometry.common.training import pick_device, resume_checkpoint, save_checkpoint
-from offline_geometry.focal_depth.data import DEFAULT_ROOT, StackSpec, training_bank
-from offline_geometry.focal_depth.model import FocalModelConfig, FocDepthFormer
+from offline_geometry.focal_depth.config import FocalTrainConfig, float_state
+from offline_geometry.focal_depth.data import training_bank
+from offline_geometry.focal_depth.model import FocDepthFormer
 
 LAPLACE = torch.tensor([[0.0, 1.0, 0.0], [1.0, -4.0, 1.0], [0.0, 1.0, 0.0]]).view(1, 1, 3, 3)
-
-
-@dataclass
-class FocalTrainConfig:
-    data_root: str = str(DEFAULT_ROOT)
-    cache_dir: str = "runs/focal_cache"
-    stack: dict = field(default_factory=dict)  # StackSpec overrides
-    model: dict = field(default_factory=dict)  # FocalModelConfig overrides
-    variants_per_frame: int = 3
-    n_procedural: int = 300
-    crop: tuple[int, int] = (128, 128)
-    batch: int = 4
-    lr: float = 3e-4
-    weight_decay: float = 1e-4
-    steps: int = 3000
-    minutes: float = 0.0  # stop after this long (0: steps only)
-    alpha: float = 0.2
-    sharpness: str = "abs"  # abs | signed | none
-    seed: int = 0
-    ckpt_every: int = 100
-    device: str = "auto"
-    num_threads: int = 0
-    init_weights: str = ""  # start from these weights (a .pt state dict; FP16 ones are cast)
-
-    def __post_init__(self) -> None:
-        if self.sharpness not in ("abs", "signed", "none"):
-            raise ValueError(f"sharpness must be abs, signed or none, not {self.sharpness!r}")
-        self.crop = tuple(int(v) for v in self.crop)
-
-    def stack_spec(self) -> StackSpec:
-        return StackSpec(**self.stack)
-
-    def model_config(self) -> FocalModelConfig:
-        return FocalModelConfig(**{"img_hw": self.crop, **self.model})
 
 
 def _masked_var(x: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
@@ -133,7 +100,7 @@ def train(cfg: FocalTrainConfig, out: Path, resume: bool = True, progress: bool 
     )  # fmt: skip
     model = FocDepthFormer(cfg.model_config()).to(dev)
     if cfg.init_weights:
-        model.load_state_dict(_float_state(torch.load(cfg.init_weights, map_location=dev)))
+        model.load_state_dict(float_state(torch.load(cfg.init_weights, map_location=dev)))
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     ck = out / "ckpt_last.pt"
     step, history = resume_checkpoint(ck, model, opt, rng, dev) if resume else (0, [])
@@ -185,23 +152,6 @@ def train(cfg: FocalTrainConfig, out: Path, resume: bool = True, progress: bool 
         summary,
     )
     return summary
-
-
-def _float_state(sd: dict) -> dict:
-    return {k: v.float() if v.is_floating_point() else v for k, v in sd.items()}
-
-
-def load_model(weights: str | Path, map_location: str = "cpu") -> FocDepthFormer:
-    """A trained model from its weights and the manifest beside them (sha256 checked);
-    FP16-stored weights are cast back to FP32."""
-    from offline_geometry.common.manifest import read_manifest
-
-    man = read_manifest(weights)
-    cfg = FocalTrainConfig(**man["config"])
-    model = FocDepthFormer(cfg.model_config())
-    sd = torch.load(weights, map_location=map_location)
-    model.load_state_dict(_float_state(sd))
-    return model.eval()
 
 
 def ship_weights(run_dir: str | Path, out: str | Path, metrics: dict | None = None) -> Path:

@@ -15,6 +15,7 @@ import torch
 from offline_geometry.common.metrics import depth_metrics, spearman
 from offline_geometry.focal_depth import synth
 from offline_geometry.focal_depth.classical import check_stack, depth_from_focus
+from offline_geometry.focal_depth.config import load_model
 from offline_geometry.focal_depth.model import FocalModelConfig, FocDepthFormer, StackLSTM
 from offline_geometry.focal_depth.train import focal_loss
 
@@ -211,10 +212,10 @@ def test_tiny_training_lowers_the_loss(tmp_path, monkeypatch):
     checkpoint and manifest are written and the manifest's sha256 is checked on load."""
     from offline_geometry.common.manifest import ManifestError
     from offline_geometry.focal_depth import train as T
-    from offline_geometry.focal_depth.data import make_stack
+    from offline_geometry.focal_depth.data import StackSpec, make_stack
 
     rng = np.random.default_rng(0)
-    spec = T.StackSpec(n_slices=4)
+    spec = StackSpec(n_slices=4)
     stacks = []
     for _ in range(3):
         img, d = synth.procedural_scene(rng, (48, 48))
@@ -234,7 +235,7 @@ def test_tiny_training_lowers_the_loss(tmp_path, monkeypatch):
     hist = torch.load(tmp_path / "ckpt_last.pt", weights_only=False)["history"]
     assert np.mean(hist[-10:]) < np.mean(hist[:10])
     assert s["steps"] == 40 and (tmp_path / "config.json").exists()
-    m = T.load_model(tmp_path / "final.pt")
+    m = load_model(tmp_path / "final.pt")
     assert isinstance(m, FocDepthFormer)
     # a run started from shipped (FP16-stored) weights begins where they left off
     shipped = tmp_path / "ship" / "w.pt"
@@ -246,7 +247,7 @@ def test_tiny_training_lowers_the_loss(tmp_path, monkeypatch):
     assert all(torch.equal(a[k].float(), b[k]) for k in a if a[k].is_floating_point())
     (tmp_path / "final.pt").write_bytes((tmp_path / "final.pt").read_bytes() + b"x")
     with pytest.raises(ManifestError, match="sha256"):
-        T.load_model(tmp_path / "final.pt")
+        load_model(tmp_path / "final.pt")
 
 
 def test_nan_depth_in_training_data_is_masked_not_learnt():
