@@ -132,7 +132,8 @@ class GimbalApp:
         """A status event: kept for the MAVLink endpoint and written to the log."""
         self.status.events.append(StatusEvent(self._tick_t_ns, kind, severity, text, origin))
         if self.log is not None:
-            rec = {"t_ns": self._tick_t_ns, "text": text}
+            rec = {"t_ns": self._tick_t_ns, "text": text, "severity": severity.name.lower()}
+            rec["kind"] = kind
             self.log.write_json("/status/text", "StatusText", rec, self._tick_t_ns)
 
     def note(self, text: str, severity: Severity = Severity.INFO, kind: str = "system") -> None:
