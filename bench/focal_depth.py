@@ -1,4 +1,4 @@
-"""Depth from a focal stack (issue 9): the shipped FocDepthFormer against its peer, the
+"""Depth from a focal stack: the shipped FocDepthFormer against its peer, the
 classical modified-Laplacian depth from focus, on held-out 7-Scenes stacks (any length),
 the ablations, the real stacks and the speed. Prints the numbers and the ratios; the
 full JSON goes to runs/bench_focal/bench_focal.json."""

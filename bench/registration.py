@@ -1,4 +1,4 @@
-"""Point-cloud registration (issue 8): the shipped surfel model, alone and with its ICP
+"""Point-cloud registration: the shipped surfel model, alone and with its ICP
 check, against its peer, Open3D's FPFH + RANSAC + ICP, and ICP from identity, on the
 held-out 7-Scenes pairs, the robustness and sparse-input tables, 3DMatch redkitchen 0↔4
 and the bunny scans. Prints a summary with the ratios to Open3D; the full JSON goes to

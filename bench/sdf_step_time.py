@@ -1,4 +1,4 @@
-"""The triplane SDF's per-scene fit (issue 10), seconds a step on this machine: the CPU-sized
+"""The triplane SDF's per-scene fit, seconds a step on this machine: the CPU-sized
 default against the thesis's scale (`triplane_sdf.THESIS_SCALE`: 1024 rays × 64 + 64
 samples, a 256-wide decoder), with the thesis's photometric + Eikonal loss, on rendered
 bunny views. It projects the thesis's 100 000 steps to hours a fit and prints the ratio to

@@ -1,6 +1,6 @@
 """IMU-only (Madgwick) RMSE on the 9 thesis sequences in `hold` mode, beside the thesis's
 Madgwick column (the thesis). The camera is off: only the IMU cue is scored here
-(issue 5 adds the vision cues and `python -m firmware_app protocol`)."""
+(`skyline-gimbal protocol` adds the vision cues)."""
 
 from __future__ import annotations
 

@@ -1,1 +1,1 @@
-"""Offline 3D geometry (issues 8-10): registration, focal-stack depth, SDF reconstruction."""
+"""Offline 3D geometry: registration, focal-stack depth, SDF reconstruction."""

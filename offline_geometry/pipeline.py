@@ -1,4 +1,4 @@
-"""The end-to-end reconstruction pipeline (issue 10; thesis Chapter 1).
+"""The end-to-end reconstruction pipeline (thesis Chapter 1).
 
 `python -m offline_geometry pipeline INPUT_DIR --out OUT_DIR [--poses files|estimate]`
 
@@ -20,7 +20,7 @@ RGB-D frames in the 7-Scenes layout go in (`frame-NNNNNN.color.jpg|png`, `.depth
    frames' median depth error, mesh metrics when a ground-truth mesh is given, and the time
    and peak memory of each stage.
 
-Focal-stack frames (issue 9) go in the same way: `frame-NNNNNN.stack/` holds the slices
+Focal-stack frames go in the same way: `frame-NNNNNN.stack/` holds the slices
 (image files in focus order, sorted by name) and `focus_distances.txt` (one distance in metres
 per line, in the same order), beside the frame's optional `.pose.txt` and `.color.*` and the
 folder's `camera-intrinsics.txt` (at the slices' resolution). Their depth comes from

@@ -45,7 +45,7 @@ THESIS = {
     "mixed_test03": {"imu": 0.491, "skyline": 0.0742, "ground": None, "fusion": 0.0617},
 }
 CUES = ("imu", "skyline", "ground", "fusion")
-TURNING_TARGET_RAD = 0.0052  # issue 5: camera level error RMS with fusion ≤ 0.3°
+TURNING_TARGET_RAD = 0.0052  # goal: camera level error RMS with fusion ≤ 0.3°
 
 
 def mean_rmse(cue: dict | None) -> float | None:

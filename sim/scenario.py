@@ -12,7 +12,7 @@
     [control]  mode = "stabilize" | "hold" | "neutral", roll_deg, pitch_deg (setpoint)
     [camera]   enabled, width, height, rate_hz, fovy_deg, exposure_s
     [sensors]  emulator overrides (see sim/devices/*: noise scales, offsets)
-    [[faults]] t_s, kind, duration_s (kinds: issue 7)
+    [[faults]] t_s, kind, duration_s (kinds: sim/faults.py)
 Unknown sections or keys are errors, with the file name in the message.
 """
 

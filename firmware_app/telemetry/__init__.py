@@ -1,1 +1,1 @@
-"""MAVLink telemetry (issue 6). NED/FRD conversions live here and only here."""
+"""MAVLink telemetry. NED/FRD conversions live here and only here."""

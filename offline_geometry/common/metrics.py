@@ -1,6 +1,6 @@
 """Evaluation metrics shared by the offline_geometry benchmarks.
 
-Depth maps (issue 9) follow the DDFF-12 evaluation (Hazirbas et al. 2018, its `eval`
+Depth maps follow the DDFF-12 evaluation (Hazirbas et al. 2018, its `eval`
 code): RMSE, logRMSE, absRel, sqrRel, Bump and the δ accuracies, all over the valid
 ground-truth pixels only. Every number here is computed on whatever the caller passes; the
 focal-stack benchmark passes **metric depth in metres** (not disparity), and says so.
@@ -84,7 +84,7 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
     return float(spearmanr(a, b).statistic)
 
 
-# ---- surfaces (issue 10): DTU-style Chamfer, Tanks-and-Temples F1, normal consistency ----
+# ---- surfaces: DTU-style Chamfer, Tanks-and-Temples F1, normal consistency ----
 
 
 def sample_surface(

@@ -1,7 +1,7 @@
 """Focal stacks to train and test FocDepthFormer with.
 
 - Real colour and depth: `../shared/data/rgbd_7scenes`, frames 0–149 for training and
-  150–199 held out (issue 9's split), resized to 192×144 (the lens is scaled with them).
+  150–199 held out, resized to 192×144 (the lens is scaled with them).
   Kinect holes (depth 0) and NaN are filled for the synthesis only and are excluded from
   the loss and the metrics; a frame with under 20 % valid depth is refused with its name.
 - Procedural textured scenes (planes and spheres, `synth.procedural_scene`), training only.

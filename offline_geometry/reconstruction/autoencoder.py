@@ -1,4 +1,4 @@
-"""The wavelet prior of issue 10: a LiteVAE-like autoencoder of wavelet-transformed depth
+"""The wavelet prior of the reconstruction: a LiteVAE-like autoencoder of wavelet-transformed depth
 (thesis Ch. 6, the thesis), pre-trained offline and then frozen.
 
 - Input: a depth map normalised by its largest valid value (so the prior is scale-free),

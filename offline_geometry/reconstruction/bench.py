@@ -20,7 +20,7 @@
   SDF with NeuS rendering, with the wavelet prior's planes (`wavelet_sdf`) and without
   (`sdf`), scored like the TSDF mesh.
 
-- real 7-Scenes as focal stacks (`7scenes_focal`): frames 150-199 as issue 9's synthetic
+- real 7-Scenes as focal stacks (`7scenes_focal`): frames 150-199 as the focal benchmark's synthetic
   stacks through the pipeline, depth from FocDepthFormer and from the classical method,
   fused, the withheld frames' real depth scoring the meshes (`seven_scenes_focal`).
 
@@ -227,8 +227,8 @@ def seven_scenes(
 
 
 def seven_scenes_focal(out: Path, frames=range(150, 200), holdout_every: int = 10) -> dict:
-    """The pipeline on focal-stack frames: 7-Scenes frames 150-199 (issue 9's held-out
-    frames, never trained on) at 192×144, each turned into issue 9's synthetic 10-slice
+    """The pipeline on focal-stack frames: 7-Scenes frames 150-199 (the focal benchmark's held-out
+    frames, never trained on) at 192×144, each turned into the focal benchmark's synthetic 10-slice
     stack and written in the pipeline's layout (stack + focus distances + the files' pose,
     the real Kinect depth beside it only as the reference). Depth from FocDepthFormer and
     from the classical method, TSDF-fused at the files' poses with every tenth frame
@@ -265,7 +265,7 @@ def seven_scenes_focal(out: Path, frames=range(150, 200), holdout_every: int = 1
         "frames": len(stacks),
         "holdout_every": holdout_every,
         "resolution": f"{FD.FRAME_HW[1]}x{FD.FRAME_HW[0]}",
-        "stacks": "issue 9's held-out synthesis: 10 slices, 0.7-3.5 m, f/1.4",
+        "stacks": "the focal benchmark's held-out synthesis: 10 slices, 0.7-3.5 m, f/1.4",
         "synth_s": (perf_ns() - t0) * 1e-9,
     }
     runs = (

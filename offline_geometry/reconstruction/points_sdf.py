@@ -1,5 +1,5 @@
-"""The point-cloud path of issue 10: oriented points in, a signed distance learnt by direct
-implicit fitting, a mesh out.
+"""The point-cloud path of the reconstruction: oriented points in, a signed distance learnt
+by direct implicit fitting, a mesh out.
 
 The thesis's shape experiments supervise an occupancy/SDF network with ground-truth signed
 distances (occupancy BCE + L1 SDF). A raw scan has no ground-truth SDF, so this path fits

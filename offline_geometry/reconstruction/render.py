@@ -1,6 +1,6 @@
 """Depth rendering of a triangle mesh with a z-buffer (numpy, vectorised over triangles).
 
-Used to compare a reconstructed mesh with real depth at withheld poses (issue 10). Each
+Used to compare a reconstructed mesh with real depth at withheld poses. Each
 triangle is projected with the pinhole intrinsics; every pixel centre in its bounding box is
 tested with barycentric coordinates and the interpolated camera depth is kept when nearer
 (`np.minimum.at`). Triangles whose box exceeds `tile` pixels on a side are split into tiles,

@@ -1,4 +1,4 @@
-"""Wavelet-conditioned triplane SDF with NeuS volume rendering (thesis Ch. 6, issue 10).
+"""Wavelet-conditioned triplane SDF with NeuS volume rendering (thesis Ch. 6).
 
 Model (the thesis):
 - learnable triplanes F_xy, F_xz, F_yz, 3 × C × R × R (C = 16, R = 64 by default);
@@ -31,7 +31,7 @@ views' depth), and, for rendered views with an empty background, zero opacity wh
 depth is 0. An L1 on the rendered depth is available (`lam_depth`) but off in the preset:
 it biases the surface (see DEPTH_SUPERVISED).
 The photometric-only fit needs two orders of magnitude more steps than this CPU gives
-(README, issue 10); with depth the surface is where the data put it within a few
+(docs/results/reconstruction.md); with depth the surface is where the data put it within a few
 hundred steps. Both losses stay available (all depth weights 0: the thesis's).
 
 Plane sampling is our own bilinear gather (not grid_sample) because the Eikonal term needs
@@ -102,7 +102,7 @@ THESIS_SCALE = dict(rays=1024, n_samples=64, n_importance=64, iters=100_000, hid
 # The rendered-depth L1 (lam_depth) is left out: NeuS's expected depth is biased at finite
 # sharpness and pulled the bunny's surface ~0.5 mm off (1000 steps: Chamfer 0.81 mm with
 # lam_depth 0.5, 0.32 mm with the free-space term instead; 7-Scenes withheld depth 1.00 cm
-# with it, 1.07 cm without; README, issue 10).
+# with it, 1.07 cm without; docs/results/reconstruction.md).
 DEPTH_SUPERVISED = dict(lam_surface=1.0, lam_free=10.0)
 
 

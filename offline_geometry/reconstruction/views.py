@@ -1,4 +1,4 @@
-"""Rendered views of the bunny for the learned reconstruction (issue 10): colour (a
+"""Rendered views of the bunny for the learned reconstruction: colour (a
 procedural per-vertex texture), depth and poses from our z-buffer rasteriser
 (`render.render_depth_color`), on a Fibonacci sphere of cameras around the mesh."""
 

@@ -1,4 +1,4 @@
-"""Haar wavelet transform of depth maps, written in torch (issue 10's wavelet prior).
+"""Haar wavelet transform of depth maps, written in torch (the wavelet prior).
 
 One level of the orthonormal 2-D Haar transform maps each 2×2 block [[a, b], [c, d]] of a
 (B, C, H, W) tensor to four sub-bands at half resolution:

@@ -1,1 +1,1 @@
-"""Point-cloud registration (thesis Chapter 4; issue 8)."""
+"""Point-cloud registration (thesis Chapter 4)."""

@@ -1,4 +1,4 @@
-"""Training and held-out pairs from the real 7-Scenes RGB-D frames (issue 8's split:
+"""Training and held-out pairs from the real 7-Scenes RGB-D frames (the registration split:
 frames 0–139 train, 140–199 held out; never mixed).
 
 Each frame becomes N surfels in its camera frame (cached as .npz beside nothing in the

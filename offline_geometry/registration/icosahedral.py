@@ -1,5 +1,5 @@
 """The icosahedral rotation group I (60 rotations) and its action on the 12 vertices: the
-discretisation of SO(3) and S² that the E2PN-style encoder works on (issue 8).
+discretisation of SO(3) and S² that the E2PN-style encoder works on.
 
 The group is generated, not tabulated: the closure of a 72° turn about a vertex axis and a
 120° turn about a face centre. `VERTEX_PERM[g, i]` is the vertex that rotation g takes

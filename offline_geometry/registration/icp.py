@@ -1,5 +1,5 @@
 """Point-to-plane ICP (numpy + scipy cKDTree), the refinement after the learned estimate
-and the "ICP from identity" baseline of issue 8.
+and the "ICP from identity" baseline.
 
 Each iteration matches every source point to its nearest target point within
 `max_dist`, and solves the linearised point-to-plane problem

@@ -1,4 +1,4 @@
-"""Training pairs from procedural meshes (issue 8: "synthetic pairs from the real depth
+"""Training pairs from procedural meshes ("synthetic pairs from the real depth
 frames ... plus meshes"): objects, not rooms, so that the model also sees the kind of
 input the bunny scans are.
 

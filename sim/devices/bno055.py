@@ -55,7 +55,7 @@ class Bno055Emulator:
         self.regs = bytearray(0x80)
         self.t_ns = 0
         self._power_on(0)
-        # fault state (issue 7 fills in kinds)
+        # fault state
         self.silent = False
         self.stuck = False
         self.garbage = False

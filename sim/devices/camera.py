@@ -48,7 +48,7 @@ class CameraEmulator:
         self.gain = 1.0
         self._pending: tuple[int, np.ndarray] | None = None
         self.frames = 0
-        # fault state (issue 7)
+        # fault state
         self.blackout = False
         self.frozen = False
         self._last_img: np.ndarray | None = None

@@ -1,1 +1,1 @@
-"""Segmenter training and FP16 ONNX export (issue 4)."""
+"""Segmenter training and FP16 ONNX export."""

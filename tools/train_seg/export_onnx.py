@@ -19,7 +19,7 @@ from tools.train_seg.model import ExportError, SkySegNet
 MODELS = Path(__file__).resolve().parents[2] / "firmware_app" / "models"
 INPUT_NAME, OUTPUT_NAME = "image", "sky_logit"
 PARITY_MIN_IOU = 0.995
-PARITY_IMAGES = 200  # held-out synthetic images the parity check needs (issue 4)
+PARITY_IMAGES = 200  # held-out synthetic images the parity check needs
 PARITY_TOPUP_SEED = 424_242  # renders that top up a run whose validation set is smaller
 
 
