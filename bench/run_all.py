@@ -19,6 +19,7 @@ BENCHES = [
     "focal_depth.py",
     "registration.py",
     "sdf_step_time.py",
+    "campaign_scaling.py",
     f"soak.py --minutes {os.environ.get('SOAK_MINUTES') or 1}",
 ]
 

@@ -278,6 +278,7 @@ def main(argv: list[str] | None = None, parser: argparse.ArgumentParser | None =
     from firmware_app.params import ConfigError, ParamError
 
     a = (parser or build_parser()).parse_args(argv)
+    a.argv = list(sys.argv[1:] if argv is None else argv)  # the command line, as typed
     try:
         return a.func(a)
     except ConfigError as e:

@@ -207,6 +207,64 @@ def cmd_faults(a: argparse.Namespace) -> int:
     return 0 if all(r.passed for r in results) else 1
 
 
+def cmd_campaign(a: argparse.Namespace) -> int:
+    """A grid of runs on Ray; the table and the goals (docs/campaigns.md)."""
+    import datetime
+    import platform
+    import shutil
+
+    from sim.campaign.engine import run_campaign, stderr_progress
+    from sim.campaign.report import write_outputs
+    from sim.campaign.spec import CampaignError, load_campaign
+
+    out = Path(a.out)
+    saved = out / "campaign.toml"
+    if a.campaign is None:
+        if not (a.resume and saved.exists()):
+            raise CliError("name a CAMPAIGN file (or --resume a campaign in --out)", EXIT_CONFIG)
+        src = saved
+    else:
+        src = a.campaign
+    try:
+        camp = load_campaign(src)
+    except CampaignError as e:
+        raise CliError(str(e), EXIT_CONFIG) from None
+    if a.duration is not None:  # a quick look at a campaign: every run shorter
+        from sim.campaign.spec import RunSpec
+
+        for i, r in enumerate(camp.runs):
+            if r.fault_case is None:
+                d = json.loads(json.dumps(r.scenario_data))
+                d.setdefault("scenario", {})["duration_s"] = a.duration
+                camp.runs[i] = RunSpec(r.scenario, d, r.source, r.seed, r.variant, r.params)
+    out.mkdir(parents=True, exist_ok=True)
+    if Path(src).resolve() != saved.resolve():
+        shutil.copyfile(camp.source, saved)
+    headless_gl()
+    records = run_campaign(
+        camp,
+        out,
+        address=a.address,
+        num_cpus=a.cpus,
+        progress=None if a.quiet else stderr_progress(),
+        retry_failed=a.retry_failed,
+        keep_logs=a.keep_logs,
+    )
+    machine = f"{platform.machine()}, {os.cpu_count()} CPUs" + (
+        f", Ray cluster {a.address}" if a.address else ", local Ray cluster"
+    )
+    cmd = "skyline-gimbal " + " ".join(a.argv)
+    date = datetime.date.today().isoformat()
+    summary = write_outputs(camp, records, out, cmd, machine, date)
+    print((out / "campaign.md").read_text())
+    failed_runs = sum(not r.get("ok") for r in records)
+    failed_goals = sum(not g["passed"] for g in summary["goals"])
+    if failed_runs or failed_goals:
+        print(f"{failed_runs} run(s) failed, {failed_goals} goal(s) missed", file=sys.stderr)
+        return 1
+    return 0
+
+
 def add_commands(sub) -> None:
     e = sub.add_parser("evaluate", help="score a sim log against truth")
     e.add_argument("log")
@@ -229,6 +287,18 @@ def add_commands(sub) -> None:
     fa.add_argument("--only", nargs="+", help="run only these cases (e.g. imu_silent disk_full)")
     fa.add_argument("--json", help="write the results here as JSON")
     fa.set_defaults(func=cmd_faults)
+
+    ca = sub.add_parser("campaign", help="many seeded runs on Ray: medians, CIs, goals")
+    ca.add_argument("campaign", nargs="?", help="campaign TOML, or a name in sim/campaigns/")
+    ca.add_argument("--out", required=True, help="results, cache and plots go here")
+    ca.add_argument("--address", help="join a Ray cluster: auto or HOST:PORT (default: local)")
+    ca.add_argument("--cpus", type=int, help="local cluster: workers (default: one a core)")
+    ca.add_argument("--resume", action="store_true", help="go on with the campaign in --out")
+    ca.add_argument("--retry-failed", action="store_true", help="run failed runs again")
+    ca.add_argument("--keep-logs", action="store_true", help="local: keep each run's log")
+    ca.add_argument("--duration", type=float, help="every scenario run this long (a quick look)")
+    ca.add_argument("--quiet", action="store_true")
+    ca.set_defaults(func=cmd_campaign)
 
 
 def parser(prog: str = "skyline-gimbal") -> argparse.ArgumentParser:

@@ -89,6 +89,8 @@ def evaluate_log(path: str | Path) -> dict[str, Any]:
         out["estimation"][cue] = {
             "roll_rmse_rad": float(np.sqrt(np.mean(er**2))),
             "pitch_rmse_rad": float(np.sqrt(np.mean(ep**2))),
+            # the thesis's table: the average of the roll and pitch RMSE
+            "mean_rmse_rad": 0.5 * float(np.sqrt(np.mean(er**2)) + np.sqrt(np.mean(ep**2))),
             "failed": bool(frames_bad > 0.5 * max(len(t), 1)),
             "samples": len(t),
         }
@@ -100,10 +102,9 @@ def evaluate_log(path: str | Path) -> dict[str, Any]:
     settle = truth["t_ns"] >= truth["t_ns"][0] + 1e9  # skip the first second (start-up)
     if not settle.any():
         settle[:] = True
-    out["stabilization"] = {
-        "roll_rms_rad": float(np.sqrt(np.mean(_wrap(truth["cam_roll_rad"] - spr)[settle] ** 2))),
-        "pitch_rms_rad": float(np.sqrt(np.mean((truth["cam_pitch_rad"] - spp)[settle] ** 2))),
-    }
+    sr = float(np.sqrt(np.mean(_wrap(truth["cam_roll_rad"] - spr)[settle] ** 2)))
+    sp = float(np.sqrt(np.mean((truth["cam_pitch_rad"] - spp)[settle] ** 2)))
+    out["stabilization"] = {"roll_rms_rad": sr, "pitch_rms_rad": sp, "max_rms_rad": max(sr, sp)}
     stats = res.topic("/loop/stats")
     out["loop"] = {
         "ticks": int(stats[-1].data["ticks"]) if stats else len(loops),

@@ -41,8 +41,10 @@ from sim.fault_cases import (
     perf_s,
 )
 
+DEFAULT_SEED = 3
 
-def _scenario(case: FaultCase) -> Any:
+
+def _scenario(case: FaultCase, seed: int = DEFAULT_SEED) -> Any:
     from sim.scenario import parse_scenario
 
     faults = []
@@ -55,7 +57,7 @@ def _scenario(case: FaultCase) -> Any:
             "scenario": {
                 "name": f"fault_{case.name}",
                 "duration_s": T_FAULT + case.duration_s + case.after_s,
-                "seed": 3,
+                "seed": seed,
             },
             "motion": {
                 "profile": "sine",
@@ -101,7 +103,7 @@ class _Peer:
                     break
 
 
-def _run_hil(case: FaultCase, work: Path) -> CaseRun:
+def _run_hil(case: FaultCase, work: Path, seed: int = DEFAULT_SEED) -> CaseRun:
     from firmware_app.estimation import segmenter as seg_mod
     from sim.hil import run_scenario
 
@@ -152,7 +154,7 @@ def _run_hil(case: FaultCase, work: Path) -> CaseRun:
         seg_mod.DEFAULT_MODEL = work / "no_such_model.onnx"
     t0 = perf_s()
     try:
-        run_scenario(_scenario(case), log_path=log_path, on_tick=on_tick, mavlink=mavlink)
+        run_scenario(_scenario(case, seed), log_path=log_path, on_tick=on_tick, mavlink=mavlink)
     except Exception as e:  # a crash is a result here: record it, never hide it
         run.crashed = f"{type(e).__name__}: {e}"
     finally:
@@ -285,10 +287,12 @@ def _config_corrupt(case: FaultCase, work: Path) -> CaseResult:
     )
 
 
-def run_case(case: FaultCase, work: Path) -> CaseResult:
+def run_case(case: FaultCase, work: Path, seed: int = DEFAULT_SEED) -> CaseResult:
+    """One case at `seed` (the world's and the app's generators; the table's runs use
+    DEFAULT_SEED, a campaign many)."""
     if case.kind == "config_corrupt":
         return _config_corrupt(case, work)
-    return _score(_run_hil(case, work))
+    return _score(_run_hil(case, work, seed))
 
 
 def run_suite(

@@ -153,6 +153,12 @@ def _build(cls: type, data: dict[str, Any], where: str) -> Any:
 
 def load_scenario(path_or_name: str | Path) -> Scenario:
     """Load a scenario by path, or by name from sim/scenarios/."""
+    p, data = read_scenario_file(path_or_name)
+    return parse_scenario(data, str(p))
+
+
+def read_scenario_file(path_or_name: str | Path) -> tuple[Path, dict[str, Any]]:
+    """The file of a scenario (a path, or a name in sim/scenarios/) and its TOML tables."""
     p = Path(path_or_name)
     if not p.exists() and not p.suffix:
         p = SCENARIO_DIR / f"{p.name}.toml"
@@ -162,7 +168,7 @@ def load_scenario(path_or_name: str | Path) -> Scenario:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ScenarioError(f"{p}: not valid TOML: {e}") from None
-    return parse_scenario(data, str(p))
+    return p, data
 
 
 def parse_scenario(data: dict[str, Any], where: str = "<scenario>") -> Scenario:

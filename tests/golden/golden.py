@@ -6,12 +6,11 @@ commit of its own that says why:
 
     python -m tests.golden.golden --record
 
-`/loop/stats` holds wall-clock timings and is left out; so is the log's metadata.
+(sim/logdigest.py says what is hashed.)
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import sys
 from pathlib import Path
@@ -25,30 +24,11 @@ RUNS = {
     "roll_test01_hold": ("roll_test01_hold", 6.0),
     "faults": (str(HERE / "faults.toml"), None),
 }
-SKIP_TOPICS = ("/loop/stats",)
-
-
-def digest_log(path: str | Path) -> dict[str, str]:
-    """sha256 per topic over (log time, canonical JSON of the record), in log order."""
-    from firmware_app.flightlog import read_log
-
-    res = read_log(path)
-    if not res.complete:
-        raise RuntimeError(f"{path}: incomplete log ({res.summary()})")
-    hashes: dict[str, hashlib._Hash] = {}
-    counts: dict[str, int] = {}
-    for m in res.messages:
-        if m.topic in SKIP_TOPICS:
-            continue
-        h = hashes.setdefault(m.topic, hashlib.sha256())
-        h.update(str(m.log_time_ns).encode())
-        h.update(json.dumps(m.data, sort_keys=True, separators=(",", ":")).encode())
-        counts[m.topic] = counts.get(m.topic, 0) + 1
-    return {t: f"{counts[t]}:{h.hexdigest()}" for t, h in sorted(hashes.items())}
 
 
 def run_one(name: str, out_dir: Path) -> dict[str, str]:
     from sim.hil import run_scenario
+    from sim.logdigest import digest_log
     from sim.scenario import load_scenario
 
     scenario, duration = RUNS[name]
