@@ -25,8 +25,12 @@ def campaign():
 
     return parse_campaign(
         {
-            "campaign": {"name": "scaling", "scenarios": ["gentle"], "seeds": RUNS,
-                         "duration_s": SIM_S},  # fmt: skip
+            "campaign": {
+                "name": "scaling",
+                "scenarios": ["gentle"],
+                "seeds": RUNS,
+                "duration_s": SIM_S,
+            },  # fmt: skip
             "variant": [{"name": "nocam", "scenario": {"camera.enabled": False}}],
             "metric": [{"name": "imu_roll", "path": "estimation.imu.roll_rmse_rad"}],
         },

@@ -19,7 +19,7 @@ from firmware_app.board import Board
 from firmware_app.camera_input import CameraInput
 from firmware_app.control.gimbal_controller import MODES, ControllerParams, GimbalController
 from firmware_app.estimation import fusion as fusion_mod
-from firmware_app.events import EventLog, Severity, StatusEvent
+from firmware_app.events import EventLog, Severity, StatusEvent, log_event
 from firmware_app.flightlog import FlightLogWriter
 from firmware_app.health import HealthMonitor, health_change_text
 from firmware_app.imu_path import ImuPath
@@ -129,8 +129,11 @@ class GimbalApp:
 
     # ----- events, parameters, commands -----------------------------------------------------
     def emit(self, kind: str, severity: Severity, text: str, origin: str = "app") -> None:
-        """A status event: kept for the MAVLink endpoint and written to the log."""
-        self.status.events.append(StatusEvent(self._tick_t_ns, kind, severity, text, origin))
+        """A status event: kept for the MAVLink endpoint, written to the flight log and
+        to the `skyline_gimbal.events` logger (the journal, on a wall-clock run)."""
+        ev = StatusEvent(self._tick_t_ns, kind, severity, text, origin)
+        self.status.events.append(ev)
+        log_event(ev)
         if self.log is not None:
             rec = {"t_ns": self._tick_t_ns, "text": text, "severity": severity.name.lower()}
             rec["kind"] = kind

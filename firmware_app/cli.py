@@ -112,9 +112,13 @@ def run_hw_board(a: argparse.Namespace, table, url, key) -> int:
 
 
 def run_realtime(a, table, cfg, url, key, board_factory=None) -> int:
-    """The wall-clock loop (hw, or the simulator's hwsim board) and its one-line summary."""
+    """The wall-clock loop (hw, or the simulator's hwsim board) and its one-line summary.
+    Status events go to stderr as they happen (the journal, under systemd)."""
+    from firmware_app.events import stderr_logging
     from firmware_app.runner import run_hw
 
+    if not a.quiet:
+        stderr_logging()
     cfg.set_servo_mapping(table.snapshot("SRV_"))
     log = log_path(a, a.board)
     res = run_hw(

@@ -6,12 +6,18 @@ and kind) and keeps the recent ones in an `EventLog`, which the MAVLink endpoint
 with its own cursor and sends as STATUSTEXT at the event's severity. Nothing downstream
 parses the text: the severity and the kind travel with it.
 
-Severities are MAVLink's MAV_SEVERITY values (RFC 5424), so they map one to one onto
-STATUSTEXT and onto Python's logging levels.
+Severities are MAVLink's MAV_SEVERITY values (RFC 5424, the syslog levels), so they map
+one to one onto STATUSTEXT, onto the journal's priorities and onto Python's logging
+levels: every event also goes to the `skyline_gimbal.events` logger, and the wall-clock
+runs (`run --board hw|hwsim`) send that logger to stderr (`stderr_logging`), where
+journald files each line at its event's priority.
 """
 
 from __future__ import annotations
 
+import logging
+import os
+import sys
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -39,6 +45,36 @@ class StatusEvent:
 
 
 Emit = Callable[[str, Severity, str], None]
+
+LOG = logging.getLogger("skyline_gimbal.events")
+logging.getLogger("skyline_gimbal").addHandler(logging.NullHandler())  # a library: silent
+LEVELS = {
+    Severity.EMERGENCY: logging.CRITICAL,
+    Severity.ALERT: logging.CRITICAL,
+    Severity.CRITICAL: logging.CRITICAL,
+    Severity.ERROR: logging.ERROR,
+    Severity.WARNING: logging.WARNING,
+    Severity.NOTICE: logging.INFO,
+    Severity.INFO: logging.INFO,
+    Severity.DEBUG: logging.DEBUG,
+}
+
+
+def log_event(ev: StatusEvent) -> None:
+    LOG.log(LEVELS[ev.severity], ev.text, extra={"severity": int(ev.severity), "kind": ev.kind})
+
+
+def stderr_logging(journal: bool | None = None) -> logging.Handler:
+    """Status events to stderr from now on. Under systemd (`JOURNAL_STREAM` set, or
+    `journal=True`) each line starts with `<N>`, the syslog priority journald reads;
+    elsewhere with the level's name."""
+    journal = bool(os.environ.get("JOURNAL_STREAM")) if journal is None else journal
+    h = logging.StreamHandler(sys.stderr)
+    fmt = "<%(severity)d>%(message)s" if journal else "%(levelname)s %(message)s"
+    h.setFormatter(logging.Formatter(fmt))
+    LOG.addHandler(h)
+    LOG.setLevel(logging.DEBUG)
+    return h
 
 
 class EventLog:

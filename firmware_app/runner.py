@@ -16,6 +16,7 @@ from firmware_app.clock import perf_ns, thread_cpu_ns
 from firmware_app.flightlog import FlightLogWriter
 from firmware_app.params import ParamTable
 from firmware_app.scheduler import BASE_RATE_HZ, TICK_NS
+from firmware_app.sdnotify import SystemdNotifier
 
 SWITCH_INTERVAL_S = 5e-4  # 2e-4 and 1e-4 measured no better on the soak (more switching)
 # Garbage collection on the loop's terms (see run_hw): the young generations once a
@@ -92,13 +93,17 @@ def run_hw(
     rt_priority: int | None = None,
     on_stats=None,
     board_factory=None,
+    notifier: SystemdNotifier | None = None,
 ) -> dict:
     """Real-time loop on MonotonicClock (`kind` hw, or hwsim: the same loop on emulated
     devices in wall-clock time). SIGTERM/SIGINT end it cleanly: the log is finalised and
     the servos' torque turned off. `mavlink` is an open telemetry transport.
     `on_stats(tick, app)` is called once a second (the soak samples memory with it).
     `board_factory(cfg)` builds the board (the simulator passes its hwsim board); by
-    default `make_board(kind, cfg)`."""
+    default `make_board(kind, cfg)`. Under systemd (`Type=notify`) the loop says READY
+    once the board and the app are up and pings the watchdog from the tick (sdnotify.py);
+    `notifier` replaces the one read from the environment."""
+    notifier = notifier if notifier is not None else SystemdNotifier()
     board = board_factory(cfg) if board_factory is not None else make_board(kind, cfg)
     meta = {"board": kind}
     if getattr(cfg, "scenario_path", None):
@@ -111,6 +116,10 @@ def run_hw(
         app.note(note)
     if mavlink is not None:
         app.attach_mavlink(mavlink, signing_key)
+    if notifier.enabled:
+        notifier.ready(f"{kind} board up, loop starting")
+        if not notifier.watchdog_ns:
+            app.note("systemd: notify socket without WATCHDOG_USEC: no watchdog pings")
     signals = stop_on_signals()
     stop = signals.__enter__()
     # The vision thread holds the GIL between its numpy calls: with CPython's default 5 ms
@@ -147,6 +156,7 @@ def run_hw(
                 late = clock.now_ns() - due
             app.scheduler.record_jitter(late)
             app.step(tick)
+            notifier.tick(clock.now_ns())
             if tick % GC_YOUNG_TICKS == GC_YOUNG_TICKS // 2:
                 g0 = perf_ns()
                 gc_found += gc.collect(2 if tick % GC_FULL_TICKS == GC_YOUNG_TICKS // 2 else 1)
@@ -155,6 +165,7 @@ def run_hw(
                 on_stats(tick, app)
             tick += 1
     finally:
+        notifier.stopping()
         signals.__exit__(None, None, None)
         sys.setswitchinterval(old_switch)
         if gc_was_enabled:
@@ -162,8 +173,10 @@ def run_hw(
         app.shutdown_servos()
         app.close()
         board.close()
+        notifier.close()
     st = app.scheduler.stats()
     return {
+        "watchdog": {"sent": notifier.sent, "errors": notifier.errors},
         "gc_us": _percentiles_us(gc_ns),
         "gc_collected": gc_found,
         "ticks": st.ticks,

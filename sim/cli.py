@@ -18,6 +18,7 @@ from pathlib import Path
 
 from firmware_app.cli import EXIT_CONFIG, CliError, build_parser, open_mavlink, run_realtime
 from firmware_app.cli import main as firmware_main
+from sim.headless import headless_gl
 
 # What the loop statistics of a `--board sim` report mean: the emulators run inside the
 # tasks that poll them, so their cost lands in those tasks' run times.
@@ -27,13 +28,6 @@ SIM_TIMING_NOTE = (
     "simulator's cost on this machine, not the firmware's; the loop's own timing is "
     "measured by `run --board hwsim` and bench/soak.py"
 )
-
-
-def headless_gl() -> None:
-    """Without a display MuJoCo renders through EGL (Mesa llvmpipe, or the GPU's)."""
-    if not os.environ.get("DISPLAY"):
-        os.environ.setdefault("MUJOCO_GL", "egl")
-        os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 
 def run_sim_board(a: argparse.Namespace, table, url, key) -> int:
@@ -229,6 +223,12 @@ def cmd_campaign(a: argparse.Namespace) -> int:
         camp = load_campaign(src)
     except CampaignError as e:
         raise CliError(str(e), EXIT_CONFIG) from None
+    if a.only:
+        known = sorted({r.scenario for r in camp.runs})
+        unknown = [n for n in a.only if n not in known]
+        if unknown:
+            raise CliError(f"--only: unknown {unknown} (the campaign has {known})", EXIT_CONFIG)
+        camp.runs = [r for r in camp.runs if r.scenario in a.only]
     if a.duration is not None:  # a quick look at a campaign: every run shorter
         from sim.campaign.spec import RunSpec
 
@@ -296,6 +296,7 @@ def add_commands(sub) -> None:
     ca.add_argument("--resume", action="store_true", help="go on with the campaign in --out")
     ca.add_argument("--retry-failed", action="store_true", help="run failed runs again")
     ca.add_argument("--keep-logs", action="store_true", help="local: keep each run's log")
+    ca.add_argument("--only", nargs="+", help="run only these scenarios (or fault cases)")
     ca.add_argument("--duration", type=float, help="every scenario run this long (a quick look)")
     ca.add_argument("--quiet", action="store_true")
     ca.set_defaults(func=cmd_campaign)

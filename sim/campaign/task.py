@@ -23,7 +23,7 @@ def run_task(spec: dict, pid_dir: str | None = None, keep_log: str | None = None
     """Run one RunSpec (as a dict). `pid_dir`: write this process's pid there while the
     run lasts (the campaign tests kill a worker through it). `keep_log`: copy the log
     here (a path on the worker's filesystem)."""
-    from sim.cli import headless_gl
+    from sim.headless import headless_gl
 
     headless_gl()
     t0 = perf_ns()
