@@ -250,8 +250,8 @@ def build_parser(
         const="udpout:127.0.0.1:14550",
         metavar="URL",
         help="MAVLink link: udpout:HOST:PORT (default udpout:127.0.0.1:14550, where QGC "
-        "listens), udpin:HOST:PORT, /dev/NAME:BAUD, or none. Sim: off unless given; "
-        "hw: on by default",
+        "listens), udpin:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT, /dev/NAME:BAUD "
+        "(or /dev/NAME,BAUD), or none. Sim: off unless given; hw: on by default",
     )
     r.add_argument(
         "--mavlink-key",

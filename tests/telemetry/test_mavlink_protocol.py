@@ -399,7 +399,7 @@ def test_link_urls():
     with pytest.raises(LinkError, match="expected udpout:HOST:PORT"):
         open_link("udpout:localhost")
     with pytest.raises(LinkError, match="unknown link"):
-        open_link("tcp:1.2.3.4:5")
+        open_link("zmq:127.0.0.1:5")  # a scheme we do not speak (tcp: is tested on loopback)
     with pytest.raises(LinkError, match="/dev/nope"):
         open_link("/dev/nope:115200")
     t = open_link("udpin:127.0.0.1:0")
@@ -481,7 +481,7 @@ def test_cli_mavlink_settings_from_config(tmp_path, capsys):
     assert "unknown setting 'bogus'" in capsys.readouterr().err
     cfg.write_text('[mavlink]\nurl = "tcp:x"\n')
     assert main(["run", "--scenario", "hover", "--duration", "0.1", "--params", str(cfg)]) == 2
-    assert "unknown link 'tcp:x'" in capsys.readouterr().err
+    assert "bad TCP link 'tcp:x'" in capsys.readouterr().err
     log = tmp_path / "ok.mcap"
     cfg.write_text(f'[mavlink]\nurl = "udpout:127.0.0.1:9"\nsigning_key = "{"ab" * 32}"\n')
     args = ["run", "--scenario", "hover", "--duration", "2.5", "--no-camera", "--log", str(log)]
