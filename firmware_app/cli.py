@@ -227,7 +227,10 @@ def build_parser(
     """The firmware's parser; `boards` adds boards to `run` (the simulator's sim and
     hwsim), `extend_run` their options, `add_commands` more commands."""
     all_boards: dict[str, BoardRunner] = {"hw": run_hw_board, **(boards or {})}
+    from skyline_common.version import add_version_argument
+
     p = argparse.ArgumentParser(prog=prog, description="skyline-gimbal firmware")
+    add_version_argument(p, "skyline-gimbal")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     sub = p.add_subparsers(dest="cmd", required=True)
 

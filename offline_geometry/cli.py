@@ -314,8 +314,10 @@ def cmd_pipeline(a: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from offline_geometry.reconstruction.sdf_frames import add_sdf_loss_argument
+    from skyline_common.version import add_version_argument
 
-    p = argparse.ArgumentParser(prog="python -m offline_geometry")
+    p = argparse.ArgumentParser(prog="skyline-geometry")
+    add_version_argument(p, "skyline-geometry")
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("register", help="register SRC onto TGT")
     r.add_argument("src")

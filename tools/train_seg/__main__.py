@@ -8,7 +8,10 @@ import sys
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.train_seg")
+    from skyline_common.version import add_version_argument
+
+    p = argparse.ArgumentParser(prog="skyline-train-seg")
+    add_version_argument(p, "skyline-train-seg")
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("render", help="render a synthetic dataset")
     r.add_argument("--out", required=True)
