@@ -3,7 +3,9 @@ same benchmark run; the ratio of their wall times (goal: 2 workers ≤ 0.6× one
 
 Each configuration starts its own cluster (`ray.init(num_cpus=N)`, timed apart: a user
 pays it once per campaign) and a fresh cache, then runs the same 8 runs (gentle, no
-camera, 15 s of simulated time, seeds 0-7). The peer is the one-worker cluster.
+camera, 15 s of simulated time, seeds 0-7). The peer is the one-worker cluster. The
+configurations alternate, REPEATS times each, and each is scored by its fastest
+repetition: on a shared VM the same run varies by 1.5x from one minute to the next.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 RUNS = 8
 SIM_S = 15.0
+REPEATS = 2
 
 
 def campaign():
@@ -60,12 +63,19 @@ def timed(workers: int) -> tuple[float, float]:
 
 
 def main() -> int:
-    i1, r1 = timed(1)
-    i2, r2 = timed(2)
+    t: dict[int, list[tuple[float, float]]] = {1: [], 2: []}
+    for _ in range(REPEATS):
+        for n in (1, 2):
+            t[n].append(timed(n))
+    r1, r2 = min(r for _, r in t[1]), min(r for _, r in t[2])
     ratio = r2 / r1
     print(f"campaign scaling: {RUNS} runs of {SIM_S:.0f} s simulated (gentle, no camera)")
-    print(f"  1 worker : {r1:6.1f} s  (cluster start {i1:.1f} s)")
-    print(f"  2 workers: {r2:6.1f} s  (cluster start {i2:.1f} s)")
+    for n, name in ((1, "1 worker "), (2, "2 workers")):
+        runs = ", ".join(f"{r:.1f}" for _, r in t[n])
+        starts = ", ".join(f"{i:.1f}" for i, _ in t[n])
+        print(
+            f"  {name}: best {min(r for _, r in t[n]):6.1f} s of [{runs}] (cluster start {starts} s)"
+        )
     print(f"  ratio 2/1 workers: {ratio:.2f} (goal <= 0.60) {'ok' if ratio <= 0.6 else 'MISSED'}")
     return 0 if ratio <= 0.6 else 1
 
