@@ -73,9 +73,8 @@ def main() -> int:
     for n, name in ((1, "1 worker "), (2, "2 workers")):
         runs = ", ".join(f"{r:.1f}" for _, r in t[n])
         starts = ", ".join(f"{i:.1f}" for i, _ in t[n])
-        print(
-            f"  {name}: best {min(r for _, r in t[n]):6.1f} s of [{runs}] (cluster start {starts} s)"
-        )
+        best = min(r for _, r in t[n])
+        print(f"  {name}: best {best:6.1f} s of [{runs}] (cluster start {starts} s)")
     print(f"  ratio 2/1 workers: {ratio:.2f} (goal <= 0.60) {'ok' if ratio <= 0.6 else 'MISSED'}")
     return 0 if ratio <= 0.6 else 1
 
