@@ -1,5 +1,5 @@
 """Every fault, injected in a HIL run, with its documented response checked and its recovery
-measured (`python -m firmware_app faults --table`).
+measured (`skyline-gimbal faults --table`).
 
 Each case runs a short scenario: the vehicle rocks gently (sine roll ±5°, from 2 s) so that a
 gimbal that stops stabilising shows it; the fault starts at `T_FAULT` and lasts

@@ -1,4 +1,4 @@
-"""Camera overlay video of a flight log: `python -m firmware_app evaluate LOG --video OUT.mp4`.
+"""Camera overlay video of a flight log: `skyline-gimbal evaluate LOG --video OUT.mp4`.
 
 Each logged camera frame with
 - the sky mask's contour (green), recomputed by the shipped segmenter from the logged JPEG

@@ -1,6 +1,6 @@
 """The thesis's Chapter 3 protocol, run in the simulator and tabulated in the thesis's layout.
 
-    python -m firmware_app protocol --out runs/protocol [--short] [--only roll_test01 ...]
+    skyline-gimbal protocol --out runs/protocol [--short] [--only roll_test01 ...]
 
 Nine estimation sequences in `hold` (servos at neutral, the camera moves with the base):
 roll, pitch and mixed at test01/02/03, then the stabilise scenarios (`turning`, with the
