@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
+import threading
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -265,10 +267,12 @@ def build_scene(cfg: WorldConfig, cache_dir: Path) -> tuple[Path, np.ndarray, fl
     d.mkdir(parents=True, exist_ok=True)
     heights, elev = heightfield(cfg)
     sky_png, ground_png = d / "sky.png", d / "ground.png"
+    # The cache is shared by every process on the machine (a campaign's workers build the
+    # same world at once): each file appears whole, written beside and then renamed.
     if not sky_png.exists():
-        _write_png(sky_png, sky_texture(cfg))
+        _atomic(sky_png, lambda p: _write_png(p, sky_texture(cfg)))
     if not ground_png.exists():
-        _write_png(ground_png, ground_texture(cfg))
+        _atomic(ground_png, lambda p: _write_png(p, ground_texture(cfg)))
     sun = sun_direction(cfg)
     sun_dir = -sun if sun[2] > 0.05 else np.array([-sun[0], -sun[1], -0.05])
     diffuse = 0.8 if cfg.sun_elevation_deg > 10 else 0.4
@@ -312,8 +316,18 @@ def build_scene(cfg: WorldConfig, cache_dir: Path) -> tuple[Path, np.ndarray, fl
 </mujoco>
 """
     scene = d / "scene.xml"
-    scene.write_text(xml)
+    _atomic(scene, lambda p: p.write_text(xml))
     return scene, heights, elev
+
+
+def _atomic(path: Path, write) -> None:
+    """`write(tmp)` then rename onto `path`: readers see the old file or the new, whole."""
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.{threading.get_ident()}{path.suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def terrain_height(heights: np.ndarray, elev_m: float, x_m: float, y_m: float) -> float:

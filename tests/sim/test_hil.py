@@ -104,9 +104,12 @@ def test_cli_run_and_evaluate_json(tmp_path):
     out = json.loads(r.stdout)
     assert set(out) >= {"scenario", "duration_s", "estimation", "stabilization", "loop"}
     assert set(out["estimation"]["imu"]) >= {"roll_rmse_rad", "pitch_rmse_rad", "failed"}
-    assert set(out["stabilization"]) == {"roll_rms_rad", "pitch_rms_rad"}
+    assert set(out["stabilization"]) == {"roll_rms_rad", "pitch_rms_rad", "max_rms_rad"}
+    assert out["stabilization"]["max_rms_rad"] == max(
+        out["stabilization"]["roll_rms_rad"], out["stabilization"]["pitch_rms_rad"]
+    )
     assert out["loop"]["ticks"] > 0 and "overruns" in out["loop"]
-    assert out["estimation"]["skyline"] is None  # not implemented until issue 5
+    assert out["estimation"]["skyline"] is None  # no skyline reference in the first second
 
 
 def test_cli_errors_are_one_line(tmp_path):
