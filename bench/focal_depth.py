@@ -11,7 +11,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from offline_geometry.focal_depth.bench import MODELS, main  # noqa: E402
+from offline_geometry.focal_depth.bench import main  # noqa: E402
+from offline_geometry.models import MODELS  # noqa: E402
 
 if __name__ == "__main__":
     argv = ["--out", "runs/bench_focal", "--json", "runs/bench_focal/bench_focal.json"]

@@ -424,7 +424,7 @@ def run_pipeline(
     stages["mesh"] = {"s": (perf_ns() - t0) * 1e-9, "triangles": len(mesh.faces)}
     report["mesh"] = write_mesh(mesh, out / "mesh.ply")
     if held:
-        from offline_geometry.reconstruction.scores import withheld_depth
+        from offline_geometry.reconstruction.render import withheld_depth
 
         t0 = perf_ns()
         ref = [refs[i] if refs.get(i) is not None else frames[i].depth_m for i in held]
@@ -438,7 +438,7 @@ def run_pipeline(
         stages["withheld_depth"] = {"s": (perf_ns() - t0) * 1e-9}
     if gt_mesh:
         from offline_geometry.common.io import read_obj
-        from offline_geometry.reconstruction.scores import mesh_scores
+        from offline_geometry.common.metrics import mesh_scores
 
         gv, gf = read_obj(gt_mesh)
         report["mesh_metrics"] = mesh_scores(mesh, gv, gf, tau=2 * cfg.voxel_m)

@@ -156,3 +156,22 @@ def surface_metrics(
         b = np.abs(np.sum(gt_normals * pred_normals[i_gp], axis=1)).mean()
         out["normal_consistency"] = float(0.5 * (a + b))
     return out
+
+
+def mesh_scores(mesh, gt_v, gt_f, tau: float, n: int = 200_000) -> dict:
+    """Surface metrics of `mesh` (.vertices, .faces) against the ground truth mesh
+    (gt_v, gt_f) at distance tau."""
+    rng = np.random.default_rng(0)
+    p, pn = sample_surface(mesh.vertices, mesh.faces, n, rng)
+    g, gn = sample_surface(gt_v, gt_f, n, rng)
+    return surface_metrics(p, g, tau, pred_normals=pn, gt_normals=gn)
+
+
+def sampling_floor(gt_v, gt_f, n: int = 200_000) -> float:
+    """The Chamfer a perfect mesh scores: two independent n-sample sets of the ground truth
+    against each other (the nearest-sample distance never reaches 0; ≈ 0.27 mm on the
+    bunny at 200k samples). Read every Chamfer here against it."""
+    rng = np.random.default_rng(1)
+    p, _ = sample_surface(gt_v, gt_f, n, rng)
+    g, _ = sample_surface(gt_v, gt_f, n, rng)
+    return float(surface_metrics(p, g, 1.0)["chamfer"])

@@ -51,14 +51,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-MODELS = Path(__file__).resolve().parents[1] / "models"
-SHIPPED = MODELS / "focdepthformer.pt"  # the shipped FocDepthFormer weights (manifest beside)
+from offline_geometry.models import FOCDEPTHFORMER
+
+SHIPPED = FOCDEPTHFORMER  # the shipped FocDepthFormer weights (manifest beside)
 
 
 @dataclass

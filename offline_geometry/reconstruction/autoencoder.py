@@ -32,10 +32,10 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from offline_geometry.models import WAVELET_AE
 from offline_geometry.reconstruction.wavelet import haar2d, ihaar2d, multiscale_haar
 
-MODELS = Path(__file__).resolve().parents[1] / "models"
-DEFAULT_WEIGHTS = MODELS / "wavelet_ae.pt"
+DEFAULT_WEIGHTS = WAVELET_AE
 
 
 @dataclass

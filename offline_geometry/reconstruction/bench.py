@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from offline_geometry.common.io import read_obj, read_rgbd, scale_intrinsics
+from offline_geometry.common.metrics import mesh_scores, sampling_floor
 from offline_geometry.common.timing import perf_ns
 from offline_geometry.pipeline import list_frames, peak_rss_mb
 from offline_geometry.reconstruction.open3d_peers import (
@@ -50,8 +51,7 @@ from offline_geometry.reconstruction.open3d_peers import (
     open3d_trajectory,
     open3d_tsdf,
 )
-from offline_geometry.reconstruction.render import render_depth, sphere_poses
-from offline_geometry.reconstruction.scores import mesh_scores, sampling_floor, withheld_depth
+from offline_geometry.reconstruction.render import render_depth, sphere_poses, withheld_depth
 from offline_geometry.reconstruction.sdf_frames import add_sdf_loss_argument
 from offline_geometry.reconstruction.tsdf import TSDFVolume, frustum_bounds, write_mesh
 

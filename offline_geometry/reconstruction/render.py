@@ -150,3 +150,24 @@ def sphere_poses(centre: np.ndarray, radius: float, n: int, seed: int = 0) -> li
     th = np.pi * (1 + 5**0.5) * i
     dirs = np.stack([np.cos(th) * np.sin(phi), np.cos(phi), np.sin(th) * np.sin(phi)], 1)
     return [look_at(centre + radius * d, centre) for d in dirs]
+
+
+def withheld_depth(mesh, frames, K, hw) -> dict:
+    """The mesh's (.vertices, .faces) depth rendered at the withheld poses against the
+    real depth: the median
+    absolute error over pixels valid in both, and the coverage (the share of the real
+    depth's valid pixels where the mesh has a surface; a mesh that covers little could
+    otherwise score a small error)."""
+    errs, n_real, n_both = [], 0, 0
+    for f in frames:
+        d = render_depth(mesh.vertices, mesh.faces, K, f.pose, hw)
+        real = f.depth_m > 0
+        both = (d > 0) & real
+        n_real += int(real.sum())
+        n_both += int(both.sum())
+        errs.append(np.abs(d[both] - f.depth_m[both]))
+    e = np.concatenate(errs)
+    return {
+        "depth_err_median_m": float(np.median(e)) if len(e) else float("nan"),
+        "depth_coverage": n_both / max(n_real, 1),
+    }

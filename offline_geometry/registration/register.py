@@ -33,6 +33,7 @@ import numpy as np
 from offline_geometry.common import se3
 from offline_geometry.common.points import direction_bins, nearest_per_bin, voxel_down
 from offline_geometry.common.se3 import transform
+from offline_geometry.models import SURFEL_REG
 from offline_geometry.registration.icp import (
     estimate_normals,
     evaluate,
@@ -41,7 +42,7 @@ from offline_geometry.registration.icp import (
 )
 from offline_geometry.registration.surfels import Surfels
 
-SHIPPED = Path(__file__).resolve().parents[1] / "models" / "surfel_reg.pt"
+SHIPPED = SURFEL_REG
 TOP_K = 8  # hypotheses checked by ICP (bench-registration measures the choice)
 MAX_VIOLATION = 0.08  # free-space check: largest share of points in front (calibrate.py)
 

@@ -49,7 +49,7 @@ def test_surface_metrics_identity_and_offset():
 
 
 def test_the_sampling_floor_is_what_a_perfect_mesh_scores_and_shrinks_with_samples():
-    from offline_geometry.reconstruction.scores import sampling_floor
+    from offline_geometry.common.metrics import sampling_floor
 
     coarse, fine = (
         sampling_floor(SQUARE_V, SQUARE_F, 10_000),
