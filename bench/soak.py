@@ -1,7 +1,7 @@
 """Soak of the real-time loop: `--board hwsim` (the hardware board's loop, drivers and wall
 clock on emulated devices behind real ptys; sim/hwsim.py) for N minutes.
 
-    python bench/soak.py --minutes 10            # vision on (the issue-7 target run)
+    python bench/soak.py --minutes 10            # vision on (the 10-minute target run)
     python bench/soak.py --minutes 0.5 --variants  # attribution: what costs the jitter
 
 Prints, for the 200 Hz tick: jitter p50 / p99 / max, overruns per task, the firmware

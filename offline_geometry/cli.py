@@ -29,7 +29,7 @@ their depth then comes from the shipped FocDepthFormer.
 python -m offline_geometry reconstruct-points PTS --out mesh.ply [--iters N]
 [--resolution R] --json: an SDF fitted to the oriented points of PTS (a PLY/PCD/NPY cloud,
 normals estimated when absent, or a Stanford .conf listing range scans), marching cubes.
-python -m offline_geometry bench-recon [--json FILE]: the parts of the issue-10 benchmark
+python -m offline_geometry bench-recon [--json FILE]: the parts of the reconstruction benchmark
 that exist (TSDF, ours and Open3D's).
 
 `--method surfel` is the learned model alone (the best of the 60 icosahedral group
@@ -392,15 +392,15 @@ def build_parser() -> argparse.ArgumentParser:
 BENCHES = {
     "bench-registration": (
         "offline_geometry.registration.bench",
-        "the issue-8 benchmarks (ours vs Open3D)",
+        "the registration benchmarks (ours vs Open3D)",
     ),
     "bench-focal": (
         "offline_geometry.focal_depth.bench",
-        "the issue-9 benchmark (ours vs classical)",
+        "the focal-depth benchmark (ours vs classical)",
     ),
     "bench-recon": (
         "offline_geometry.reconstruction.bench",
-        "the issue-10 benchmark (the parts built so far)",
+        "the reconstruction benchmark (ours vs Open3D)",
     ),
 }
 

@@ -1,4 +1,4 @@
-"""Issue-9 benchmark: FocDepthFormer against classical depth from focus.
+"""The focal-depth benchmark: FocDepthFormer against classical depth from focus.
 
     python -m offline_geometry bench-focal [--weights W] [--ablations DIR...] [--out D] --json
 

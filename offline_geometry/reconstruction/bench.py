@@ -1,4 +1,4 @@
-"""Issue-10 benchmark, the parts that exist so far: our TSDF fusion against Open3D's
+"""The reconstruction benchmark: our TSDF fusion against Open3D's
 `VoxelBlockGrid` (the peer, when `pip install -e .[geometry-bench]` is there) on
 
 - the bunny, rendered views: depth maps rendered from the Stanford bunny mesh with our
