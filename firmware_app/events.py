@@ -69,7 +69,10 @@ def stderr_logging(journal: bool | None = None) -> logging.Handler:
     `journal=True`) each line starts with `<N>`, the syslog priority journald reads;
     elsewhere with the level's name."""
     journal = bool(os.environ.get("JOURNAL_STREAM")) if journal is None else journal
+    for old in [h for h in LOG.handlers if getattr(h, "_skyline_stderr", False)]:
+        LOG.removeHandler(old)  # one handler, however many runs a process makes
     h = logging.StreamHandler(sys.stderr)
+    h._skyline_stderr = True
     fmt = "<%(severity)d>%(message)s" if journal else "%(levelname)s %(message)s"
     h.setFormatter(logging.Formatter(fmt))
     LOG.addHandler(h)

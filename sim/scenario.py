@@ -159,15 +159,23 @@ def load_scenario(path_or_name: str | Path) -> Scenario:
 
 def read_scenario_file(path_or_name: str | Path) -> tuple[Path, dict[str, Any]]:
     """The file of a scenario (a path, or a name in sim/scenarios/) and its TOML tables."""
+    return read_named_toml(path_or_name, SCENARIO_DIR, ScenarioError, "scenario")
+
+
+def read_named_toml(
+    path_or_name: str | Path, folder: Path, error: type[Exception], what: str
+) -> tuple[Path, dict[str, Any]]:
+    """A TOML file given by path, or by name (no suffix) in `folder`, and its tables;
+    `error` (naming `what`) when it is missing or not TOML."""
     p = Path(path_or_name)
     if not p.exists() and not p.suffix:
-        p = SCENARIO_DIR / f"{p.name}.toml"
+        p = folder / f"{p.name}.toml"
     if not p.exists():
-        raise ScenarioError(f"scenario not found: {path_or_name}")
+        raise error(f"{what} not found: {path_or_name}")
     try:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise ScenarioError(f"{p}: not valid TOML: {e}") from None
+        raise error(f"{p}: not valid TOML: {e}") from None
     return p, data
 
 

@@ -144,9 +144,10 @@ def _run_on_ray(todo, cache, records, prog, progress, address, num_cpus, pid_dir
         log = str(log_dir / "logs" / f"{k}.mcap") if log_dir is not None else None
         refs[remote.remote(r.as_dict(), pid_dir, log)] = (k, r)
     pending = list(refs)
+    cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
     try:
         while pending:
-            prog.running = min(len(pending), int(ray.cluster_resources().get("CPU", 1)))
+            prog.running = min(len(pending), cpus)
             if progress is not None:
                 progress(prog)
             ready, pending = ray.wait(pending, num_returns=1, timeout=1.0)

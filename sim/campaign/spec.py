@@ -34,9 +34,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import tomllib
-
-from sim.scenario import ScenarioError, parse_scenario, read_scenario_file
+from sim.scenario import ScenarioError, parse_scenario, read_named_toml, read_scenario_file
 
 STATS = ("median", "p90", "mean", "max", "min")
 
@@ -147,15 +145,9 @@ def _table(raw: Any, cls: type, where: str, what: str) -> Any:
 
 
 def load_campaign(path: str | Path) -> Campaign:
-    p = Path(path)
-    if not p.exists() and not p.suffix:
-        p = Path(__file__).resolve().parents[1] / "campaigns" / f"{p.name}.toml"
-    if not p.exists():
-        raise CampaignError(f"campaign not found: {path}")
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise CampaignError(f"{p}: not valid TOML: {e}") from None
+    """A campaign file by path, or by name in sim/campaigns/."""
+    folder = Path(__file__).resolve().parents[1] / "campaigns"
+    p, data = read_named_toml(path, folder, CampaignError, "campaign")
     return parse_campaign(data, str(p))
 
 

@@ -97,3 +97,13 @@ def test_events_reach_stderr_at_their_journal_priority(capsys, caplog):
     assert err == ["<3>servo pitch: hardware error 0x20", "<5>camera: frames changing again"]
     levels = [r.levelno for r in caplog.records if r.name == "skyline_gimbal.events"]
     assert levels == [logging.ERROR, logging.INFO]
+
+
+def test_asking_for_stderr_logging_twice_prints_each_event_once(capsys):
+    stderr_logging(journal=False)
+    h = stderr_logging(journal=False)
+    try:
+        log_event(StatusEvent(0, "camera", Severity.WARNING, "camera: frozen"))
+    finally:
+        LOG.removeHandler(h)
+    assert capsys.readouterr().err.splitlines() == ["WARNING camera: frozen"]
