@@ -15,14 +15,20 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_app.estimation import gyro_cal as gcal_mod
-from firmware_app.estimation.geometry import quat_to_euler_zyx
+from firmware_app.estimation.geometry import quat_to_euler_zyx, roll_pitch_from_up
 from firmware_app.estimation.madgwick import Madgwick
-from firmware_app.estimation.vel_aid import centripetal_in_body
+from firmware_app.estimation.vel_aid import (
+    PathAcceleration,
+    enu_in_body,
+    turn_acceleration,
+    turn_rate_up,
+)
 from firmware_app.events import Emit, Severity
 from firmware_app.records import AttitudeEstimate
 
-# (now_ns, max_age_ns) -> (velocity ENU m/s, heading ENU rad, yaw rate ENU rad/s or None)
-MotionSource = Callable[[int, int], "tuple[np.ndarray, float, float | None] | None"]
+# (now_ns, max_age_ns) -> (velocity ENU m/s, heading ENU rad, yaw rate ENU rad/s or None,
+# the velocity's arrival time ns), or None when there is no fresh one
+MotionSource = Callable[[int, int], "tuple[np.ndarray, float, float | None, int] | None"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -42,12 +48,17 @@ class ImuPath:
         self.madgwick_raw: Madgwick | None = None  # the thesis's plain Madgwick, once aided
         self.gyro_cal = gcal_mod.GyroCalibrator(gcal_params)
         self.vel_aided = False
+        self._aided_since = 0
+        self._disagree: float | None = None  # mean |aided vertical − estimate|, rad
+        self.path_acc = PathAcceleration(self.madgwick.params.vel_acc_s)
         self.rejected = 0
         self._last_t: int | None = None
         self._emit = emit
 
     def set_params(self, ahrs) -> None:
         self.madgwick.params = ahrs
+        if ahrs.vel_acc_s * 1e9 != self.path_acc.window_ns:
+            self.path_acc = PathAcceleration(ahrs.vel_acc_s)
         if self.madgwick_raw is not None:
             self.madgwick_raw.params = ahrs
 
@@ -84,7 +95,9 @@ class ImuPath:
                 )
         gyro = np.asarray(s.gyro_rad_s) - cal.bias
         accel = np.asarray(s.accel_m_s2)
-        aided = self._aided_accel(s.t_ns, gyro - self.madgwick.state.gyro_bias, accel, motion)
+        aided = self._aided_accel(
+            s.t_ns, dt, gyro - self.madgwick.state.gyro_bias, accel, motion
+        )
         if aided is not None and self.madgwick_raw is None:
             # From the first velocity on, the plain filter runs beside the aided one, for
             # the log's IMU-only column (the thesis's Madgwick); until then they are one.
@@ -94,6 +107,8 @@ class ImuPath:
             self.madgwick_raw.update(gyro, accel, dt)
         if (aided is not None) != self.vel_aided:
             self.vel_aided = aided is not None
+            self._aided_since = s.t_ns
+            self._disagree = None
             self._emit(
                 "imu",
                 Severity.INFO,
@@ -104,7 +119,11 @@ class ImuPath:
         if aided is None:
             self.madgwick.update(gyro, accel, dt)
         else:
-            self.madgwick.update(gyro, aided, dt, self.madgwick.params.zeta)
+            a = self.madgwick.params
+            boost = 1.0
+            if s.t_ns - self._aided_since < a.boost_s * 1e9 and self._disagrees(aided, dt):
+                boost = a.boost
+            self.madgwick.update(gyro, aided, dt, a.zeta, boost)
         # The in-flight gyro bias estimate (zero unless it was ever aided) for the filter's
         # prediction and the rate damping too.
         gyro = gyro - self.madgwick.state.gyro_bias
@@ -123,16 +142,46 @@ class ImuPath:
         g = (float(gyro[0]), float(gyro[1]), float(gyro[2]))
         return ImuUpdate(s.t_ns, dt, g, est, self.vel_aided)
 
+    def _disagrees(self, aided: np.ndarray, dt: float) -> bool:
+        """Whether the aided accelerometer's vertical is, on average over half a second,
+        more than AHRS_BOOST_ERR from the estimate's: a level started on the apparent
+        vertical of a turn, which the boosted gain then corrects; a level that already
+        agrees is left to the normal gain (boosting it would only add noise)."""
+        n = float(np.linalg.norm(aided))
+        if n < 1e-6:
+            return False
+        roll, pitch = self.madgwick.roll_pitch()
+        up = roll_pitch_from_up(aided / n)
+        err = math.hypot(up[0] - roll, up[1] - pitch)
+        k = min(dt / 0.5, 1.0)
+        self._disagree = err if self._disagree is None else self._disagree + k * (err - self._disagree)
+        return self._disagree > self.madgwick.params.boost_err
+
     def _aided_accel(
-        self, t_ns: int, gyro: np.ndarray, accel: np.ndarray, motion: MotionSource | None
+        self,
+        t_ns: int,
+        dt: float,
+        gyro: np.ndarray,
+        accel: np.ndarray,
+        motion: MotionSource | None,
     ) -> np.ndarray | None:
-        """The accelerometer less the turn's centripetal acceleration (vel_aid.py), when
-        the vehicle's velocity and heading are fresh and AHRS_VEL_AID is on; else None."""
+        """The accelerometer less the path's acceleration (vel_aid.py), when the vehicle's
+        velocity and heading are fresh, AHRS_VEL_AID is on and a velocity window
+        (AHRS_VEL_ACC_S) has been seen; else None."""
         a = self.madgwick.params
         if not a.vel_aid or motion is None or not self.madgwick.state.initialised:
             return None
         mot = motion(t_ns, int(a.vel_to * 1e9))
         if mot is None:
+            self.path_acc.reset()  # the integral of the model must not span a gap
             return None
+        v, heading, yaw_rate, t_v = mot
         roll, pitch = self.madgwick.roll_pitch()
-        return accel - centripetal_in_body(mot[0], mot[1], roll, pitch, gyro, mot[2])
+        wz = turn_rate_up(roll, pitch, gyro) if yaw_rate is None else float(yaw_rate)
+        a_model = turn_acceleration(v, wz)
+        self.path_acc.model(dt, a_model)
+        self.path_acc.velocity(t_v, v)
+        a_path = self.path_acc.accel(a_model)
+        if a_path is None:
+            return None
+        return accel - enu_in_body(a_path, heading, roll, pitch)

@@ -74,7 +74,7 @@ def replay(data, pf: PfParams | None = None, fu: FusionParams | None = None, lat
                 shifts.append((t_ref, 0.0, 0.0))
             elif att is not None and ref_r is not None:
                 shifts.append((t_ref, att[0] - ref_r, att[1] - ref_p))
-            f.new_reference(chained=why != "initial")
+            f.new_reference(chained=why == "heading", inherits=why != "initial")
         batch = []
         while ci < len(cues) and cues[ci][0] <= t:
             s = cues[ci][1]

@@ -25,6 +25,7 @@ from firmware_app.estimation.geometry import (
     rotmat_to_euler_zyx,
 )
 from firmware_app.estimation.particle_filter import ParticleFilter, PfParams
+from firmware_app.estimation.ref_offset import ReferenceOffset, combine
 from firmware_app.params import Param, ParamGroup
 from firmware_app.records import AttitudeEstimate, SkyObservation
 
@@ -113,6 +114,25 @@ PARAMS = ParamGroup(
             "mostly fast, gusts, so a few seconds)",
         ),
         Param(
+            "ABS_RUN_S",
+            float,
+            2.0,
+            range=(0.0, 60.0),
+            units="s",
+            doc="an absolute cue (the ground plane) is used once it has been valid on "
+            "every frame for this long: a mountain skyline that passes the cue's line test "
+            "now and then is not the true horizon",
+        ),
+        Param(
+            "REF_ABS_MAX",
+            float,
+            0.05,
+            range=(0.0, 1.0),
+            units="rad",
+            doc="the skyline reference's offset is tracked only against an absolute level "
+            "(ground cue, IMU) whose sigma is below this (0: no limit)",
+        ),
+        Param(
             "BIAS_TAU",
             float,
             300.0,
@@ -121,6 +141,15 @@ PARAMS = ParamGroup(
             doc="without velocity aiding: the gyro's residual roll/pitch-rate offset is "
             "learnt from the vision innovations with this time constant and removed "
             "from the prediction (0: off)",
+        ),
+        Param(
+            "BIAS_TAU_ABS",
+            float,
+            30.0,
+            range=(0.0, 600.0),
+            units="s",
+            doc="as BIAS_TAU, for the updates with an absolute cue (the ground plane) in "
+            "view: its innovations carry no hand-over steps, so the offset is learnt faster",
         ),
         Param(
             "BIAS_MAX",
@@ -204,10 +233,12 @@ class Fusion:
         self.rejected_in_row = 0
         self.restarts = 0
         self.aided = False
-        self.ref_offset = np.zeros(2)  # skyline reference − aided IMU level (roll, pitch)
-        self.ref_drift = np.zeros(2)  # its rate, rad/s
-        self.ref_chained = False  # the reference is a hand-over, not the level start
-        self._ref_offset_ns: int | None = None
+        self.ref = ReferenceOffset()  # the skyline reference's offset (ref_offset.py)
+        self.abs_rejected_in_row = 0  # absolute cues gated out while the skyline passed
+        self.last_absolute_ns: int | None = None  # an absolute vision cue last accepted
+        self._abs_run_since: dict[str, int] = {}  # cue -> start of its run of valid frames
+        self._trusted: set[str] = set()  # the absolute cues trusted in their current run
+        self._abs_last: dict[str, int] = {}  # cue -> its last frame time
         self.gyro_bias = np.zeros(3)  # residual body-rate offset learnt from vision, rad/s
         self._bias_ns: int | None = None
 
@@ -248,41 +279,100 @@ class Fusion:
     def on_cues(
         self, obs: list[SkyObservation], rng: np.random.Generator
     ) -> list[tuple[float, float, float]]:
-        """Weight the particles by the valid cues, each carried from its frame time to now."""
-        cues = []
+        """Weight the particles by the valid cues of one frame, each carried from its frame
+        time to now. Absolute cues (the ground plane) also correct the skyline's reference
+        offset (ref_offset.py) before the skyline enters the filter."""
+        carried = []
+        trusted, newly = self._absolute_trust(obs)
         for o in obs:
             if not o.valid or not math.isfinite(o.var_rad2):
                 continue
+            if o.cue != "skyline" and o.cue not in trusted:
+                continue  # not yet (or no longer) a steady horizon: unsure, so unused
             dR = self.hist.delta(o.t_ns, self.t_ns)
             if dR is None:
                 continue  # older than the history: drop rather than apply it wrongly
             r, p = carry_to_now(o.roll_rad, o.pitch_rad, self.yaw, dR)
-            if o.cue == "skyline":
-                r, p = self._remove_ref_offset(r, p)
-            cues.append((r, p, o.var_rad2))
+            carried.append((o.cue, r, p, o.var_rad2))
+        absolute = [(r, p, v) for cue, r, p, v in carried if cue in trusted]
+        # The IMU's level anchors the chain only while no absolute vision cue is in view:
+        # beside the true horizon it only adds the vehicle's accelerations (in a turn, the
+        # bank: 0.2 rad against the ground cue's few mrad).
+        imu = None if absolute else self._imu_level()
+        cues = []
+        for cue, r, p, var in carried:
+            if cue == "skyline":
+                self._track_ref_offset(r, p, absolute, imu)
+                r, p = self.ref.remove(r, p)
+                var += self.ref.var  # the reference's own error, common to the chain
+            cues.append((cue, r, p, var))
         restarts = self.restarts
-        cues = self._gate(cues, rng)
+        absolute_cues = [c for c in cues if c[0] in trusted]
+        if newly and absolute_cues and self.pf.initialised:
+            # The true horizon has just come into view (or back): it overrules whatever the
+            # chain of relative references and the IMU made of the level meanwhile.
+            cues = self._restart_on(absolute_cues, cues, rng)
+        else:
+            cues = self._gate(cues, rng, trusted)
         if cues and self.restarts == restarts:
-            self._learn_bias(cues)
-        if cues:
-            sig = self.params.imu_sigma
-            anchor = None
-            if sig > 0 and self._last_imu is not None:
-                # Madgwick's level is absolute but disturbed by vehicle accelerations: a
-                # weak cue that anchors relative (skyline) chains without following gusts.
-                # In a turn the accelerometer reads the apparent vertical, tilted from
-                # gravity by atan(v·ω/g) (coordinated turn at speed v, yaw rate ω): the
-                # anchor is that much weaker, or it would pull the chain toward the bank.
-                var = sig * sig
-                if self.params.imu_vmax > 0 and self._last_gyro is not None and not self.aided:
-                    wz = abs(float(self._last_gyro[2]))
-                    var += math.atan(self.params.imu_vmax * wz / 9.81) ** 2
-                anchor = (self._last_imu[0], self._last_imu[1], var)
-            self.pf.update(cues, rng, anchor)
+            absolute_in = any(c[0] in trusted for c in cues)
+            tau = self.params.bias_tau_abs if absolute_in else self.params.bias_tau
+            self._learn_bias([c[1:] for c in cues], tau)
+        if any(c[0] in trusted for c in cues):
+            self.last_absolute_ns = self.t_ns
+        kept = [c[1:] for c in cues]
+        if kept:
+            self.pf.update(kept, rng, imu)
             self.last_cue_ns = self.t_ns
-        return cues
+        return kept
 
-    def _learn_bias(self, cues: list) -> None:
+    def _absolute_trust(self, obs: list[SkyObservation]) -> tuple[set[str], bool]:
+        """The absolute cues of this frame that have been valid on every frame for
+        FUS_ABS_RUN_S (a gap of half a second breaks a run), and whether one of them is
+        trusted for the first time since its run began."""
+        trusted: set[str] = set()
+        newly = False
+        for o in obs:
+            if o.cue == "skyline":
+                continue
+            last = self._abs_last.get(o.cue)
+            self._abs_last[o.cue] = o.t_ns
+            if last is not None and o.t_ns - last > 500_000_000:
+                self._abs_run_since.pop(o.cue, None)  # a gap: the run starts again
+                self._trusted.discard(o.cue)
+            if not (o.valid and math.isfinite(o.var_rad2)):
+                self._abs_run_since.pop(o.cue, None)
+                self._trusted.discard(o.cue)
+                continue
+            since = self._abs_run_since.setdefault(o.cue, o.t_ns)
+            if o.t_ns - since >= self.params.abs_run_s * 1e9:
+                trusted.add(o.cue)
+                newly = newly or o.cue not in self._trusted
+                self._trusted.add(o.cue)
+        return trusted, newly
+
+    def absolute_pending(self) -> bool:
+        """An absolute cue is in a run of valid frames that is not yet trusted: the first
+        skyline reference had better wait for it than assume the camera level."""
+        return any(c not in self._trusted for c in self._abs_run_since)
+
+    def _imu_level(self) -> tuple[float, float, float] | None:
+        """The IMU's level as a weak absolute cue (FUS_IMU_SIGMA), or None. Madgwick's level
+        is absolute but disturbed by vehicle accelerations: a weak cue that anchors relative
+        (skyline) chains without following gusts. In a turn the accelerometer reads the
+        apparent vertical, tilted from gravity by atan(v·ω/g) (coordinated turn at speed v,
+        yaw rate ω): unless velocity-aided, the anchor is that much weaker
+        (FUS_IMU_VMAX), or it would pull the chain toward the bank."""
+        sig = self.params.imu_sigma
+        if sig <= 0 or self._last_imu is None:
+            return None
+        var = sig * sig
+        if self.params.imu_vmax > 0 and self._last_gyro is not None and not self.aided:
+            wz = abs(float(self._last_gyro[2]))
+            var += math.atan(self.params.imu_vmax * wz / 9.81) ** 2
+        return self._last_imu[0], self._last_imu[1], var
+
+    def _learn_bias(self, cues: list, tau: float) -> None:
         """The gyro's residual offset after the boot calibration (its in-run drift, the
         calibration's own error) makes the prediction run ahead of every cue by the same
         sign, and the particle filter, a proportional correction, then sits behind the
@@ -294,7 +384,6 @@ class Fusion:
         FUS_BIAS_MAX. Slow (minutes), because ν carries the cue's noise. A constant
         reference error gives no steady innovation, so it is not taken for a bias. Not
         while the IMU level is velocity-aided: Madgwick's ζ term learns the bias there."""
-        tau = self.params.bias_tau
         t_last, self._bias_ns = self._bias_ns, self.t_ns
         if tau <= 0 or self.aided or t_last is None:
             return
@@ -313,81 +402,103 @@ class Fusion:
         self.gyro_bias[0] = min(max(self.gyro_bias[0] + d_wx, -lim), lim)
         self.gyro_bias[1] = min(max(self.gyro_bias[1] + d_wy, -lim), lim)
 
-    def new_reference(self, chained: bool = False) -> None:
-        """The skyline took a new reference (at the fused attitude, which already has the
-        offset removed): its offset and drift start again from zero. (Keeping the drift
-        across re-references was tried: the roll part of it changes with the heading, and
-        the turning scenario's roll error grew from 4.8 to 6.0 mrad.)"""
-        self.ref_offset = np.zeros(2)
-        self.ref_drift = np.zeros(2)
-        self._ref_offset_ns = None
-        self.ref_chained = chained
+    def new_reference(self, chained: bool = False, inherits: bool | None = None) -> None:
+        """The skyline took a new reference, at the fused attitude of its frame (which
+        already has the old offset removed): the offset starts again from zero, with the
+        fused estimate's variance as its own (the new reference inherits that error). The
+        first reference, taken static and level, starts with none. `chained`: a hand-over
+        at a new heading; `inherits` (default: chained): taken at the fused estimate."""
+        var = 0.0
+        if (chained if inherits is None else inherits) and self.pf.initialised:
+            _, _, cov = self.pf.estimate()
+            var = float(np.trace(cov) / 2) if np.all(np.isfinite(cov)) else 0.0
+        self.ref.restart(var, chained)
 
-    def _remove_ref_offset(self, r: float, p: float) -> tuple[float, float]:
-        """The skyline is relative: its error is its reference's, constant between
-        re-references except for the slow drift of parallax (a skyline a few km away rises
-        as the vehicle flies toward it) and is common to every later observation, so it
-        is not white noise the filter could average. With a velocity-aided IMU level (an
-        absolute one whose error is fast noise) that offset is observable: track the
-        difference skyline − IMU through a critically damped second-order loop of time
-        constant FUS_REF_TAU (second order, so the parallax ramp has no lag) and remove it.
-        The result is a complementary filter: the skyline's low noise at high frequency,
-        the IMU's absolute level at low frequency.
+    def _track_ref_offset(self, r: float, p: float, absolute: list, imu) -> None:
+        """Track the skyline reference's offset against the absolute level of this frame:
+        its ground cues (inverse-variance mean), or without one the IMU's level (ref_offset.py).
 
-        Without aiding the IMU level is absolute only on average (vehicle accelerations),
-        and the first reference, taken static and level, is better than it: nothing is
-        tracked until the skyline has been handed over at a new heading; from then on a
-        chain of references has no better anchor, and FUS_CHAIN_TAU applies. Its default
-        is a few seconds, not tens: in a hovering rig the IMU's error is mostly gusts,
-        which a few seconds of averaging remove, while a chain's error wanders below
-        0.1 Hz, so a crossover of a few seconds takes the better of each (the figures
-        behind the default: docs/results/vision.md)."""
-        if self.aided:
-            tau = self.params.ref_tau
-        else:
-            tau = self.params.chain_tau if self.ref_chained else 0.0
-        if tau > 0 and self._last_imu is not None:
-            if self._ref_offset_ns is not None:
-                # A critically damped second-order tracker (natural frequency 1/tau): it
-                # follows the parallax's ramp without the lag rate·tau of a low-pass.
-                dt = min((self.t_ns - self._ref_offset_ns) * 1e-9, tau)
-                wn = 1.0 / tau
-                d = np.array([r - self._last_imu[0], p - self._last_imu[1]])
-                self.ref_offset = self.ref_offset + self.ref_drift * dt
-                e = d - self.ref_offset
-                self.ref_offset = self.ref_offset + 2.0 * wn * dt * e
-                self.ref_drift = self.ref_drift + wn * wn * dt * e
-            self._ref_offset_ns = self.t_ns
-        # Without aiding the last offset stays (frozen): it is still the best guess of the
-        # reference's error, and dropping it would step the estimate.
-        return r - float(self.ref_offset[0]), p - float(self.ref_offset[1])
+        Which absolute level is trusted, and how fast: with a velocity-aided IMU (absolute
+        in turns too, its error fast noise) at FUS_REF_TAU; with a ground cue in the frame
+        always; otherwise only once the skyline has been handed over at a new heading (the
+        first reference, taken static and level, is better than an unaided IMU), at
+        FUS_CHAIN_TAU. Its default is a few seconds, not tens: in a hovering rig the
+        IMU's error is mostly gusts, which a few seconds of averaging remove, while a
+        chain's error wanders below 0.1 Hz, so a crossover of a few seconds takes the
+        better of each (the figures behind the default: docs/results/vision.md). The time
+        constant shrinks as the absolute level's variance falls below the IMU's."""
+        fp = self.params
+        meas = list(absolute)
+        if imu is not None and (self.aided or self.ref.chained):
+            meas.append(imu)
+        abs_level = combine(meas)
+        if abs_level is None:
+            return
+        base = fp.ref_tau if self.aided else fp.chain_tau
+        if not (self.aided or absolute or self.ref.chained) or base <= 0:
+            return
+        if fp.ref_abs_max > 0 and abs_level[2] > fp.ref_abs_max**2:
+            return  # unsure (a turn, unaided, no ground cue): the offset is frozen
+        ref_var = max(fp.imu_sigma**2, 1e-12)
+        tau = base * (abs_level[2] / ref_var) ** 0.25
+        self.ref.track(self.t_ns, (r, p), abs_level, tau)
 
-    def _gate(self, cues: list, rng: np.random.Generator) -> list:
+    def _gate(self, cues: list, rng: np.random.Generator, trusted: set[str]) -> list:
         """Innovation gate: a cue far outside what the gyro-carried estimate allows is an
         outlier (a skyline at the image edge, a wrong segmentation) and is dropped. If the
         cues keep disagreeing (FUS_GATE_N in a row) the estimate is what is wrong, e.g.
-        after a long gap: restart the filter around them."""
+        after a long gap: restart the filter around them.
+
+        A trusted absolute cue (the ground plane) that keeps being dropped while the skyline
+        passes says the estimate and the skyline's reference share an error (a chain
+        re-referenced at a biased estimate agrees with it): after FUS_GATE_N such frames
+        in a row the filter restarts around the absolute cue, and the reference's offset
+        is set to the skyline's difference from it."""
         p = self.params
         if p.gate <= 0 or not cues or not self.pf.initialised:
             return cues
         r0, p0, cov = self.pf.estimate()
         spread = float(np.trace(cov) / 2) if np.all(np.isfinite(cov)) else 0.0
         keep = []
-        for r, pi, var in cues:
+        for c in cues:
+            _, r, pi, var = c
             d = math.hypot(r - r0, pi - p0)
             if d <= max(p.gate * math.sqrt(var + spread), p.gate_min):
-                keep.append((r, pi, var))
+                keep.append(c)
+        absolute = [c for c in cues if c[0] in trusted]
+        if keep and absolute and not any(c[0] in trusted for c in keep):
+            self.abs_rejected_in_row += 1
+            self.rejected += len(absolute)
+            if self.abs_rejected_in_row >= p.gate_n:
+                return self._restart_on(absolute, cues, rng)
+            return keep
         if keep:
+            self.rejected += len(cues) - len(keep)
             self.rejected_in_row = 0
+            if absolute:
+                self.abs_rejected_in_row = 0
             return keep
         self.rejected += len(cues)
         self.rejected_in_row += 1
         if self.rejected_in_row >= p.gate_n:
-            self.rejected_in_row = 0
-            self.restarts += 1
-            self.pf.reset(cues[0][0], cues[0][1], rng, spread=math.sqrt(cues[0][2]))
-            return cues
+            return self._restart_on(absolute or cues, cues, rng)
         return []
+
+    def _restart_on(self, around: list, cues: list, rng: np.random.Generator) -> list:
+        """Restart the filter around the first of `around`; a skyline among `cues` takes
+        its difference from it as the reference's offset."""
+        self.rejected_in_row = self.abs_rejected_in_row = 0
+        self.restarts += 1
+        name, r, pi, var = around[0]
+        self.pf.reset(r, pi, rng, spread=math.sqrt(var))
+        if name == "skyline":
+            return cues
+        for c in cues:
+            if c[0] == "skyline":
+                # The skyline had its old offset removed: add the remaining difference.
+                off = self.ref.offset + np.array([c[1] - r, c[2] - pi])
+                self.ref.reseat((float(off[0]), float(off[1])), var)
+        return [(c[0], r, pi, var) if c[0] == "skyline" else c for c in cues]
 
     def attitude_at(self, t_ns: int) -> tuple[float, float, float] | None:
         """(roll, pitch, yaw) at an earlier time t_ns: today's estimate carried back by the

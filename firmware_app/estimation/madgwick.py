@@ -53,6 +53,42 @@ PARAMS = ParamGroup(
             doc="the autopilot's velocity is stale after this long: no aiding",
         ),
         Param(
+            "BOOST_S",
+            float,
+            3.0,
+            range=(0.0, 60.0),
+            units="s",
+            doc="for this long after the level becomes velocity-aided, the gain is BOOST "
+            "times BETA while the aided vertical disagrees with the estimate by more than "
+            "BOOST_ERR: a level started on the apparent vertical of a turn converges in "
+            "a second, not the minute BETA alone takes (0: off)",
+        ),
+        Param(
+            "BOOST_ERR",
+            float,
+            0.08,
+            range=(0.0, 1.0),
+            units="rad",
+            doc="the disagreement (mean over 0.5 s) above which the gain is boosted",
+        ),
+        Param(
+            "BOOST",
+            float,
+            10.0,
+            range=(1.0, 100.0),
+            units="",
+            doc="gain factor during BOOST_S",
+        ),
+        Param(
+            "VEL_ACC_S",
+            float,
+            0.5,
+            range=(0.1, 10.0),
+            units="s",
+            doc="window of the velocity derivative that corrects the turn-rate model of the "
+            "path's acceleration (estimation/vel_aid.py)",
+        ),
+        Param(
             "ZETA",
             float,
             0.003,
@@ -100,14 +136,20 @@ class Madgwick:
         self.state.initialised = True
 
     def update(
-        self, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray, dt_s: float, zeta: float = 0.0
+        self,
+        gyro_rad_s: np.ndarray,
+        accel_m_s2: np.ndarray,
+        dt_s: float,
+        zeta: float = 0.0,
+        gain: float = 1.0,
     ) -> np.ndarray:
         """One step; returns q_world_body (w, x, y, z). Non-finite inputs are skipped.
 
         `zeta` > 0 estimates the gyro bias as Madgwick (2010) §3.4 does: the accelerometer's
         normalised correction ŝ, as a body rate ω_ε = 2 q̂* ⊗ ŝ, is integrated into the bias,
         ω_b += ζ ω_ε dt (it applies from the next sample). The bias stays in
-        `state.gyro_bias` and is removed from every later sample, ζ or not."""
+        `state.gyro_bias` and is removed from every later sample, ζ or not. `gain`
+        multiplies β (AHRS_BOOST after the level becomes aided)."""
         b = self.state.gyro_bias
         gx, gy, gz = (float(v) - float(bi) for v, bi in zip(gyro_rad_s, b))
         ax, ay, az = (float(v) for v in accel_m_s2)
@@ -142,7 +184,7 @@ class Madgwick:
                 ez = q0 * s3 - s0 * q3 - (q1 * s2 - q2 * s1)
                 self.state.gyro_bias = b + k * np.array([ex, ey, ez])
             if ns > 1e-12:
-                b = self.params.beta / ns
+                b = self.params.beta * gain / ns
                 qd0 -= b * s0
                 qd1 -= b * s1
                 qd2 -= b * s2

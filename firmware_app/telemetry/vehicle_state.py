@@ -33,15 +33,15 @@ class VehicleState:
     landed_state: int = 0
     # From the last 286 with a velocity: (velocity ENU m/s, heading ENU rad, yaw rate ENU
     # rad/s or None), for the IMU's velocity aiding; None when it sent NaN (unknown).
-    motion: tuple[np.ndarray, float, float | None] | None = None
+    motion: tuple[np.ndarray, float, float | None, int] | None = None
     motion_t_ns: int = -(1 << 62)
 
     def motion_at(
         self, now_ns: int, max_age_ns: int
-    ) -> tuple[np.ndarray, float, float | None] | None:
-        """(velocity ENU m/s, vehicle heading ENU rad, yaw rate ENU rad/s or None) from
-        the autopilot's last 286, if it was received less than max_age_ns before now_ns
-        with an attitude and a velocity; else None."""
+    ) -> tuple[np.ndarray, float, float | None, int] | None:
+        """(velocity ENU m/s, vehicle heading ENU rad, yaw rate ENU rad/s or None, its
+        arrival time ns) from the autopilot's last 286, if it was received less than
+        max_age_ns before now_ns with an attitude and a velocity; else None."""
         if self.motion is None or now_ns - self.motion_t_ns > max_age_ns:
             return None
         return self.motion
@@ -89,7 +89,7 @@ class VehicleReceiver:
         wz = float(getattr(m, "angular_velocity_z", math.nan))
         wz_enu = -wz if math.isfinite(wz) and wz != 0.0 and abs(wz) < 10.0 else None
         heading = wrap_pi(math.pi / 2 - quat_to_euler_zyx(self.state.q_ned)[0])
-        self.state.motion = (ned_to_enu(v), heading, wz_enu)
+        self.state.motion = (ned_to_enu(v), heading, wz_enu, ep.t_ns)
         self.state.motion_t_ns = ep.t_ns
 
     def _on_attitude(self, m: Any, src: tuple[int, int]) -> None:

@@ -7,8 +7,9 @@ a process of its own) share one interface: `submit`, `released`, `reference_view
 counters. The policy reads the tracker through `reference_view()`, a SkylineState or the
 process's `TrackerView` of it, and changes it only through `set_reference`.
 
-Reference policy. The first reference is the last good fit taken while the IMU says the
-camera is static and level (CAM_REF_LEVEL, no earlier than CAM_REF_AFTER_S). Once the
+Reference policy. The first reference is taken at the fused attitude while an absolute
+cue (the ground plane) holds it; without one, it is the last good fit taken while the IMU
+says the camera is static and level (CAM_REF_LEVEL, no earlier than CAM_REF_AFTER_S). Once the
 view has turned from it by more than SKY_MAX_YAW (as the registration measures it,
 skyline.heading_since_reference), the current skyline becomes the new reference, at the
 fused attitude of its frame's capture. Each hand-over adds the fused error of that
@@ -104,6 +105,20 @@ class VisionFrontEnd:
             return
         if t_ns - start_ns < self.params.get("CAM_REF_AFTER_S") * 1e9:
             return
+        fused = status.fused
+        recent = fusion.last_absolute_ns is not None and t_ns - fusion.last_absolute_ns < 1e9
+        if recent and fused is not None and fused.valid and fit.t_ns is not None:
+            # An absolute cue (the ground plane's true horizon) holds the fused estimate:
+            # the reference takes it, at its frame's capture, whatever the attitude (in a
+            # coordinated turn the IMU says "level" at any bank).
+            att = fusion.attitude_at(fit.t_ns)
+            if att is not None:
+                self.backend.set_reference(fit, att[0], att[1], status.baro_alt_m, att[2])
+                self._new_reference("absolute", *att, t_ns, fusion, log)
+                self._emit("vision", Severity.INFO, "skyline reference captured (ground horizon)")
+                return
+        if fusion.absolute_pending():
+            return  # the true horizon is about to be trusted: take the reference from it
         if abs(est.roll_rad) < lim and abs(est.pitch_rad) < lim:
             r, p = (est.roll_rad, est.pitch_rad) if self.params.get("CAM_REF_IMU") else (0.0, 0.0)
             self.backend.set_reference(fit, r, p, status.baro_alt_m, est.yaw_rad)
@@ -137,7 +152,7 @@ class VisionFrontEnd:
     def _new_reference(why, roll, pitch, yaw, t_ns, fusion, log) -> None:
         """The fusion restarts its offset tracking, and the log records the hand-over
         (tools/fusion_replay.py replays them from it)."""
-        fusion.new_reference(chained=why != "initial")
+        fusion.new_reference(chained=why == "heading", inherits=why != "initial")
         if log is not None:
             rec = {"t_ns": t_ns, "why": why, "roll_rad": roll, "pitch_rad": pitch}
             rec["yaw_rad"] = yaw

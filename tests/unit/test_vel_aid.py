@@ -38,6 +38,51 @@ def test_aided_accelerometer_reads_gravity_in_a_coordinated_turn(heading, gimbal
         assert r == pytest.approx(roll, abs=1e-9) and p == pytest.approx(pitch, abs=1e-9)
 
 
+@pytest.mark.parametrize("crab_rate", [0.0, 0.0785, -0.05])
+def test_path_acceleration_of_a_vehicle_yawing_on_a_circle(crab_rate):
+    """A multicopter orbits at 25 m/s and 4.5 deg/s while it yaws relative to its track at
+    `crab_rate` (rad/s): its gyro's yaw rate is the track's plus the crab rate, so the
+    turn-rate model ω_z ẑ × v is off by crab_rate·v (2 m/s² at 4.5 deg/s). The velocity
+    derivative (the autopilot's velocity, 50 Hz, 0.1 m/s noise) corrects it; aided, the
+    accelerometer gives the camera's level back to a few mrad."""
+    from firmware_app.estimation.vel_aid import (
+        PathAcceleration,
+        enu_in_body,
+        turn_acceleration,
+    )
+
+    v, w_track = 25.0, math.radians(4.5)
+    roll, pitch = 0.01, -0.2  # the camera, held by the gimbal
+    pa = PathAcceleration(1.0)
+    noise = np.random.default_rng(3)
+    errs, model_errs = [], []
+    for k in range(200 * 6):  # 6 s at 200 Hz
+        t = k * 0.005
+        track = w_track * t
+        heading = track + crab_rate * t
+        v_enu = v * np.array([math.cos(track), math.sin(track), 0.0])
+        a_true = w_track * np.array([-v_enu[1], v_enu[0], 0.0])
+        a_model = turn_acceleration(v_enu, w_track + crab_rate)  # the body's yaw rate
+        pa.model(0.005, a_model)
+        if k % 4 == 0:
+            pa.velocity(int(t * 1e9), v_enu + noise.normal(0.0, 0.1, 3))
+        a = pa.accel(a_model)
+        if t > 2.0:
+            R = euler_zyx_to_rotmat(heading, pitch, roll)
+            accel = R.T @ (a_true + [0.0, 0.0, G])
+            r, p = roll_pitch_from_up(accel - enu_in_body(a, heading, roll, pitch))
+            errs.append(math.hypot(r - roll, p - pitch))
+            r, p = roll_pitch_from_up(accel - enu_in_body(a_model, heading, roll, pitch))
+            model_errs.append(math.hypot(r - roll, p - pitch))
+    assert pa.accel(np.zeros(3)) is not None
+    assert float(np.sqrt(np.mean(np.square(errs)))) < 0.01  # 1 s window: ~5 mrad of noise
+    if crab_rate != 0.0:
+        assert min(model_errs) > 0.1  # the turn-rate model alone: the bank of crab·v
+    gap = PathAcceleration(1.0)
+    gap.velocity(0, np.zeros(3))
+    assert gap.accel(np.zeros(3)) is None  # no window yet: no aiding, not a guess
+
+
 def _run_fusion(aided: bool, offset=(0.05, -0.03), drift=(0.0, 0.002), seconds=30.0, chained=False):
     """A level, still camera: the skyline says level + a reference offset that drifts
     (parallax); the IMU says level with 9 mrad of white noise."""
@@ -72,10 +117,10 @@ def test_reference_offset_is_removed_only_when_the_imu_level_is_aided():
 
 def test_new_reference_restarts_the_offset():
     f = Fusion(params=FusionParams(ref_tau=2.0))
-    f.ref_offset[:] = (0.1, 0.1)
-    f.ref_drift[:] = (0.01, 0.01)
+    f.ref.offset[:] = (0.1, 0.1)
+    f.ref.drift[:] = (0.01, 0.01)
     f.new_reference()
-    assert not f.ref_offset.any() and not f.ref_drift.any()
+    assert not f.ref.offset.any() and not f.ref.drift.any()
 
 
 def test_turning_with_the_virtual_autopilot_aids_the_imu_level(tmp_path):
@@ -144,7 +189,7 @@ def test_autopilot_velocity_fields(tmp_path):
     run(p, 1.0)
     assert got["nan"] == (None, 0)
     assert got["huge"] == (None, 1)
-    (v, heading, wz), bad = got["good"]
+    (v, heading, wz, _t), bad = got["good"]
     assert bad == 1
     assert v == pytest.approx([20.0, 0.0, 1.0]) and heading == pytest.approx(0.0, abs=1e-6)
     assert wz is None  # zero-filled extension (an older autopilot): our gyro's rate is used
