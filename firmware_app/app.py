@@ -33,9 +33,11 @@ from firmware_app.servo_supervisor import ServoSupervisor, hw_error_text
 # (docs/architecture.md, "The tick").
 TASKS = (
     # imu: the sample (read in the tick on lockstep boards, from the reader thread's queue
-    # on wall-clock ones) through Madgwick, the particle filter's prediction and the vision
-    # updates released at this tick.
+    # on wall-clock ones) through Madgwick and the particle filter's prediction.
     Task("imu", 100, 1500),
+    # fusion: the vision results released by now weigh the particles (the costly part of
+    # the filter), on the ticks the imu task leaves free.
+    Task("fusion", 100, 3000, phase=1),
     Task("baro", 25, 400),
     Task("camera", 20, 1500),
     Task("control", 200, 1200),
@@ -111,6 +113,7 @@ class GimbalApp:
         self.setpoint = setpoint_rad
         self._handlers = {
             "imu": self._task_imu,
+            "fusion": self._task_fusion,
             "baro": self._task_baro,
             "camera": self._task_camera,
             "control": self._task_control,
@@ -248,11 +251,18 @@ class GimbalApp:
                     u.vel_aided,
                 )  # fmt: skip
         if fresh and self.vision is not None:
-            self.vision.update(self._tick, self._tick_t_ns, self.fusion, self.rng, self.log)
-            fused = self.fusion.estimate()
-            self.status.fused = fused
-            if self.log is not None and fused.valid:
-                self.log.write("/estimate/fusion", fused)
+            self._publish_fused()
+
+    def _task_fusion(self) -> None:
+        if self.vision is not None and self.status.last_imu_ns is not None:
+            if self.vision.update(self._tick, self._tick_t_ns, self.fusion, self.rng, self.log):
+                self._publish_fused()
+
+    def _publish_fused(self) -> None:
+        fused = self.fusion.estimate()
+        self.status.fused = fused
+        if self.log is not None and fused.valid:
+            self.log.write("/estimate/fusion", fused)
 
     def _task_baro(self) -> None:
         b = self.board.baro.read() if self.board.baro is not None else None

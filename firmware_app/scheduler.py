@@ -1,7 +1,8 @@
 """Fixed-order, rate-divided task table at a 200 Hz base rate (ArduPilot SCHED_TASK style).
 
-The table is data: one `Task(name, rate_hz, budget_us)` a line. A task runs on the ticks
-where ``tick % (base_hz // rate_hz) == 0``, in table order. Run time, budget overruns and
+The table is data: one `Task(name, rate_hz, budget_us, phase)` a line. A task runs on the
+ticks where ``tick % (base_hz // rate_hz) == phase``, in table order: two 100 Hz tasks of
+phase 0 and 1 share no tick, which spreads the work over the ticks. Run time, budget overruns and
 tick-start jitter are measured with an injected timer and never hidden.
 """
 
@@ -30,6 +31,7 @@ class Task:
     name: str
     rate_hz: int
     budget_us: int
+    phase: int = 0  # the tick, modulo base_hz // rate_hz, it runs on
 
 
 class _Ring:
@@ -72,12 +74,22 @@ class Scheduler:
                 )
             if t.budget_us <= 0:
                 problems.append(f"task {t.name!r}: budget must be > 0 us")
+            if (
+                isinstance(t.rate_hz, int)
+                and t.rate_hz > 0
+                and base_hz % t.rate_hz == 0
+                and not 0 <= t.phase < base_hz // t.rate_hz
+            ):
+                problems.append(
+                    f"task {t.name!r}: phase {t.phase} must be in [0, {base_hz // t.rate_hz})"
+                )
         if problems:
             raise SchedulerError("bad task table: " + "; ".join(problems))
         self.tasks = tuple(tasks)
         self.base_hz = base_hz
         self.period_ns = 1_000_000_000 // base_hz
         self._div = [base_hz // t.rate_hz for t in tasks]
+        self._phase = [t.phase for t in tasks]
         self._timer = timer
         # optional thread CPU clock: with it, each overrun is classed on-CPU or waiting
         self.cpu_timer: Callable[[], int] | None = None
@@ -93,7 +105,9 @@ class Scheduler:
         self.tick_overruns = 0
 
     def due(self, tick: int) -> tuple[str, ...]:
-        return tuple(t.name for t, d in zip(self.tasks, self._div) if tick % d == 0)
+        return tuple(
+            t.name for t, d, ph in zip(self.tasks, self._div, self._phase) if tick % d == ph
+        )
 
     def run_tick(self, tick: int, handlers: Mapping[str, Callable[[], None]]) -> tuple[str, ...]:
         """Run the tasks due at `tick`, in table order; returns their names."""
@@ -101,7 +115,7 @@ class Scheduler:
         total_ns = 0
         timer, cpu = self._timer, self.cpu_timer
         for i, (task, div) in enumerate(zip(self.tasks, self._div)):
-            if tick % div:
+            if tick % div != self._phase[i]:
                 continue
             c0 = cpu() if cpu else 0
             t0 = timer() if timer else 0

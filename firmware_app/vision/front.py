@@ -158,9 +158,11 @@ class VisionFrontEnd:
             rec["yaw_rad"] = yaw
             log.write_json("/vision/reference", "SkylineReference", rec, t_ns)
 
-    # ----- IMU task: results released by now into the fusion -----------------------------
-    def update(self, tick: int, now_ns: int, fusion, app_rng, log) -> None:
+    # ----- fusion task: results released by now into the fusion --------------------------
+    def update(self, tick: int, now_ns: int, fusion, app_rng, log) -> bool:
+        """The results released by now into the fusion; whether there was one."""
         vp = self.backend
+        fused_any = False
         if vp.take_notice() is not None:
             self._emit(
                 "vision",
@@ -177,6 +179,7 @@ class VisionFrontEnd:
             self.seg_reason = res.seg_reason
             cues = [res.skyline] + ([res.ground] if res.ground is not None else [])
             fusion.on_cues(cues, app_rng)
+            fused_any = True
             if log is None:
                 continue
             f = res.fit
@@ -201,6 +204,7 @@ class VisionFrontEnd:
                         ob.t_ns, ob.cue, ob.roll_rad, ob.pitch_rad, 0.0, ob.var_rad2
                     )
                     log.write(f"/estimate/{ob.cue}", est, log_time_ns=now_ns)
+        return fused_any
 
     def apply_params(self, table) -> None:
         self.backend.apply_params(table)

@@ -46,6 +46,17 @@ def test_ten_thousand_ticks_exact_order_and_counts():
     assert stats.ticks == 10_000 and stats.overruns == 0
 
 
+def test_a_phased_task_runs_on_the_ticks_the_other_leaves_free():
+    """imu at phase 0 and fusion at phase 1, both 100 Hz: never in the same tick, each on
+    every other tick; a phase outside the task's divisor is refused."""
+    sched = Scheduler([Task("imu", 100, 500), Task("fusion", 100, 500, phase=1)])
+    seen = {k: sched.run_tick(k, {"imu": lambda: None, "fusion": lambda: None}) for k in range(8)}
+    assert [seen[k] for k in range(4)] == [("imu",), ("fusion",), ("imu",), ("fusion",)]
+    assert sched.calls() == {"imu": 4, "fusion": 4}
+    with pytest.raises(SchedulerError, match=r"phase 2 must be in \[0, 2\)"):
+        Scheduler([Task("fusion", 100, 500, phase=2)])
+
+
 def test_bad_rate_table_refused_with_clear_message():
     with pytest.raises(SchedulerError, match=r"rate 30 Hz does not divide the base rate 200 Hz"):
         Scheduler([Task("vision", 30, 1000)])
