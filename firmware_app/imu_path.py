@@ -95,9 +95,7 @@ class ImuPath:
                 )
         gyro = np.asarray(s.gyro_rad_s) - cal.bias
         accel = np.asarray(s.accel_m_s2)
-        aided = self._aided_accel(
-            s.t_ns, dt, gyro - self.madgwick.state.gyro_bias, accel, motion
-        )
+        aided = self._aided_accel(s.t_ns, dt, gyro - self.madgwick.state.gyro_bias, accel, motion)
         if aided is not None and self.madgwick_raw is None:
             # From the first velocity on, the plain filter runs beside the aided one, for
             # the log's IMU-only column (the thesis's Madgwick); until then they are one.
@@ -154,7 +152,9 @@ class ImuPath:
         up = roll_pitch_from_up(aided / n)
         err = math.hypot(up[0] - roll, up[1] - pitch)
         k = min(dt / 0.5, 1.0)
-        self._disagree = err if self._disagree is None else self._disagree + k * (err - self._disagree)
+        self._disagree = (
+            err if self._disagree is None else self._disagree + k * (err - self._disagree)
+        )
         return self._disagree > self.madgwick.params.boost_err
 
     def _aided_accel(

@@ -37,7 +37,6 @@ import numpy as np
 
 from firmware_app.estimation.geometry import euler_zyx_to_rotmat
 
-
 MIN_TRACK_SPEED = 1.0  # m/s: below this the correction is kept in ENU, not along a track
 
 

@@ -3,7 +3,8 @@ import math
 import numpy as np
 import pytest
 
-from firmware_app.estimation.fusion import Fusion, GyroHistory, carry_to_now
+from firmware_app.estimation.fusion import Fusion
+from firmware_app.estimation.gyro_history import GyroHistory, carry_to_now
 from firmware_app.estimation.particle_filter import PfParams
 from firmware_app.records import SkyObservation
 
