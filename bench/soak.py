@@ -29,6 +29,7 @@ from canary import report as canary_report  # noqa: E402
 
 TARGET_P99_US = 1000.0
 TARGET_RSS_GROWTH = 0.02
+TARGET_IMU_OVERRUN = 0.005  # the imu task over its 1.5 ms budget on at most 0.5 % of runs
 
 
 def cpu_steal_s() -> float:
@@ -133,6 +134,7 @@ def soak(
             "max": ctl.jitter_us_max,
         },
         "overruns": {t.name: t.overruns for t in st.tasks},
+        "calls": {t.name: t.calls for t in st.tasks},
         "overruns_on_cpu": {t.name: t.overruns_on_cpu for t in st.tasks},
         "run_us_median": {t.name: round(t.run_us_median, 1) for t in st.tasks},
         "tick_overruns": st.overruns,
@@ -164,6 +166,14 @@ def report(r: dict) -> None:
         f"p99 / target (1000 us) = {j['p99'] / TARGET_P99_US:.2f}"
     )
     print(f"  overruns per task {r['overruns']} (target: control 0)")
+    calls = r.get("calls", {})
+    for name in ("imu", "fusion"):
+        if calls.get(name):
+            frac = r["overruns"][name] / calls[name]
+            print(
+                f"  {name} task over its budget on {r['overruns'][name]} of {calls[name]} runs "
+                f"({100 * frac:.2f} %); / target (0.5 %) = {frac / TARGET_IMU_OVERRUN:.2f}"
+            )
     print(
         f"    of which the thread was on the CPU throughout {r['overruns_on_cpu']} "
         "(the rest waited: GIL, a lock, preemption)"
