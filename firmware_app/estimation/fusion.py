@@ -373,14 +373,11 @@ class Fusion:
         better of each (the figures behind the default: docs/results/vision.md). The time
         constant shrinks as the absolute level's variance falls below the IMU's."""
         fp = self.params
-        meas = list(absolute)
-        if imu is not None and (self.aided or self.ref.chained):
-            meas.append(imu)
-        abs_level = combine(meas)
-        if abs_level is None:
-            return
         base = fp.ref_tau if self.aided else fp.chain_tau
-        if not (self.aided or absolute or self.ref.chained) or base <= 0:
+        if base <= 0 or not (absolute or self.aided or self.ref.chained):
+            return
+        abs_level = combine(absolute) if absolute else imu
+        if abs_level is None:
             return
         if fp.ref_abs_max > 0 and abs_level[2] > fp.ref_abs_max**2:
             return  # unsure (a turn, unaided, no ground cue): the offset is frozen

@@ -44,7 +44,6 @@ class ReferenceOffset:
         self.var = 0.0  # the offset's variance, rad²
         self.chained = False  # the reference is a hand-over, not the level start
         self.last_ns: int | None = None
-        self.updates = 0  # tracking steps taken since the reference
 
     def restart(self, var: float = 0.0, chained: bool = False) -> None:
         self.offset = np.zeros(2)
@@ -52,7 +51,6 @@ class ReferenceOffset:
         self.var = max(float(var), 0.0) if math.isfinite(var) else 0.0
         self.chained = chained
         self.last_ns = None
-        self.updates = 0
 
     def reseat(self, offset: tuple[float, float], var: float) -> None:
         """Set the offset outright (an absolute cue overruled the chain: fusion's gate)."""
@@ -77,7 +75,6 @@ class ReferenceOffset:
             self.offset = self.offset + k * e
             self.drift = self.drift + wn * wn * dt * e
             self.var = (1.0 - k) ** 2 * self.var + k * k * absolute[2]
-            self.updates += 1
         self.last_ns = t_ns
 
     def remove(self, r: float, p: float) -> tuple[float, float]:

@@ -50,23 +50,16 @@ def enu_in_body(a_enu, heading_enu: float, roll: float, pitch: float) -> np.ndar
 
 
 def turn_rate_up(roll: float, pitch: float, gyro_rad_s) -> float:
-    """Our gyro's rate about the world vertical (rad/s, ENU)."""
+    """Our gyro's rate about the world vertical (rad/s, ENU): the turn rate when the
+    autopilot sends none. Its vertical-axis offset no accelerometer can observe (a
+    0.16 °/s offset at 25 m/s is 0.07 m/s², 7 mrad), so the autopilot's, whose EKF has
+    removed its gyro's bias, is preferred."""
     return float((euler_zyx_to_rotmat(0.0, pitch, roll) @ np.asarray(gyro_rad_s, float))[2])
 
 
 def turn_acceleration(v_enu, wz: float) -> np.ndarray:
     """ω_z ẑ × v: the acceleration of a path that turns at the body's yaw rate (ENU)."""
     return np.array([-wz * float(v_enu[1]), wz * float(v_enu[0]), 0.0])
-
-
-def centripetal_in_body(
-    v_enu, heading_enu: float, roll: float, pitch: float, gyro_rad_s, yaw_rate: float | None
-) -> np.ndarray:
-    """The turn-rate model ω_z ẑ × v in the body (FLU) frame (m/s²). `yaw_rate` (ENU, rad/s)
-    is the autopilot's; None takes it from our gyro, whose vertical-axis offset no
-    accelerometer can observe (a 0.16 °/s offset at 25 m/s is 0.07 m/s², 7 mrad)."""
-    wz = turn_rate_up(roll, pitch, gyro_rad_s) if yaw_rate is None else float(yaw_rate)
-    return enu_in_body(turn_acceleration(v_enu, wz), heading_enu, roll, pitch)
 
 
 class PathAcceleration:

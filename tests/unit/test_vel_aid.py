@@ -11,7 +11,7 @@ import pytest
 
 from firmware_app.estimation.fusion import Fusion, FusionParams
 from firmware_app.estimation.geometry import euler_zyx_to_rotmat, roll_pitch_from_up
-from firmware_app.estimation.vel_aid import centripetal_in_body
+from firmware_app.estimation.vel_aid import enu_in_body, turn_acceleration, turn_rate_up
 from firmware_app.records import SkyObservation
 
 G = 9.80665
@@ -22,7 +22,8 @@ G = 9.80665
 def test_aided_accelerometer_reads_gravity_in_a_coordinated_turn(heading, gimbal_pitch):
     """A vehicle at 25 m/s turning left at 0.14 rad/s: the accelerometer of a camera held
     at (roll 0.02, pitch) reads gravity plus the centripetal acceleration, whose apparent
-    vertical is ~19° off; less `centripetal_in_body` it is gravity again."""
+    vertical is ~19° off; less the turn-rate model ω_z ẑ × v (the autopilot's yaw rate or
+    our gyro's about the vertical) it is gravity again."""
     v, w = 25.0, 0.14
     roll, pitch = 0.02, gimbal_pitch
     R = euler_zyx_to_rotmat(heading, pitch, roll)  # body → ENU
@@ -33,7 +34,8 @@ def test_aided_accelerometer_reads_gravity_in_a_coordinated_turn(heading, gimbal
     raw = roll_pitch_from_up(accel)
     assert abs(raw[0] - roll) + abs(raw[1] - pitch) > 0.2  # the bank fools a plain AHRS
     for yaw_rate in (None, w):  # from our gyro, or the autopilot's
-        aided = accel - centripetal_in_body(v_enu, heading, roll, pitch, gyro, yaw_rate)
+        wz = turn_rate_up(roll, pitch, gyro) if yaw_rate is None else yaw_rate
+        aided = accel - enu_in_body(turn_acceleration(v_enu, wz), heading, roll, pitch)
         r, p = roll_pitch_from_up(aided)
         assert r == pytest.approx(roll, abs=1e-9) and p == pytest.approx(pitch, abs=1e-9)
 
@@ -45,11 +47,7 @@ def test_path_acceleration_of_a_vehicle_yawing_on_a_circle(crab_rate):
     turn-rate model ω_z ẑ × v is off by crab_rate·v (2 m/s² at 4.5 deg/s). The velocity
     derivative (the autopilot's velocity, 50 Hz, 0.1 m/s noise) corrects it; aided, the
     accelerometer gives the camera's level back to a few mrad."""
-    from firmware_app.estimation.vel_aid import (
-        PathAcceleration,
-        enu_in_body,
-        turn_acceleration,
-    )
+    from firmware_app.estimation.vel_aid import PathAcceleration
 
     v, w_track = 25.0, math.radians(4.5)
     roll, pitch = 0.01, -0.2  # the camera, held by the gimbal
