@@ -1,8 +1,12 @@
 """Per-frame vision cost at 640×480 capture (segmenter incl. resize, skyline cue, ground-plane
-cue), and the
-particle-filter update at the default N, medians over repeated runs. Peers: the frame
-budget (50 ms at 20 Hz; the issue's target is 25 ms for the whole vision step) and the
-1 ms PF target."""
+cue, optical-flow ground velocity), and the particle-filter update at the default N,
+medians over repeated runs. Peers: the frame budget (50 ms at 20 Hz; the issue's target
+is 25 ms for the whole vision step) and the 1 ms PF target.
+
+The flow is timed on a sequence of consecutive frames (400 m, 25 m/s, 20 Hz, a slow
+turn): its cost is the frame-to-frame tracking of every frame plus, once per keyframe
+interval, the corner detection and the fit; the median is of every frame's cost and the
+mean is reported beside it."""
 
 from __future__ import annotations
 
@@ -48,6 +52,37 @@ def frames(n: int = 20) -> list[np.ndarray]:
     return out
 
 
+def sequence(n: int = 40, width: int = 640, height: int = 480):
+    """Consecutive frames of a vehicle flying at 400 m, 25 m/s, turning 4.5 deg/s, and the
+    camera's (roll, pitch, yaw) for each: what the optical flow sees at 20 Hz."""
+    import mujoco
+
+    from firmware_app.estimation.geometry import quat_to_euler_zyx
+    from sim.devices.camera import CameraEmulator
+    from sim.hil import DEFAULT_CACHE
+    from sim.terrain import WorldConfig, build_scene
+
+    scene, h, _ = build_scene(WorldConfig(terrain="flat"), DEFAULT_CACHE)
+    m = mujoco.MjModel.from_xml_path(str(scene))
+    m.hfield_data[:] = h.ravel().astype(np.float32)
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    cam = CameraEmulator(m, d, width, height, np.random.default_rng(0))
+    out, x, y, yaw = [], 0.0, 0.0, 0.0
+    for _ in range(n):
+        d.qpos[:6] = [x, y, 400, yaw, math.radians(-3.0), 0.0]
+        mujoco.mj_forward(m, d)
+        q = d.sensor("imu_quat").data.copy()
+        cam.capture(0, q, np.zeros(3))
+        ok, bgr = cam.read()
+        yw, p, r = quat_to_euler_zyx(q)
+        out.append((np.ascontiguousarray(bgr[..., ::-1]), (r, p, yw)))
+        x, y = x + 1.25 * math.cos(yaw), y + 1.25 * math.sin(yaw)
+        yaw += math.radians(4.5) / 20
+    cam.release()
+    return out
+
+
 def main() -> None:
     import cv2
 
@@ -81,6 +116,21 @@ def main() -> None:
         t_seg.append(t1 - t0)
         t_sky.append(t2 - t1)
         t_gnd.append(t3 - t2)
+    from firmware_app.estimation.ground_flow import GroundFlow
+
+    seq = sequence()
+    masks = [seg(img).prob for img, _ in seq[:1]]
+    ground = cv2.resize(masks[0], (640, 480)) < 0.5
+    t_flow = []
+    valid = 0
+    for _rep in range(3):
+        gf = GroundFlow(cam)
+        for k, (img, att) in enumerate(seq):
+            gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+            t0 = time.perf_counter()
+            r = gf.observe(int(k * 5e7), gray, ground, att, 400.0)
+            t_flow.append(time.perf_counter() - t0)
+            valid += bool(r is not None and r.valid)
     pf = ParticleFilter(PfParams())
     pf.reset(0.0, 0.0, rng)
     t_pf = []
@@ -91,11 +141,14 @@ def main() -> None:
         pf.estimate()
         t_pf.append(time.perf_counter() - t0)
     ms = lambda v: statistics.median(v) * 1000  # noqa: E731
-    total = ms(t_seg) + ms(t_sky) + ms(t_gnd)
+    flow_mean = statistics.fmean(t_flow) * 1000
+    total = ms(t_seg) + ms(t_sky) + ms(t_gnd) + flow_mean
     print(
         f"vision @640x480: segmenter {ms(t_seg):.2f} ms + skyline {ms(t_sky):.2f} ms + "
-        f"ground plane {ms(t_gnd):.3f} ms = {total:.2f} ms per frame (median of 200); "
-        f"ratio to the 25 ms target {total / 25:.2f}"
+        f"ground plane {ms(t_gnd):.3f} ms + optical flow {flow_mean:.2f} ms (mean; median "
+        f"{ms(t_flow):.2f}, max {max(t_flow) * 1000:.1f}) = {total:.2f} ms per frame "
+        f"(segmenter, skyline, ground: medians of 200; flow: {len(t_flow)} frames, "
+        f"{valid} velocities); ratio to the 25 ms target {total / 25:.2f}"
     )
     print(
         f"particle filter N={pf.params.n}: predict+update+estimate {ms(t_pf):.3f} ms "
@@ -109,6 +162,8 @@ def main() -> None:
                     "skyline_ms": round(ms(t_sky), 3),
                     "pf_ms": round(ms(t_pf), 4),
                     "ground_plane_ms": round(ms(t_gnd), 4),
+                    "flow_mean_ms": round(flow_mean, 3),
+                    "flow_median_ms": round(ms(t_flow), 3),
                 }
             }
         )

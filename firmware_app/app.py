@@ -129,6 +129,8 @@ class GimbalApp:
             from firmware_app.vision.front import start_vision
 
             self.vision = start_vision(board, params, self.rng, self.emit)
+            if self.vision is not None:
+                self.vision.on_flow = self.imu.set_flow
 
     # ----- events, parameters, commands -----------------------------------------------------
     def emit(self, kind: str, severity: Severity, text: str, origin: str = "app") -> None:
@@ -248,7 +250,7 @@ class GimbalApp:
                 e = u.estimate
                 self.fusion.on_imu(
                     u.t_ns, u.gyro, u.dt_s, e.roll_rad, e.pitch_rad, e.yaw_rad, self.rng,
-                    u.vel_aided,
+                    u.vel_aided, u.vel_sd,
                 )  # fmt: skip
         if fresh and self.vision is not None:
             self._publish_fused()

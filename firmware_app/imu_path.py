@@ -1,7 +1,10 @@
 """The IMU path: one sample through the gyro calibration, Madgwick and the velocity aiding.
 
 The estimate the gimbal uses is velocity-aided when a fresh vehicle velocity is known
-(`vel_aid.py`: the accelerometer less the turn's centripetal acceleration). From the first
+(`vel_aid.py`: the accelerometer less the turn's centripetal acceleration): the
+autopilot's (MAVLink 286), or else, on a fixed wing with no flight controller on the link,
+the cruise airspeed AHRS_CRUISE_V along our own heading, or else the ground velocity the
+optical flow measures (estimation/ground_flow.py). From the first
 aided sample on, the plain Madgwick of the thesis runs beside it, so the log's
 `/estimate/imu` column stays the unaided filter and `/estimate/imu_vel` is the aided one.
 """
@@ -28,6 +31,10 @@ from firmware_app.records import AttitudeEstimate
 
 # (now_ns, max_age_ns) -> (velocity ENU m/s, heading ENU rad, yaw rate ENU rad/s or None,
 # the velocity's arrival time ns), or None when there is no fresh one
+# The optical-flow velocity's uncertainty is at least this fraction of the speed: its
+# median error against the simulator's truth (docs/results/flow.md) is 1.5-4 %.
+FLOW_SD_REL = 0.05
+
 MotionSource = Callable[[int, int], "tuple[np.ndarray, float, float | None, int] | None"]
 
 
@@ -40,6 +47,7 @@ class ImuUpdate:
     gyro: tuple[float, float, float]  # calibrated, less the in-flight bias (FLU rad/s)
     estimate: AttitudeEstimate  # the estimate the gimbal uses
     vel_aided: bool
+    vel_sd: float = 0.0  # m/s: how far the aiding velocity may be off (AHRS_CRUISE_SD)
 
 
 class ImuPath:
@@ -48,6 +56,11 @@ class ImuPath:
         self.madgwick_raw: Madgwick | None = None  # the thesis's plain Madgwick, once aided
         self.gyro_cal = gcal_mod.GyroCalibrator(gcal_params)
         self.vel_aided = False
+        self.vel_source = ""  # "autopilot" or "cruise" while aided
+        self._source = ""  # where the aiding velocity of the last sample came from
+        # the last optical-flow velocity: (forward, left, up) m/s in its heading's frame,
+        # its standard deviation, the time it goes stale
+        self._flow: tuple[np.ndarray, float, int] | None = None
         self._aided_since = 0
         self._disagree: float | None = None  # mean |aided vertical − estimate|, rad
         self.path_acc = PathAcceleration(self.madgwick.params.vel_acc_s)
@@ -103,16 +116,23 @@ class ImuPath:
             self.madgwick_raw.reset(self.madgwick.state.q.copy())
         if self.madgwick_raw is not None:
             self.madgwick_raw.update(gyro, accel, dt)
-        if (aided is not None) != self.vel_aided:
+        source = "" if aided is None else self._source
+        if source != self.vel_source:
             self.vel_aided = aided is not None
+            self.vel_source = source
             self._aided_since = s.t_ns
             self._disagree = None
             self._emit(
                 "imu",
                 Severity.INFO,
-                "IMU level: velocity-aided (autopilot 286)"
-                if self.vel_aided
-                else "IMU level: not velocity-aided (no fresh autopilot velocity)",
+                {
+                    "autopilot": "IMU level: velocity-aided (autopilot 286)",
+                    "cruise": "IMU level: velocity-aided (cruise airspeed AHRS_CRUISE_V, "
+                    "no fresh autopilot velocity)",
+                    "flow": "IMU level: velocity-aided (optical-flow ground velocity, no "
+                    "fresh autopilot velocity)",
+                    "": "IMU level: not velocity-aided (no fresh autopilot velocity)",
+                }[source],
             )
         if aided is None:
             self.madgwick.update(gyro, accel, dt)
@@ -138,7 +158,26 @@ class ImuPath:
                 log.write("/estimate/imu", AttitudeEstimate(s.t_ns, "imu", r0, p0, y0))
                 log.write("/estimate/imu_vel", est)
         g = (float(gyro[0]), float(gyro[1]), float(gyro[2]))
-        return ImuUpdate(s.t_ns, dt, g, est, self.vel_aided)
+        sd = 0.0
+        if self.vel_source == "cruise":
+            sd = self.madgwick.params.cruise_sd
+        elif self.vel_source == "flow" and self._flow is not None:
+            sd = self._flow[1]
+        return ImuUpdate(s.t_ns, dt, g, est, self.vel_aided, sd)
+
+    def set_flow(self, fr, now_ns: int, max_age_ns: int) -> None:
+        """A valid optical-flow velocity (ground_flow.FlowResult), kept in its heading's
+        frame: a vehicle in a steady turn keeps its velocity there while the heading
+        turns, so it is turned to the current heading when used, up to `max_age_ns`.
+        None: no flow velocity to use (too slow to matter)."""
+        if fr is None:
+            self._flow = None
+            return
+        c, s_ = math.cos(fr.heading_rad), math.sin(fr.heading_rad)
+        ve, vn, vu = fr.v_enu
+        v_h = np.array([c * ve + s_ * vn, -s_ * ve + c * vn, vu])
+        sd = max(float(fr.sd_m_s), FLOW_SD_REL * math.hypot(ve, vn))
+        self._flow = (v_h, sd, now_ns + max_age_ns)
 
     def _disagrees(self, aided: np.ndarray, dt: float) -> bool:
         """Whether the aided accelerometer's vertical is, on average over half a second,
@@ -166,17 +205,39 @@ class ImuPath:
         motion: MotionSource | None,
     ) -> np.ndarray | None:
         """The accelerometer less the path's acceleration (vel_aid.py), when the vehicle's
-        velocity and heading are fresh, AHRS_VEL_AID is on and a velocity window
-        (AHRS_VEL_ACC_S) has been seen; else None."""
+        velocity and heading are fresh (or AHRS_CRUISE_V stands in for them), AHRS_VEL_AID
+        is on and a velocity window (AHRS_VEL_ACC_S) has been seen; else None."""
         a = self.madgwick.params
-        if not a.vel_aid or motion is None or not self.madgwick.state.initialised:
+        if not a.vel_aid or not self.madgwick.state.initialised:
             return None
-        mot = motion(t_ns, int(a.vel_to * 1e9))
-        if mot is None:
+        mot = motion(t_ns, int(a.vel_to * 1e9)) if motion is not None else None
+        if mot is not None:
+            source = "autopilot"
+        elif a.cruise_v > 0:
+            source = "cruise"
+        elif self._flow is not None and t_ns <= self._flow[2]:
+            source = "flow"
+        else:
+            source = ""
+        if source != self._source:
             self.path_acc.reset()  # the integral of the model must not span a gap
+            self._source = source
+        if not source:
             return None
-        v, heading, yaw_rate, t_v = mot
         roll, pitch = self.madgwick.roll_pitch()
+        if source != "autopilot":
+            # Our heading and turn rate, and a speed we are told (cruise) or measure (flow):
+            # the turn-rate model alone, ω_z ẑ × v (no velocity stream to differentiate).
+            heading = float(quat_to_euler_zyx(self.madgwick.state.q)[0])
+            c, s_ = math.cos(heading), math.sin(heading)
+            if source == "cruise":
+                v = np.array([a.cruise_v * c, a.cruise_v * s_, 0.0])
+            else:
+                fwd, left, up = self._flow[0]
+                v = np.array([c * fwd - s_ * left, s_ * fwd + c * left, up])
+            a_model = turn_acceleration(v, turn_rate_up(roll, pitch, gyro))
+            return accel - enu_in_body(a_model, heading, roll, pitch)
+        v, heading, yaw_rate, t_v = mot
         wz = turn_rate_up(roll, pitch, gyro) if yaw_rate is None else float(yaw_rate)
         a_model = turn_acceleration(v, wz)
         self.path_acc.model(dt, a_model)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from firmware_app.control.gimbal_controller import CTL_PARAMS, MNT_PARAMS
 from firmware_app.estimation import fusion as fusion_mod
+from firmware_app.estimation import ground_flow as flow_mod
 from firmware_app.estimation import ground_plane as gnd_mod
 from firmware_app.estimation import gyro_cal as gcal_mod
 from firmware_app.estimation import particle_filter as pf_mod
@@ -191,6 +192,7 @@ def param_groups() -> list[ParamGroup]:
         pf_mod.PARAMS,
         fusion_mod.PARAMS,
         MAV_PARAMS,
+        flow_mod.PARAMS,
     ]
 
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from firmware_app.flightlog import LogReadResult, read_log
 
-CUES = ("imu", "skyline", "ground", "fusion")
+CUES = ("imu", "imu_vel", "skyline", "ground", "fusion")
 FAIL_RAD = 0.3  # thesis, Table "Average RMSE": frame error > 0.3 rad over half the run
 
 

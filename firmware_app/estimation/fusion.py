@@ -178,6 +178,7 @@ class Fusion:
         self.rejected_in_row = 0
         self.restarts = 0
         self.aided = False
+        self.aided_sd = 0.0
         self.ref = ReferenceOffset()  # the skyline reference's offset (ref_offset.py)
         self.abs_rejected_in_row = 0  # absolute cues gated out while the skyline passed
         self.last_absolute_ns: int | None = None  # an absolute vision cue last accepted
@@ -200,12 +201,16 @@ class Fusion:
         imu_yaw: float,
         rng: np.random.Generator,
         aided: bool = False,
+        aided_sd: float = 0.0,
     ) -> None:
         """`aided`: the IMU level is velocity-aided (vel_aid.py), so it is absolute in
-        turns as well and may correct the skyline reference (FUS_REF_TAU)."""
+        turns as well and may correct the skyline reference (FUS_REF_TAU); `aided_sd`
+        (m/s) is how far the aiding velocity may be off (a cruise airspeed's, not an
+        autopilot's): the anchor is weakened by the bank that much speed makes."""
         self.t_ns = t_ns
         self.yaw = imu_yaw
         self.aided = aided
+        self.aided_sd = aided_sd
         # The rotation over (t - dt, t] is that of the mean rate of the interval: the
         # trapezoid of the two samples. Integrating the end sample alone (rectangle) puts
         # the attitude half a sample (5 ms) ahead whenever the rate changes.
@@ -312,9 +317,10 @@ class Fusion:
         if sig <= 0 or self._last_imu is None:
             return None
         var = sig * sig
-        if self.params.imu_vmax > 0 and self._last_gyro is not None and not self.aided:
+        v_off = self.aided_sd if self.aided else self.params.imu_vmax
+        if v_off > 0 and self._last_gyro is not None:
             wz = abs(float(self._last_gyro[2]))
-            var += math.atan(self.params.imu_vmax * wz / 9.81) ** 2
+            var += math.atan(v_off * wz / 9.81) ** 2
         return self._last_imu[0], self._last_imu[1], var
 
     def _learn_bias(self, cues: list, tau: float) -> None:

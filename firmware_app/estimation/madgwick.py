@@ -89,6 +89,28 @@ PARAMS = ParamGroup(
             "path's acceleration (estimation/vel_aid.py)",
         ),
         Param(
+            "CRUISE_V",
+            float,
+            0.0,
+            range=(0.0, 100.0),
+            units="m/s",
+            doc="a fixed wing's cruise airspeed, for a gimbal with no flight controller on "
+            "the link: without a fresh autopilot velocity the turn's centripetal "
+            "acceleration is taken as our gyro's turn rate times this speed along the "
+            "camera's heading, as ArduPilot's DCM does with its airspeed (0: off; never "
+            "for a multicopter, which hovers and crabs)",
+        ),
+        Param(
+            "CRUISE_SD",
+            float,
+            2.0,
+            range=(0.0, 50.0),
+            units="m/s",
+            doc="how far the true airspeed strays from CRUISE_V (speed changes, the TECS "
+            "loop): the fusion weakens the aided IMU level by atan(CRUISE_SD*w/g) in a "
+            "turn at yaw rate w",
+        ),
+        Param(
             "ZETA",
             float,
             0.003,

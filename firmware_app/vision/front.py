@@ -19,6 +19,8 @@ drifting.
 
 from __future__ import annotations
 
+import math
+
 from firmware_app.estimation import segmenter as seg_mod
 from firmware_app.estimation import skyline as sky_mod
 from firmware_app.events import Emit, Severity
@@ -66,7 +68,11 @@ def start_vision(board, params, rng, emit: Emit) -> VisionFrontEnd | None:
         return None
     vision_rng = rng.spawn(1)[0]  # the worker never shares the loop's generator
     pipe = VisionPipeline(
-        seg, params.snapshot("SKY_"), params.get("CAM_FOVY"), params.snapshot("GND_")
+        seg,
+        params.snapshot("SKY_"),
+        params.get("CAM_FOVY"),
+        params.snapshot("GND_"),
+        flow_params=params.snapshot("FLOW_"),
     )
     sched = VisionScheduler(
         pipe, threaded=board.realtime, latency_ticks=params.get("FUS_LAT_TICKS")
@@ -83,6 +89,8 @@ class VisionFrontEnd:
         self._errors_seen = 0
         self.rerefs = 0
         self.seg_reason = ""  # the segmenter's verdict on the last frame ("" when usable)
+        self.on_flow = None  # called with each valid optical-flow velocity (ImuPath.set_flow)
+        self._flow_state: str | None = None  # "" while the flow velocity is valid, or why not
 
     # ----- camera task: a new frame ---------------------------------------------------------
     def on_frame(self, f, tick: int, t_ns: int, start_ns: int | None, status, fusion, log):
@@ -95,7 +103,7 @@ class VisionFrontEnd:
         att = fusion.attitude_at(f.t_ns) if yaw is not None else None
         if att is not None:
             yaw = att[2]  # the heading at the frame's capture, as the references take it
-        self.backend.submit(tick, f, self.rng, status.baro_alt_m, yaw)
+        self.backend.submit(tick, f, self.rng, status.baro_alt_m, yaw, att)
 
     def _maybe_reference(self, view, t_ns, start_ns, status, fusion, log) -> None:
         est = status.imu_estimate
@@ -177,6 +185,8 @@ class VisionFrontEnd:
                 )
         for res in vp.released(tick):
             self.seg_reason = res.seg_reason
+            if res.flow is not None:
+                self._flow(res.flow, now_ns, log)
             cues = [res.skyline] + ([res.ground] if res.ground is not None else [])
             fusion.on_cues(cues, app_rng)
             fused_any = True
@@ -205,6 +215,37 @@ class VisionFrontEnd:
                     )
                     log.write(f"/estimate/{ob.cue}", est, log_time_ns=now_ns)
         return fused_any
+
+    def _flow(self, fr, now_ns: int, log) -> None:
+        """An optical-flow velocity: to the IMU's velocity aiding when valid, to the log
+        either way, and a status event when it starts or stops being valid (with why)."""
+        if fr.valid and self.on_flow is not None:
+            # Hovering, there is no turn to correct: the plain level is the right one.
+            fast = math.hypot(fr.v_enu[0], fr.v_enu[1]) >= self.params.get("FLOW_MIN_V")
+            self.on_flow(fr if fast else None, now_ns, int(self.params.get("FLOW_TO") * 1e9))
+        state = "" if fr.valid else fr.reason
+        if (state == "") != (self._flow_state == ""):
+            if state == "":
+                self._emit("vision", Severity.INFO, "optical-flow ground velocity valid")
+            elif self._flow_state is not None:
+                self._emit("vision", Severity.NOTICE, f"optical-flow velocity lost: {state}")
+        self._flow_state = state
+        if log is not None:
+            rec = {
+                "t_ns": fr.t_ns,
+                "t0_ns": fr.t0_ns,
+                "t1_ns": fr.t1_ns,
+                "valid": fr.valid,
+                "ve_m_s": fr.v_enu[0] if fr.valid else None,
+                "vn_m_s": fr.v_enu[1] if fr.valid else None,
+                "vu_m_s": fr.v_enu[2] if fr.valid else None,
+                "heading_rad": fr.heading_rad if fr.valid else None,
+                "sd_m_s": fr.sd_m_s if fr.valid else None,
+                "n": fr.n,
+                "rms_px": fr.rms_px if fr.valid else None,
+                "reason": fr.reason,
+            }
+            log.write_json("/vision/flow", "FlowVelocity", rec, now_ns)
 
     def apply_params(self, table) -> None:
         self.backend.apply_params(table)

@@ -1,4 +1,5 @@
-"""The vision pipeline of one frame: segmenter → skyline cue and ground-plane cue.
+"""The vision pipeline of one frame: segmenter → skyline cue, ground-plane cue, and the
+ground velocity from optical flow (estimation/ground_flow.py, one per keyframe interval).
 
 How it is scheduled (in the tick, a thread, or a process) is `scheduler.py` and
 `process.py`; each result keeps its frame's capture time.
@@ -13,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from firmware_app.estimation.geometry import PinholeCamera
+from firmware_app.estimation.ground_flow import FlowParams, FlowResult, GroundFlow
 from firmware_app.estimation.ground_plane import GroundParams, ground_observation
 from firmware_app.estimation.segmenter import Segmenter
 from firmware_app.estimation.skyline import LineFit, SkylineTracker
@@ -67,6 +69,7 @@ class VisionResult:
     seg_reason: str = ""
     ground: SkyObservation | None = None
     mask: np.ndarray | None = None  # the sky probability map (kept for the overlay video)
+    flow: FlowResult | None = None  # at the end of a flow keyframe interval
 
 
 class VisionPipeline:
@@ -77,13 +80,16 @@ class VisionPipeline:
         fovy_rad: float,
         ground_params: GroundParams | None = None,
         keep_mask: bool = False,
+        flow_params: FlowParams | None = None,
     ) -> None:
         self.seg = segmenter
         self.tracker_params = tracker_params
         self.ground_params = ground_params or GroundParams()
+        self.flow_params = flow_params or FlowParams()
         self.fovy = fovy_rad
         self.keep_mask = keep_mask
         self.tracker: SkylineTracker | None = None
+        self.flow: GroundFlow | None = None
 
     def apply_params(self, table) -> None:
         """Live tunables from a ParamTable (SKY_, SEG_, GND_), at a frame boundary."""
@@ -92,13 +98,16 @@ class VisionPipeline:
             self.tracker.params = self.tracker_params
         self.seg.params = table.snapshot("SEG_")
         self.ground_params = table.snapshot("GND_")
+        self.flow_params = table.snapshot("FLOW_")
+        if self.flow is not None:
+            self.flow.params = self.flow_params
 
     def _tracker(self, frame: Frame) -> SkylineTracker:
         h, w = frame.image.shape[:2]
         if self.tracker is None or (self.tracker.cam.width, self.tracker.cam.height) != (w, h):
-            self.tracker = SkylineTracker(
-                PinholeCamera.from_fovy(self.fovy, w, h), self.tracker_params
-            )
+            cam = PinholeCamera.from_fovy(self.fovy, w, h)
+            self.tracker = SkylineTracker(cam, self.tracker_params)
+            self.flow = GroundFlow(cam, self.flow_params)
         return self.tracker
 
     def process(
@@ -107,7 +116,10 @@ class VisionPipeline:
         rng: np.random.Generator,
         alt_m: float | None,
         yaw_rad: float | None = None,
+        att: tuple[float, float, float] | None = None,
     ) -> VisionResult:
+        """`att`: the camera's fused (roll, pitch, yaw) at the frame's capture, for the
+        optical flow (no flow without it)."""
         import cv2
 
         trk = self._tracker(frame)
@@ -115,18 +127,26 @@ class VisionPipeline:
         if not mask.valid:
             obs = SkyObservation(frame.t_ns, "skyline", math.nan, math.nan, math.inf, False)
             gnd = SkyObservation(frame.t_ns, "ground", math.nan, math.nan, math.inf, False)
-            return VisionResult(frame.t_ns, obs, None, mask.reason, gnd)
+            flow = self.flow.interrupt(frame.t_ns, f"frame unusable ({mask.reason})")
+            return VisionResult(frame.t_ns, obs, None, mask.reason, gnd, flow=flow)
         gray = cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
         obs = trk.observe(frame.t_ns, mask.prob, gray, rng, alt_m, yaw_rad)
         gnd = ground_observation(
             frame.t_ns, trk.state.frame_fit, trk.cam, alt_m, self.ground_params
         )
+        flow = None
+        if self.flow_params.on:
+            prob = mask.prob
+            if prob.shape != gray.shape:
+                prob = cv2.resize(prob, (gray.shape[1], gray.shape[0]))
+            flow = self.flow.observe(frame.t_ns, gray, prob < 0.5, att, alt_m)
         return VisionResult(
             frame.t_ns,
             obs,
             trk.state.frame_fit,
             ground=gnd,
             mask=mask.prob if self.keep_mask else None,
+            flow=flow,
         )
 
 

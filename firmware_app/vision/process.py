@@ -50,7 +50,11 @@ def _vision_main(cmd_conn, res_conn, values: dict, seed: int, nice: int) -> None
         apply(values)
         seg = seg_mod.Segmenter(params=table.snapshot("SEG_"))
         pipe = VisionPipeline(
-            seg, table.snapshot("SKY_"), table.get("CAM_FOVY"), table.snapshot("GND_")
+            seg,
+            table.snapshot("SKY_"),
+            table.get("CAM_FOVY"),
+            table.snapshot("GND_"),
+            flow_params=table.snapshot("FLOW_"),
         )
     except Exception as e:
         res_conn.send(("fatal", f"{type(e).__name__}: {e}"))
@@ -66,7 +70,7 @@ def _vision_main(cmd_conn, res_conn, values: dict, seed: int, nice: int) -> None
                 return
             if msg[0] == "stop":
                 return
-            _, shm_name, shape, t_ns, seq, exposure, alt, yaw, cmds = msg
+            _, shm_name, shape, t_ns, seq, exposure, alt, yaw, att, cmds = msg
             for c in cmds:
                 if c[0] == "params":
                     apply(c[1])
@@ -79,7 +83,7 @@ def _vision_main(cmd_conn, res_conn, values: dict, seed: int, nice: int) -> None
                 shm = shared_memory.SharedMemory(name=shm_name)
             img = np.ndarray(shape, np.uint8, buffer=shm.buf).copy()
             try:
-                res = pipe.process(Frame(t_ns, img, seq, exposure), rng, alt, yaw)
+                res = pipe.process(Frame(t_ns, img, seq, exposure), rng, alt, yaw, att)
             except Exception as e:
                 res_conn.send(("error", f"{type(e).__name__}: {e}", _mirror(pipe)))
                 continue
@@ -181,7 +185,7 @@ class VisionProcess:
         self.notice = None
         return "ready"
 
-    def submit(self, tick: int, frame: Frame, rng, alt_m, yaw_rad=None) -> None:
+    def submit(self, tick: int, frame: Frame, rng, alt_m, yaw_rad=None, att=None) -> None:
         self._check_start()
         if self._busy or self._dead or not self.ready:
             self.dropped += 1
@@ -203,6 +207,7 @@ class VisionProcess:
                     frame.exposure_s,
                     alt_m,
                     yaw_rad,
+                    att,
                     cmds,
                 )
             )

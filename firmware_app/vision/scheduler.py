@@ -43,6 +43,7 @@ class VisionScheduler:
         rng: np.random.Generator,
         alt_m: float | None,
         yaw_rad: float | None = None,
+        att: tuple[float, float, float] | None = None,
     ) -> None:
         if self._queued_ref is not None and self.pipeline.tracker is not None:
             self.pipeline.tracker.set_reference(*self._queued_ref)
@@ -54,10 +55,10 @@ class VisionScheduler:
             if self._future is not None:
                 self.dropped += 1
                 return
-            self._future = self._pool.submit(self.pipeline.process, frame, rng, alt_m, yaw_rad)
+            self._future = self._pool.submit(self.pipeline.process, frame, rng, alt_m, yaw_rad, att)
             return
         try:
-            res = self.pipeline.process(frame, rng, alt_m, yaw_rad)
+            res = self.pipeline.process(frame, rng, alt_m, yaw_rad, att)
         except Exception as e:  # a vision failure degrades to IMU-only, never stops the loop
             self.errors += 1
             self.last_error = f"{type(e).__name__}: {e}"

@@ -48,17 +48,29 @@ def run_task(spec: dict, pid_dir: str | None = None, keep_log: str | None = None
     return out
 
 
-def _scenario_run(spec: dict, keep_log: str | None) -> dict:
+def scenario_and_table(spec: dict):
+    """The run's scenario and parameter table. run_scenario applies the scenario's
+    [params] on top of the table, so a variant's value for a parameter the scenario also
+    sets goes into the scenario's too: the variant's wins."""
+    from dataclasses import replace
+
     from firmware_app.param_table import build_param_table
-    from sim.evaluate import evaluate_log
-    from sim.hil import run_scenario
-    from sim.logdigest import digest_log, overall
     from sim.scenario import parse_scenario
 
     sc = parse_scenario(spec["scenario_data"], spec["source"])
     table = build_param_table()
     if spec["params"]:
         table.apply_mapping(dict(spec["params"]), "campaign variant", "config")
+        sc = replace(sc, params=tuple({**dict(sc.params), **dict(spec["params"])}.items()))
+    return sc, table
+
+
+def _scenario_run(spec: dict, keep_log: str | None) -> dict:
+    from sim.evaluate import evaluate_log
+    from sim.hil import run_scenario
+    from sim.logdigest import digest_log, overall
+
+    sc, table = scenario_and_table(spec)
     work = Path(tempfile.mkdtemp(prefix="campaign-"))
     try:
         log = work / "run.mcap"

@@ -155,3 +155,24 @@ def test_the_cli_refuses_a_bad_campaign_with_exit_2(tmp_path, capsys):
     p.write_text('[campaign]\nscenarios = ["gentle"]\nseeds = "ten"\n')
     assert main(["campaign", str(p), "--out", str(tmp_path / "o")]) == 2
     assert "seeds" in capsys.readouterr().err
+
+
+def test_a_variants_parameter_wins_over_the_scenarios_own():
+    """turning_cruise sets AHRS_CRUISE_V = 25 in its [params]; a variant at 22.5 must run
+    at 22.5 (run_scenario applies the scenario's [params] last), other values kept."""
+    from dataclasses import asdict
+
+    from sim.campaign.task import scenario_and_table
+
+    camp = parse_campaign(
+        {
+            "campaign": {"name": "t", "scenarios": ["turning_cruise"], "seeds": 1},
+            "variant": [{"name": "low", "params": {"AHRS_CRUISE_V": 22.5}}],
+            "metric": [{"name": "lvl", "path": "stabilization.max_rms_rad"}],
+        },
+        "test campaign",
+    )
+    sc, table = scenario_and_table(asdict(camp.runs[0]))
+    params = dict(sc.params)
+    assert params["AHRS_CRUISE_V"] == 22.5 and params["FUS_IMU_VMAX"] == 25.0
+    assert table.get("AHRS_CRUISE_V") == 22.5

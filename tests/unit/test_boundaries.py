@@ -49,7 +49,8 @@ def test_algorithms_import_no_io(pkg):
         "cv2",
         "onnxruntime",
     )
-    allowed_cv2 = {"segmenter.py", "skyline.py", "ground_plane.py"}  # image processing (issues 4-5)
+    # image processing (issues 4-5; the optical flow, issue 33)
+    allowed_cv2 = {"segmenter.py", "skyline.py", "ground_plane.py", "ground_flow.py"}
     bad = {}
     for f in _files(pkg):
         for m in _imports(f):

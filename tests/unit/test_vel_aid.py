@@ -220,3 +220,86 @@ def test_losing_the_autopilot_falls_back_and_says_so(tmp_path):
     assert off in notes and notes.index(on) < notes.index(off)
     assert on in notes[notes.index(off) :]
     assert summ.ticks >= 1900
+
+
+@pytest.mark.parametrize("speed_error", [0.0, 0.1])
+def test_cruise_airspeed_aids_a_fixed_wing_without_a_flight_controller(speed_error):
+    """A fixed wing flies S-turns at 25 m/s (yaw rate 0.14 sin(2πt/20) rad/s, bank up to
+    20°) with no autopilot on the link; the gimbal holds the camera level. Plain Madgwick
+    follows the apparent vertical; with AHRS_CRUISE_V the turn rate times the cruise
+    speed along our own heading is removed and the level is good to the speed's error
+    (10 % off: about a tenth of the bank)."""
+    from dataclasses import replace
+
+    from firmware_app.estimation import gyro_cal
+    from firmware_app.imu_path import ImuPath
+    from firmware_app.records import ImuSample
+
+    v, dt = 25.0, 0.01
+    events = []
+
+    def run(cruise_v):
+        path = ImuPath(gyro_cal.PARAMS.snapshot_class(), lambda *a: events.append(a))
+        path.set_params(replace(path.madgwick.params, cruise_v=cruise_v))
+        heading, errs, sds = 0.0, [], []
+        for k in range(int(60 / dt)):
+            t = k * dt
+            w = 0.14 * math.sin(2 * math.pi * t / 20.0)
+            heading += w * dt
+            v_enu = v * np.array([math.cos(heading), math.sin(heading), 0.0])
+            a_world = w * np.array([-v_enu[1], v_enu[0], 0.0])
+            R = euler_zyx_to_rotmat(heading, 0.0, 0.0)  # the camera, held level
+            accel = R.T @ (a_world + [0.0, 0.0, G])
+            u = path.on_sample(ImuSample(int(t * 1e9), (0.0, 0.0, w), tuple(accel)), None, None)
+            assert u is not None
+            if t > 20.0:
+                errs.append(math.hypot(u.estimate.roll_rad, u.estimate.pitch_rad))
+                sds.append(u.vel_sd)
+        return float(np.sqrt(np.mean(np.square(errs)))), path, sds
+
+    plain, p0, _ = run(0.0)
+    aided, p1, sds = run(v * (1.0 + speed_error))
+    assert not p0.vel_aided and plain > 0.08  # the bank fools the plain filter
+    assert p1.vel_aided and p1.vel_source == "cruise"
+    assert sds and all(s == p1.madgwick.params.cruise_sd for s in sds)
+    assert aided < (0.01 if speed_error == 0 else 0.04)
+    assert aided < plain / (8.0 if speed_error == 0 else 2.5)
+    assert any("cruise airspeed" in str(e) for e in events)
+    print(f"plain {plain:.4f} rad, cruise-aided {aided:.4f} rad")
+
+
+def test_optical_flow_velocity_aids_the_level_and_goes_stale():
+    """The same S-turns with no cruise speed: the flow's velocity (one every 0.5 s, the
+    interval's mean, 5 % slow) aids the level; when the flow stops, after FLOW_TO the
+    level is not aided any more, and a hover's (None) is never used."""
+    from firmware_app.estimation import gyro_cal
+    from firmware_app.estimation.ground_flow import FlowResult
+    from firmware_app.imu_path import ImuPath
+    from firmware_app.records import ImuSample
+
+    v, dt = 25.0, 0.01
+    path = ImuPath(gyro_cal.PARAMS.snapshot_class(), lambda *a: None)
+    heading, errs, aided_at = 0.0, [], []
+    for k in range(int(60 / dt)):
+        t = k * dt
+        w = 0.14 * math.sin(2 * math.pi * t / 20.0)
+        heading += w * dt
+        v_enu = v * np.array([math.cos(heading), math.sin(heading), 0.0])
+        if k % 50 == 0 and t < 50.0:
+            vm = 0.95 * v_enu
+            fr = FlowResult(
+                int(t * 1e9), 0, 0, (vm[0], vm[1], 0.0), 0.3, 60, 0.1, True, "", heading
+            )
+            path.set_flow(fr, int(t * 1e9), int(1.5e9))
+        a_world = w * np.array([-v_enu[1], v_enu[0], 0.0])
+        R = euler_zyx_to_rotmat(heading, 0.0, 0.0)
+        accel = R.T @ (a_world + [0.0, 0.0, G])
+        u = path.on_sample(ImuSample(int(t * 1e9), (0.0, 0.0, w), tuple(accel)), None, None)
+        aided_at.append((t, u.vel_aided, u.vel_sd))
+        if 20.0 < t < 50.0:
+            errs.append(math.hypot(u.estimate.roll_rad, u.estimate.pitch_rad))
+    assert float(np.sqrt(np.mean(np.square(errs)))) < 0.02  # plain: 0.18 rad (test above)
+    assert all(a and sd == pytest.approx(0.05 * 0.95 * v) for t, a, sd in aided_at if 1 < t < 50)
+    assert not any(a for t, a, _ in aided_at if t > 51.6)  # stale after FLOW_TO
+    path.set_flow(None, 0, 0)
+    assert path._flow is None
