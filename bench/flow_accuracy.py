@@ -3,12 +3,21 @@
 Runs the HIL loop (the real pipeline: segmenter, fused attitude at capture, barometer)
 over flat textured land at several heights, S-turns at 25 m/s, no flight controller, and
 compares each valid `/vision/flow` velocity with the truth: the vehicle's displacement
-over the same keyframe interval divided by its length. Prints, per height, the median and
-p90 of |v − v_true| / |v_true| over all intervals and seeds, the fraction of intervals
-with a valid velocity, and the ratio of the median to the issue's 10 % goal.
+over the same keyframe interval divided by its length. Both are compared in the frame of
+the camera's heading at the interval's middle (the estimate's own heading, the truth's):
+the firmware has no magnetometer, its heading drifts with the gyro's offset, and the IMU's
+velocity aiding uses the velocity in that frame, never in absolute ENU. Prints, per
+height, the median and p90 of |v − v_true| / |v_true| over all intervals and seeds, the
+fraction of intervals with a valid velocity, and the ratio of the median to the issue's
+10 % goal.
 
     python bench/flow_accuracy.py                 # 60, 120, 250, 400 m; seeds 0-2; 30 s
     python bench/flow_accuracy.py --heights 400 --seeds 0 1 2 3 4 --ground snow
+    python bench/flow_accuracy.py --oracle        # the flow alone, on the sim's truth
+
+`--oracle` runs `GroundFlow` on the same rendered frames with the simulator's true camera
+attitude, sky mask and height instead of the firmware's fused attitude, segmenter and
+barometer: the flow method's own error, apart from the inputs it is given.
 """
 
 from __future__ import annotations
@@ -28,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def one_run(height: float, seed: int, duration: float, ground: str, scenario: str):
+def one_run(height: float, seed: int, duration: float, ground: str, scenario: str, oracle: bool):
     import tomllib
 
     from firmware_app.flightlog import read_log
@@ -40,17 +49,39 @@ def one_run(height: float, seed: int, duration: float, ground: str, scenario: st
     data["world"]["ground"] = ground
     data["scenario"]["duration_s"] = duration
     sc = parse_scenario(data, f"{scenario} at {height:g} m")
-    ts, pos = [], []
+    ts, pos, yaws, frames = [], [], [], []
+
+    from sim.devices.camera import CameraEmulator
+
+    worlds = []
 
     def on_tick(tick, app, world):
         tr = world.physics.truth()
         ts.append(tr.t_ns)
         pos.append(tr.pos_m[:2].copy())
+        yaws.append(_heading(tr.cam_quat))
+        worlds[:1] = [world]
+
+    capture = CameraEmulator.capture
+
+    def capture_and_keep(cam, t_ns, cam_quat, gyro_rad_s):
+        """The frame with the truth of its capture: attitude, height over the ground, mask."""
+        capture(cam, t_ns, cam_quat, gyro_rad_s)
+        if worlds:
+            agl = worlds[0].physics.truth().agl_m
+            frames.append((t_ns, cam._last_img, np.array(cam_quat), agl, cam.sky_mask()))
 
     with tempfile.TemporaryDirectory() as d:
         log = Path(d) / "run.mcap"
-        run_scenario(sc, log_path=log, seed=seed, on_tick=on_tick)
+        if oracle:
+            CameraEmulator.capture = capture_and_keep
+        try:
+            run_scenario(sc, log_path=log, seed=seed, on_tick=on_tick)
+        finally:
+            CameraEmulator.capture = capture
         flows = [m.data for m in read_log(log).topic("/vision/flow")]
+    if oracle:
+        flows = _oracle_flows(frames)
     t = np.array(ts, float)
     p = np.array(pos)
     errs, n_valid = [], 0
@@ -62,9 +93,50 @@ def one_run(height: float, seed: int, duration: float, ground: str, scenario: st
         if i1 >= len(t) or i1 <= i0:
             continue
         v_true = (p[i1] - p[i0]) / ((t[i1] - t[i0]) * 1e-9)
-        err = math.hypot(f["ve_m_s"] - v_true[0], f["vn_m_s"] - v_true[1])
+        im = int(np.searchsorted(t, (f["t0_ns"] + f["t1_ns"]) / 2))
+        a, b = (
+            _in_heading((f["ve_m_s"], f["vn_m_s"]), f["heading_rad"]),
+            _in_heading(v_true, yaws[min(im, len(yaws) - 1)]),
+        )
+        err = math.hypot(a[0] - b[0], a[1] - b[1])
         errs.append(err / max(float(np.hypot(*v_true)), 1e-6))
     return errs, n_valid, len(flows)
+
+
+def _heading(q) -> float:
+    """The camera's heading (ENU, rad): its optical axis, body x, projected on the level."""
+    from firmware_app.estimation.geometry import quat_to_rotmat
+
+    x = quat_to_rotmat(np.asarray(q, float))[:, 0]
+    return math.atan2(float(x[1]), float(x[0]))
+
+
+def _in_heading(v, heading: float) -> tuple[float, float]:
+    """(forward, left) of a horizontal ENU velocity, in a heading's frame."""
+    c, s = math.cos(heading), math.sin(heading)
+    return c * v[0] + s * v[1], -s * v[0] + c * v[1]
+
+
+def _oracle_flows(frames) -> list[dict]:
+    import cv2
+
+    from firmware_app.estimation.geometry import PinholeCamera, quat_to_euler_zyx
+    from firmware_app.estimation.ground_flow import GroundFlow
+
+    img = frames[0][1]
+    cam = PinholeCamera.from_fovy(math.radians(48.8), img.shape[1], img.shape[0])
+    flow = GroundFlow(cam)
+    out = []
+    for t, rgb, q, agl, sky in frames:
+        yaw, pitch, roll = quat_to_euler_zyx(q)
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        r = flow.observe(t, gray, ~sky, (roll, pitch, yaw), agl)
+        if r is not None:
+            out.append(
+                {"valid": r.valid, "t0_ns": r.t0_ns, "t1_ns": r.t1_ns,
+                 "ve_m_s": r.v_enu[0], "vn_m_s": r.v_enu[1], "heading_rad": r.heading_rad}
+            )  # fmt: skip
+    return out
 
 
 def main() -> None:
@@ -74,13 +146,14 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--ground", default="grass", choices=["grass", "desert", "snow"])
     ap.add_argument("--scenario", default="turning_plain", help="a flat-land scenario")
+    ap.add_argument("--oracle", action="store_true", help="the sim's truth as the inputs")
     ap.add_argument("--json", help="write the table here as JSON too")
     a = ap.parse_args()
     rows = []
     for h in a.heights:
         errs, valid, total = [], 0, 0
         for s in a.seeds:
-            e, v, n = one_run(h, s, a.duration, a.ground, a.scenario)
+            e, v, n = one_run(h, s, a.duration, a.ground, a.scenario, a.oracle)
             errs += e
             valid += v
             total += n
@@ -90,6 +163,7 @@ def main() -> None:
             {
                 "height_m": h,
                 "ground": a.ground,
+                "inputs": "oracle" if a.oracle else "firmware",
                 "seeds": a.seeds,
                 "intervals": total,
                 "valid": valid,
@@ -98,7 +172,8 @@ def main() -> None:
             }
         )
         print(
-            f"{h:6.0f} m {a.ground}: median |v-v_true|/|v_true| {med * 100:.1f} % "
+            f"{h:6.0f} m {a.ground}{' (oracle inputs)' if a.oracle else ''}: "
+            f"median |v-v_true|/|v_true| {med * 100:.1f} % "
             f"(p90 {p90 * 100:.1f} %), valid {valid}/{total} intervals, seeds {a.seeds}; "
             f"ratio to the 10 % goal {med / 0.10:.2f}",
             flush=True,

@@ -5,7 +5,10 @@ Each logged camera frame with
   (the cleaned mask, as the skyline cue sees it);
 - the skyline line the firmware fitted for that frame (yellow, from /vision/line);
 - the horizon of the estimated attitude (blue: fused, or IMU-only when fusion was not
-  valid) against the true horizon (red, sim logs only).
+  valid) against the true horizon (red, sim logs only);
+- the optical flow's ground velocity (magenta arrows, from /vision/flow): where a grid of
+  ground points moves in FLOW_ARROW_S of the measured velocity with the rotation left
+  out, on the fused attitude and the barometer's height, and the speed as text.
 The horizon of a camera at roll φ and pitch θ is v = c_y − tan φ (u − c_x) − f tan θ / cos φ.
 
 Frames are logged one in SYS_FRAME_LOG_N (20 by default: 1 fps at 20 Hz); set it to 1 for
@@ -55,6 +58,31 @@ def horizon_points(roll: float, pitch: float, w: int, h: int, fovy: float):
     return (0, int(round(v0))), (w - 1, int(round(v1)))
 
 
+FLOW_ARROW_S = 5.0
+
+
+def flow_arrows(roll, pitch, heading, height_m, v_enu, w, h, fovy, dt_s=FLOW_ARROW_S):
+    """Image segments ((u0, v0), (u1, v1)) of ground points on a grid below the horizon
+    and where the velocity v_enu carries them (relative to the camera) in dt_s."""
+    from firmware_app.estimation.geometry import PinholeCamera
+    from firmware_app.estimation.ground_flow import camera_to_world
+
+    cam = PinholeCamera.from_fovy(fovy, w, h)
+    R = camera_to_world(roll, pitch, heading)
+    uu, vv = np.meshgrid(np.linspace(w * 0.1, w * 0.9, 7), np.linspace(h * 0.1, h * 0.95, 8))
+    uv = np.stack([uu.ravel(), vv.ravel()], 1)
+    rays = cam.unproject(uv) @ R.T
+    below = rays[:, 2] < -0.05
+    P = rays[below] * (height_m / -rays[below, 2:3])  # ground points, camera at the origin
+    moved = P - np.array([v_enu[0], v_enu[1], 0.0]) * dt_s
+    p1 = cam.project(moved @ R)
+    out = []
+    for a, b in zip(uv[below], p1):
+        if np.all(np.isfinite(b)) and abs(b[0]) < 4 * w and abs(b[1]) < 4 * h:
+            out.append(((round(a[0]), round(a[1])), (round(b[0]), round(b[1]))))
+    return out
+
+
 def write_video(log_path: str | Path, out_path: str | Path, fps: float = 10.0) -> int:
     """Render the overlay video; returns the number of frames written."""
     import cv2
@@ -79,6 +107,18 @@ def write_video(log_path: str | Path, out_path: str | Path, fps: float = 10.0) -
     fused = _series(res, "/estimate/fusion", ("roll_rad", "pitch_rad"))
     imu = _series(res, "/estimate/imu", ("roll_rad", "pitch_rad"))
     lines = {m.data["t_ns"]: m.data for m in res.topic("/vision/line")}
+    flows = [m.data for m in res.topic("/vision/flow") if m.data.get("valid")]
+    baro = _series(res, "/baro", ("alt_m",))
+    ground_alt = float(
+        next(
+            (
+                m.data["value"]
+                for m in res.topic("/params/initial")
+                if m.data["name"] == "FLOW_GROUND_ALT"
+            ),
+            0.0,
+        )
+    )
     seg = Segmenter()
     writer = None
     n = 0
@@ -117,6 +157,13 @@ def write_video(log_path: str | Path, out_path: str | Path, fps: float = 10.0) -
                 if hp:
                     cv2.line(bgr, *hp, (255, 80, 0), 1)
                 text.append(f"{label} r {math.degrees(r):+6.2f} p {math.degrees(p):+6.2f}")
+            fl = next((f for f in reversed(flows) if 0 <= t - f["t1_ns"] < 1.5e9), None)
+            alt = _at(baro, t, "alt_m", 1e9)
+            if fl is not None and r is not None and alt is not None:
+                v = (fl["ve_m_s"], fl["vn_m_s"])
+                for a, b in flow_arrows(r, p, fl["heading_rad"], alt - ground_alt, v, w, h, fovy):
+                    cv2.arrowedLine(bgr, a, b, (255, 0, 255), 1, tipLength=0.2)
+                text.append(f"flow {math.hypot(*v):5.1f} m/s")
             tr, tp = _at(truth, t, "cam_roll_rad"), _at(truth, t, "cam_pitch_rad")
             if tr is not None:
                 hp = horizon_points(tr, tp, w, h, fovy)

@@ -57,3 +57,21 @@ def test_oracle_masks_feed_the_cues_ground_truth(tmp_path):
     sky = evaluate_log(log)["estimation"]["skyline"]
     assert sky is not None and sky["samples"] >= 10
     assert max(sky["roll_rmse_rad"], sky["pitch_rmse_rad"]) < 0.01
+
+
+def test_flow_arrows_expand_from_the_direction_of_flight():
+    """Flying forward (east, heading 0) at 10 m/s and 100 m, camera pitched 0.2 rad down:
+    the ground below the horizon streams down and away from the centre column."""
+    import math
+
+    from sim.overlay import flow_arrows
+
+    arrows = flow_arrows(0.0, 0.2, 0.0, 100.0, (10.0, 0.0), 320, 240, math.radians(48.8))
+    assert len(arrows) > 20
+    for (u0, v0), (u1, v1) in arrows:
+        assert v1 > v0  # nearer: lower in the image
+        if abs(u0 - 159.5) > 30:
+            assert (u1 - 159.5) * (u0 - 159.5) > 0 and abs(u1 - 159.5) >= abs(u0 - 159.5)
+    assert flow_arrows(0.0, 0.2, 0.0, 100.0, (0.0, 0.0), 320, 240, 0.85) == [
+        (a, a) for a, _ in flow_arrows(0.0, 0.2, 0.0, 100.0, (0.0, 0.0), 320, 240, 0.85)
+    ]  # no velocity, no motion
