@@ -222,6 +222,22 @@ def test_losing_the_autopilot_falls_back_and_says_so(tmp_path):
     assert summ.ticks >= 1900
 
 
+def _s_turns(v: float, dt: float, duration_s: float = 60.0):
+    """A fixed wing's S-turns at speed v (yaw rate 0.14 sin(2πt/20) rad/s, bank up to 20°),
+    the camera held level: (t, heading, ENU velocity, the IMU sample) every dt."""
+    from firmware_app.records import ImuSample
+
+    heading = 0.0
+    for k in range(int(duration_s / dt)):
+        t = k * dt
+        w = 0.14 * math.sin(2 * math.pi * t / 20.0)
+        heading += w * dt
+        v_enu = v * np.array([math.cos(heading), math.sin(heading), 0.0])
+        a_world = w * np.array([-v_enu[1], v_enu[0], 0.0])
+        accel = euler_zyx_to_rotmat(heading, 0.0, 0.0).T @ (a_world + [0.0, 0.0, G])
+        yield t, heading, v_enu, ImuSample(int(t * 1e9), (0.0, 0.0, w), tuple(accel))
+
+
 @pytest.mark.parametrize("speed_error", [0.0, 0.1])
 def test_cruise_airspeed_aids_a_fixed_wing_without_a_flight_controller(speed_error):
     """A fixed wing flies S-turns at 25 m/s (yaw rate 0.14 sin(2πt/20) rad/s, bank up to
@@ -233,7 +249,6 @@ def test_cruise_airspeed_aids_a_fixed_wing_without_a_flight_controller(speed_err
 
     from firmware_app.estimation import gyro_cal
     from firmware_app.imu_path import ImuPath
-    from firmware_app.records import ImuSample
 
     v, dt = 25.0, 0.01
     events = []
@@ -241,16 +256,9 @@ def test_cruise_airspeed_aids_a_fixed_wing_without_a_flight_controller(speed_err
     def run(cruise_v):
         path = ImuPath(gyro_cal.PARAMS.snapshot_class(), lambda *a: events.append(a))
         path.set_params(replace(path.madgwick.params, cruise_v=cruise_v))
-        heading, errs, sds = 0.0, [], []
-        for k in range(int(60 / dt)):
-            t = k * dt
-            w = 0.14 * math.sin(2 * math.pi * t / 20.0)
-            heading += w * dt
-            v_enu = v * np.array([math.cos(heading), math.sin(heading), 0.0])
-            a_world = w * np.array([-v_enu[1], v_enu[0], 0.0])
-            R = euler_zyx_to_rotmat(heading, 0.0, 0.0)  # the camera, held level
-            accel = R.T @ (a_world + [0.0, 0.0, G])
-            u = path.on_sample(ImuSample(int(t * 1e9), (0.0, 0.0, w), tuple(accel)), None, None)
+        errs, sds = [], []
+        for t, _, _, sample in _s_turns(v, dt):
+            u = path.on_sample(sample, None, None)
             assert u is not None
             if t > 20.0:
                 errs.append(math.hypot(u.estimate.roll_rad, u.estimate.pitch_rad))
@@ -275,26 +283,18 @@ def test_optical_flow_velocity_aids_the_level_and_goes_stale():
     from firmware_app.estimation import gyro_cal
     from firmware_app.estimation.ground_flow import FlowResult
     from firmware_app.imu_path import ImuPath
-    from firmware_app.records import ImuSample
 
     v, dt = 25.0, 0.01
     path = ImuPath(gyro_cal.PARAMS.snapshot_class(), lambda *a: None)
-    heading, errs, aided_at = 0.0, [], []
-    for k in range(int(60 / dt)):
-        t = k * dt
-        w = 0.14 * math.sin(2 * math.pi * t / 20.0)
-        heading += w * dt
-        v_enu = v * np.array([math.cos(heading), math.sin(heading), 0.0])
+    errs, aided_at = [], []
+    for k, (t, heading, v_enu, sample) in enumerate(_s_turns(v, dt)):
         if k % 50 == 0 and t < 50.0:
             vm = 0.95 * v_enu
             fr = FlowResult(
                 int(t * 1e9), 0, 0, (vm[0], vm[1], 0.0), 0.3, 60, 0.1, True, "", heading
             )
             path.set_flow(fr, int(t * 1e9), int(1.5e9))
-        a_world = w * np.array([-v_enu[1], v_enu[0], 0.0])
-        R = euler_zyx_to_rotmat(heading, 0.0, 0.0)
-        accel = R.T @ (a_world + [0.0, 0.0, G])
-        u = path.on_sample(ImuSample(int(t * 1e9), (0.0, 0.0, w), tuple(accel)), None, None)
+        u = path.on_sample(sample, None, None)
         aided_at.append((t, u.vel_aided, u.vel_sd))
         if 20.0 < t < 50.0:
             errs.append(math.hypot(u.estimate.roll_rad, u.estimate.pitch_rad))
