@@ -192,7 +192,7 @@ def test_threaded_vision_does_not_lose_a_finished_result(ready):
     done = threading.Event()
 
     class Pipe:
-        def process(self, frame, rng, alt, yaw):
+        def process(self, frame, rng, alt, yaw, att=None):
             done.wait(10.0)
             return frame
 
