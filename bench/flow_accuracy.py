@@ -111,10 +111,11 @@ def _heading(q) -> float:
     return math.atan2(float(x[1]), float(x[0]))
 
 
-def _in_heading(v, heading: float) -> tuple[float, float]:
-    """(forward, left) of a horizontal ENU velocity, in a heading's frame."""
-    c, s = math.cos(heading), math.sin(heading)
-    return c * v[0] + s * v[1], -s * v[0] + c * v[1]
+def _in_heading(v, heading: float) -> np.ndarray:
+    """(forward, left, 0) of a horizontal ENU velocity, in a heading's frame."""
+    from firmware_app.estimation.geometry import rot_z
+
+    return rot_z(-heading) @ np.array([v[0], v[1], 0.0])
 
 
 def _oracle_flows(frames) -> list[dict]:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_app.estimation import gyro_cal as gcal_mod
-from firmware_app.estimation.geometry import quat_to_euler_zyx, roll_pitch_from_up
+from firmware_app.estimation.geometry import quat_to_euler_zyx, roll_pitch_from_up, rot_z
 from firmware_app.estimation.madgwick import Madgwick
 from firmware_app.estimation.vel_aid import (
     PathAcceleration,
@@ -29,12 +29,12 @@ from firmware_app.estimation.vel_aid import (
 from firmware_app.events import Emit, Severity
 from firmware_app.records import AttitudeEstimate
 
-# (now_ns, max_age_ns) -> (velocity ENU m/s, heading ENU rad, yaw rate ENU rad/s or None,
-# the velocity's arrival time ns), or None when there is no fresh one
 # The optical-flow velocity's uncertainty is at least this fraction of the speed: its
-# median error against the simulator's truth (docs/results/flow.md) is 1.5-4 %.
+# median error against the simulator's truth (docs/results/flow.md) is 3-4 %.
 FLOW_SD_REL = 0.05
 
+# (now_ns, max_age_ns) -> (velocity ENU m/s, heading ENU rad, yaw rate ENU rad/s or None,
+# the velocity's arrival time ns), or None when there is no fresh one
 MotionSource = Callable[[int, int], "tuple[np.ndarray, float, float | None, int] | None"]
 
 
@@ -56,8 +56,10 @@ class ImuPath:
         self.madgwick_raw: Madgwick | None = None  # the thesis's plain Madgwick, once aided
         self.gyro_cal = gcal_mod.GyroCalibrator(gcal_params)
         self.vel_aided = False
-        self.vel_source = ""  # "autopilot" or "cruise" while aided
-        self._source = ""  # where the aiding velocity of the last sample came from
+        self.vel_source = ""  # "autopilot", "cruise" or "flow" while aided, else ""
+        # where the last sample's velocity came from (aided or not: the autopilot's path
+        # acceleration needs its window filled first)
+        self._source = ""
         # the last optical-flow velocity: (forward, left, up) m/s in its heading's frame,
         # its standard deviation, the time it goes stale
         self._flow: tuple[np.ndarray, float, int] | None = None
@@ -173,10 +175,8 @@ class ImuPath:
         if fr is None:
             self._flow = None
             return
-        c, s_ = math.cos(fr.heading_rad), math.sin(fr.heading_rad)
-        ve, vn, vu = fr.v_enu
-        v_h = np.array([c * ve + s_ * vn, -s_ * ve + c * vn, vu])
-        sd = max(float(fr.sd_m_s), FLOW_SD_REL * math.hypot(ve, vn))
+        v_h = rot_z(-fr.heading_rad) @ np.asarray(fr.v_enu, float)
+        sd = max(float(fr.sd_m_s), FLOW_SD_REL * math.hypot(fr.v_enu[0], fr.v_enu[1]))
         self._flow = (v_h, sd, now_ns + max_age_ns)
 
     def _disagrees(self, aided: np.ndarray, dt: float) -> bool:
@@ -228,13 +228,10 @@ class ImuPath:
         if source != "autopilot":
             # Our heading and turn rate, and a speed we are told (cruise) or measure (flow):
             # the turn-rate model alone, ω_z ẑ × v (no velocity stream to differentiate).
+            # Both are velocities in the heading's frame, turned to the current heading.
             heading = float(quat_to_euler_zyx(self.madgwick.state.q)[0])
-            c, s_ = math.cos(heading), math.sin(heading)
-            if source == "cruise":
-                v = np.array([a.cruise_v * c, a.cruise_v * s_, 0.0])
-            else:
-                fwd, left, up = self._flow[0]
-                v = np.array([c * fwd - s_ * left, s_ * fwd + c * left, up])
+            v_h = np.array([a.cruise_v, 0.0, 0.0]) if source == "cruise" else self._flow[0]
+            v = rot_z(heading) @ v_h
             a_model = turn_acceleration(v, turn_rate_up(roll, pitch, gyro))
             return accel - enu_in_body(a_model, heading, roll, pitch)
         v, heading, yaw_rate, t_v = mot

@@ -160,11 +160,11 @@ class _Keyframe:
     h_m: float
     # the corners tracked frame to frame since: where they are, which are still held,
     # the last frame's image and attitude, the last step's motion beyond the rotation
-    cur: np.ndarray | None = None
-    alive: np.ndarray | None = None
-    last_gray: np.ndarray | None = None
-    last_R: np.ndarray | None = None
-    drift: np.ndarray | None = None
+    cur: np.ndarray
+    alive: np.ndarray
+    last_gray: np.ndarray
+    last_R: np.ndarray
+    drift: np.ndarray
 
 
 def camera_to_world(roll: float, pitch: float, yaw: float) -> np.ndarray:
@@ -174,7 +174,6 @@ def camera_to_world(roll: float, pitch: float, yaw: float) -> np.ndarray:
 
 class GroundFlow:
     def __init__(self, cam: PinholeCamera, params: FlowParams | None = None) -> None:
-        self.full_cam = cam
         self.levels = 0
         while cam.width > MAX_WIDTH:
             cam = cam.scaled(cam.width // 2, cam.height // 2)
@@ -182,9 +181,6 @@ class GroundFlow:
         self.cam = cam  # the camera of the image the flow works on
         self.params = params or FlowParams()
         self.key: _Keyframe | None = None
-
-    def reset(self) -> None:
-        self.key = None
 
     def observe(
         self,
@@ -200,9 +196,9 @@ class GroundFlow:
         p = self.params
         h = None if alt_m is None or att is None else float(alt_m) - p.ground_alt
         if h is None or not math.isfinite(h) or not all(math.isfinite(a) for a in att):
-            return self._refuse(t_ns, "no attitude or height")
+            return self.interrupt(t_ns, "no attitude or height")
         if h < p.min_agl:
-            return self._refuse(t_ns, f"height over ground {h:.1f} m < FLOW_MIN_AGL")
+            return self.interrupt(t_ns, f"height over ground {h:.1f} m < FLOW_MIN_AGL")
         R_wc = camera_to_world(*att)
         if self.levels:
             import cv2
@@ -225,11 +221,8 @@ class GroundFlow:
         return res
 
     def interrupt(self, t_ns: int, reason: str) -> FlowResult | None:
-        """A frame the flow cannot use (the segmenter refused it): the interval ends, and
-        says why, when one was open."""
-        return self._refuse(t_ns, reason)
-
-    def _refuse(self, t_ns: int, reason: str) -> FlowResult | None:
+        """A frame the flow cannot use (no attitude or height, or the segmenter refused
+        it): the interval ends, and says why, when one was open."""
         key, self.key = self.key, None
         if key is None:
             return None
