@@ -7,6 +7,13 @@ the cruise airspeed AHRS_CRUISE_V along our own heading, or else the ground velo
 optical flow measures (estimation/ground_flow.py). From the first
 aided sample on, the plain Madgwick of the thesis runs beside it, so the log's
 `/estimate/imu` column stays the unaided filter and `/estimate/imu_vel` is the aided one.
+
+The gyro's offset about the vertical is seen by no IMU test once the boot calibration
+could not run (a start in flight): it turns the heading, and at speed it is a turn rate
+the velocity aiding takes for real, |b|·v/g of level error (1 °/s at 25 m/s: 2.5°). The
+optical flow measures it, as the heading the ground turned by against the heading the
+gyro integrated (FlowResult.yaw_rate_err), and it is learnt from there (FLOW_BIAS_TAU)
+and removed from every sample before the filters.
 """
 
 from __future__ import annotations
@@ -18,7 +25,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_app.estimation import gyro_cal as gcal_mod
-from firmware_app.estimation.geometry import quat_to_euler_zyx, roll_pitch_from_up, rot_z
+from firmware_app.estimation.geometry import (
+    quat_to_euler_zyx,
+    roll_pitch_from_up,
+    rot_z,
+    up_in_body,
+)
 from firmware_app.estimation.madgwick import Madgwick
 from firmware_app.estimation.vel_aid import (
     PathAcceleration,
@@ -69,6 +81,10 @@ class ImuPath:
         self.rejected = 0
         self._last_t: int | None = None
         self._emit = emit
+        # the gyro's offset about the vertical, learnt from the flow (body FLU rad/s)
+        self.vert_offset = np.zeros(3)
+        self._vert_learnt_s = 0.0  # seconds of flow intervals it has been learnt from
+        self._vert_said: float | None = None  # the offset last reported (rad/s)
 
     def set_params(self, ahrs) -> None:
         self.madgwick.params = ahrs
@@ -108,7 +124,7 @@ class ImuPath:
                     Severity.WARNING,
                     "gyro calibration: never still; offset not removed",
                 )
-        gyro = np.asarray(s.gyro_rad_s) - cal.bias
+        gyro = np.asarray(s.gyro_rad_s) - cal.bias - self.vert_offset
         accel = np.asarray(s.accel_m_s2)
         aided = self._aided_accel(s.t_ns, dt, gyro - self.madgwick.state.gyro_bias, accel, motion)
         if aided is not None and self.madgwick_raw is None:
@@ -167,17 +183,52 @@ class ImuPath:
             sd = self._flow[1]
         return ImuUpdate(s.t_ns, dt, g, est, self.vel_aided, sd)
 
-    def set_flow(self, fr, now_ns: int, max_age_ns: int) -> None:
-        """A valid optical-flow velocity (ground_flow.FlowResult), kept in its heading's
-        frame: a vehicle in a steady turn keeps its velocity there while the heading
-        turns, so it is turned to the current heading when used, up to `max_age_ns`.
-        None: no flow velocity to use (too slow to matter)."""
-        if fr is None:
+    def set_flow(self, fr, now_ns: int, fp) -> None:
+        """A valid optical-flow result (ground_flow.FlowResult; `fp` the FLOW_ params).
+        Its heading rate corrects the gyro's vertical offset (FLOW_BIAS_TAU). Its velocity
+        aids the level above FLOW_MIN_V (a hover has no turn to correct), kept in its
+        heading's frame: a vehicle in a steady turn keeps its velocity there while the
+        heading turns, so it is turned to the current heading when used, for FLOW_TO."""
+        self._learn_vertical_offset(fr, fp)
+        speed = math.hypot(fr.v_enu[0], fr.v_enu[1])
+        if speed < fp.min_v:
             self._flow = None
             return
         v_h = rot_z(-fr.heading_rad) @ np.asarray(fr.v_enu, float)
-        sd = max(float(fr.sd_m_s), FLOW_SD_REL * math.hypot(fr.v_enu[0], fr.v_enu[1]))
-        self._flow = (v_h, sd, now_ns + max_age_ns)
+        sd = max(float(fr.sd_m_s), FLOW_SD_REL * speed)
+        self._flow = (v_h, sd, now_ns + int(fp.to * 1e9))
+
+    def _learn_vertical_offset(self, fr, fp) -> None:
+        """b += (Δt/FLOW_BIAS_TAU)·e·up: e the interval's residual vertical rate (the
+        samples it was integrated from already had the learnt offset removed, so e → 0 as
+        b converges: an integral observer), applied along the body's up, the only
+        direction the heading sees. Bounded by FLOW_BIAS_MAX; an unsure interval
+        (FLOW_BIAS_SD) is skipped. Said once it has settled (3 FLOW_BIAS_TAU of
+        intervals) and again whenever it has moved by 0.1 °/s."""
+        e, sd = fr.yaw_rate_err, fr.yaw_rate_sd
+        if fp.bias_tau <= 0 or not (math.isfinite(e) and sd <= fp.bias_sd):
+            return
+        if not self.madgwick.state.initialised:
+            return
+        roll, pitch = self.madgwick.roll_pitch()
+        up = up_in_body(roll, pitch)
+        dt = max((fr.t1_ns - fr.t0_ns) * 1e-9, 0.0)
+        b = self.vert_offset + min(dt / fp.bias_tau, 1.0) * e * up
+        n = float(np.linalg.norm(b))
+        if n > fp.bias_max:
+            b *= fp.bias_max / n
+        self.vert_offset = b
+        self._vert_learnt_s += dt
+        z = float(b @ up)
+        said = self._vert_said
+        if self._vert_learnt_s >= 3 * fp.bias_tau and (said is None or abs(z - said) > math.radians(0.1)):
+            self._vert_said = z
+            self._emit(
+                "calibration",
+                Severity.INFO,
+                f"gyro vertical offset {math.degrees(z):+.2f} deg/s (from the optical flow) "
+                "removed",
+            )
 
     def _disagrees(self, aided: np.ndarray, dt: float) -> bool:
         """Whether the aided accelerometer's vertical is, on average over half a second,

@@ -129,6 +129,32 @@ PARAMS = ParamGroup(
             doc="the ground's altitude as the barometer reads it (0: a barometer zeroed "
             "on the ground it flies over)",
         ),
+        Param(
+            "BIAS_TAU",
+            float,
+            10.0,
+            range=(0.0, 600.0),
+            units="s",
+            doc="the gyro's vertical-axis offset (no IMU test sees it: it turns the heading "
+            "and, at speed, the turn the velocity aiding removes) is learnt from the "
+            "heading the ground turned by, with this time constant (0: off)",
+        ),
+        Param(
+            "BIAS_MAX",
+            float,
+            0.035,
+            range=(0.0, 0.2),
+            units="rad/s",
+            doc="bound of that learnt offset (the BNO055's is within 1 deg/s, datasheet)",
+        ),
+        Param(
+            "BIAS_SD",
+            float,
+            0.01,
+            range=(1e-5, 1.0),
+            units="rad/s",
+            doc="a flow interval whose heading rate is less sure than this is not used",
+        ),
     ],
 )
 
@@ -149,6 +175,11 @@ class FlowResult:
     valid: bool
     reason: str = ""  # why not valid
     heading_rad: float = math.nan  # the camera's mean heading (ENU) over the interval
+    # The gyro's vertical-rate offset as the ground sees it: the heading the frames'
+    # attitudes turned by over the interval less the heading the ground turned by, per
+    # second (rad/s, NaN when not valid), and its standard deviation.
+    yaw_rate_err: float = math.nan
+    yaw_rate_sd: float = math.inf
 
 
 @dataclass
@@ -320,8 +351,14 @@ class GroundFlow:
         v = (float(x[3] / dt), float(x[4] / dt), float((h - key.h_m) / dt))
         fwd = key.R_wc[:, 2] + R_wc[:, 2]  # the optical axes' mean: the heading
         heading = math.atan2(float(fwd[1]), float(fwd[0]))
+        # θ corrects the frame's attitude in camera axes: R_true = R_wc·Exp(θ) (the
+        # keyframe's taken as right). Its vertical (ENU up) component is minus the heading
+        # the attitudes turned too far by: −(the gyro's vertical offset)·dt.
+        up = R_wc[2]  # ENU up in camera axes
+        yaw_err = -float(up @ x[:3]) / dt
+        yaw_sd = math.sqrt(max(float(up @ cov[:3, :3] @ up), 0.0)) / dt
         t_mid = (key.t_ns + t_ns) // 2
-        return FlowResult(t_mid, key.t_ns, t_ns, v, sd, n, rms, True, "", heading)
+        return FlowResult(t_mid, key.t_ns, t_ns, v, sd, n, rms, True, "", heading, yaw_err, yaw_sd)
 
 
 def _invalid(t0: int, t1: int, reason: str) -> FlowResult:

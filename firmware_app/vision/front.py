@@ -19,8 +19,6 @@ drifting.
 
 from __future__ import annotations
 
-import math
-
 from firmware_app.estimation import segmenter as seg_mod
 from firmware_app.estimation import skyline as sky_mod
 from firmware_app.events import Emit, Severity
@@ -217,12 +215,10 @@ class VisionFrontEnd:
         return fused_any
 
     def _flow(self, fr, now_ns: int, log) -> None:
-        """An optical-flow velocity: to the IMU's velocity aiding when valid, to the log
+        """An optical-flow result: to the IMU path when valid, to the log
         either way, and a status event when it starts or stops being valid (with why)."""
         if fr.valid and self.on_flow is not None:
-            # Hovering, there is no turn to correct: the plain level is the right one.
-            fast = math.hypot(fr.v_enu[0], fr.v_enu[1]) >= self.params.get("FLOW_MIN_V")
-            self.on_flow(fr if fast else None, now_ns, int(self.params.get("FLOW_TO") * 1e9))
+            self.on_flow(fr, now_ns, self.params.snapshot("FLOW_"))
         state = "" if fr.valid else fr.reason
         if (state == "") != (self._flow_state == ""):
             if state == "":
@@ -243,6 +239,8 @@ class VisionFrontEnd:
                 "sd_m_s": fr.sd_m_s if fr.valid else None,
                 "n": fr.n,
                 "rms_px": fr.rms_px if fr.valid else None,
+                "yaw_rate_err": fr.yaw_rate_err if fr.valid else None,
+                "yaw_rate_sd": fr.yaw_rate_sd if fr.valid else None,
                 "reason": fr.reason,
             }
             log.write_json("/vision/flow", "FlowVelocity", rec, now_ns)

@@ -280,11 +280,12 @@ def test_optical_flow_velocity_aids_the_level_and_goes_stale():
     """The same S-turns with no cruise speed: the flow's velocity (one every 0.5 s, the
     interval's mean, 5 % slow) aids the level; when the flow stops, after FLOW_TO the
     level is not aided any more, and a hover's (None) is never used."""
-    from firmware_app.estimation import gyro_cal
+    from firmware_app.estimation import ground_flow, gyro_cal
     from firmware_app.estimation.ground_flow import FlowResult
     from firmware_app.imu_path import ImuPath
 
     v, dt = 25.0, 0.01
+    fp = ground_flow.PARAMS.snapshot_class()
     path = ImuPath(gyro_cal.PARAMS.snapshot_class(), lambda *a: None)
     errs, aided_at = [], []
     for k, (t, heading, v_enu, sample) in enumerate(_s_turns(v, dt)):
@@ -293,7 +294,7 @@ def test_optical_flow_velocity_aids_the_level_and_goes_stale():
             fr = FlowResult(
                 int(t * 1e9), 0, 0, (vm[0], vm[1], 0.0), 0.3, 60, 0.1, True, "", heading
             )
-            path.set_flow(fr, int(t * 1e9), int(1.5e9))
+            path.set_flow(fr, int(t * 1e9), fp)
         u = path.on_sample(sample, None, None)
         aided_at.append((t, u.vel_aided, u.vel_sd))
         if 20.0 < t < 50.0:
@@ -301,5 +302,58 @@ def test_optical_flow_velocity_aids_the_level_and_goes_stale():
     assert float(np.sqrt(np.mean(np.square(errs)))) < 0.02  # plain: 0.18 rad (test above)
     assert all(a and sd == pytest.approx(0.05 * 0.95 * v) for t, a, sd in aided_at if 1 < t < 50)
     assert not any(a for t, a, _ in aided_at if t > 51.6)  # stale after FLOW_TO
-    path.set_flow(None, 0, 0)
+    hover = FlowResult(0, 0, 0, (1.0, 0.5, 0.0), 0.05, 60, 0.1, True, "", 0.0)
+    path.set_flow(hover, int(60e9), fp)  # below FLOW_MIN_V: no turn to correct
     assert path._flow is None
+
+
+@pytest.mark.parametrize("offset_dps", [0.8, -3.0])
+def test_the_flows_heading_rate_removes_the_gyros_vertical_offset(offset_dps):
+    """The S-turns with the gyro reading offset_dps too much about the vertical (a boot
+    in flight: no calibration). A stand-in flow says every 0.5 s how much faster the
+    attitude turned than the ground (the residual offset, with 0.05 deg/s of noise).
+    Without the learning, the flow-aided level is off by |b|·v/g; with it, the offset is
+    learnt (bounded by FLOW_BIAS_MAX: 2 deg/s) and said once it has settled."""
+    from dataclasses import replace
+
+    from firmware_app.estimation import ground_flow, gyro_cal
+    from firmware_app.estimation.ground_flow import FlowResult
+    from firmware_app.imu_path import ImuPath
+    from firmware_app.records import ImuSample
+
+    v, dt, b = 25.0, 0.01, math.radians(offset_dps)
+    rng = np.random.default_rng(3)
+
+    def run(tau):
+        fp = replace(ground_flow.PARAMS.snapshot_class(), bias_tau=tau)
+        events = []
+        path = ImuPath(gyro_cal.PARAMS.snapshot_class(), lambda *a: events.append(a))
+        errs = []
+        for k, (t, heading, v_enu, s) in enumerate(_s_turns(v, dt, 90.0)):
+            if k % 50 == 0 and k > 0:
+                e = b - path.vert_offset[2] + rng.normal(0.0, math.radians(0.05))
+                t0 = int((t - 0.5) * 1e9)
+                fr = FlowResult(
+                    int(t * 1e9), t0, int(t * 1e9), tuple(v_enu), 0.3, 60, 0.1, True, "",
+                    heading, e, math.radians(0.05),
+                )  # fmt: skip
+                path.set_flow(fr, int(t * 1e9), fp)
+            g = (s.gyro_rad_s[0], s.gyro_rad_s[1], s.gyro_rad_s[2] + b)
+            u = path.on_sample(ImuSample(s.t_ns, g, s.accel_m_s2), None, None)
+            if t > 60.0:
+                errs.append(math.hypot(u.estimate.roll_rad, u.estimate.pitch_rad))
+        return path, float(np.sqrt(np.mean(np.square(errs)))), events
+
+    p0, off, _ = run(0.0)
+    p1, on, events = run(10.0)
+    assert not p0.vert_offset.any()
+    said = [e for e in events if "vertical offset" in str(e)]
+    if abs(offset_dps) < 2.0:
+        assert math.degrees(p1.vert_offset[2]) == pytest.approx(offset_dps, abs=0.05)
+        assert off > 0.6 * abs(b) * v / G  # the offset's turn tilts the aided level
+        assert on < off / 5
+        assert said and float(said[-1][2].split()[3]) == pytest.approx(offset_dps, abs=0.1)
+    else:
+        assert np.linalg.norm(p1.vert_offset) == pytest.approx(0.035)  # FLOW_BIAS_MAX
+        assert on < off
+    print(f"offset {offset_dps} deg/s: level {off:.4f} rad unlearnt, {on:.4f} learnt")
