@@ -34,6 +34,9 @@ class BoardConfig:
     dxl_port: str = "/dev/ttyACM0"  # OpenCR enumerates as ttyACM
     dxl_baudrate: int = 1_000_000
     camera_source: Any = 0
+    camera_width: int | None = None  # ask the driver for this capture size (None: its own)
+    camera_height: int | None = None
+    camera_calibration: str | None = None  # intrinsics + distortion YAML (camera_calibration.py)
     # replay
     log_path: Path | None = None
     # servo mapping (SRV_ params)
@@ -65,6 +68,7 @@ class Board:
     boot_ns: int = 0
     notes: list[str] = field(default_factory=list)
     world: Any | None = None  # what a simulator board runs on (closed with the board)
+    camera_calibration: Any | None = None  # camera_calibration.CameraCalibration, or None
 
     @property
     def realtime(self) -> bool:
@@ -129,6 +133,7 @@ def _hw_board(cfg: BoardConfig, app_rng: np.random.Generator) -> Board:
     from firmware_app.drivers.bno055 import Bno055I2C
     from firmware_app.drivers.camera import OpenCvCamera
 
+    cal = board_calibration(cfg)  # a bad file stops here, before any device is opened
     clock = MonotonicClock()
     try:
         import dynamixel_sdk  # noqa: F401 (open_port needs it)
@@ -149,9 +154,28 @@ def _hw_board(cfg: BoardConfig, app_rng: np.random.Generator) -> Board:
     baro = Bmp280(bus, cfg.baro_address, clock=clock)
     baro.init()
     servos = servo_bus(open_port(cfg.dxl_port), cfg, cfg.servo_center, cfg.servo_direction)
-    camera = OpenCvCamera(cfg.camera_source, clock=clock, threaded=True)
+    camera = OpenCvCamera(
+        cfg.camera_source,
+        clock=clock,
+        threaded=True,
+        width=cfg.camera_width,
+        height=cfg.camera_height,
+    )
     imu, servos = off_tick(imu, servos)
-    return Board("hw", clock, imu, baro, camera, servos, None, app_rng)
+    return Board("hw", clock, imu, baro, camera, servos, None, app_rng, camera_calibration=cal)
+
+
+def board_calibration(cfg: BoardConfig):
+    """The [board] camera_calibration file, loaded and checked against camera_width ×
+    camera_height when both are set (camera_calibration.CalibrationError otherwise)."""
+    if not cfg.camera_calibration:
+        return None
+    from firmware_app.camera_calibration import load_calibration
+
+    size = None
+    if cfg.camera_width and cfg.camera_height:
+        size = (cfg.camera_width, cfg.camera_height)
+    return load_calibration(cfg.camera_calibration, size)
 
 
 def off_tick(imu: Any, servos: Any) -> tuple[Any, Any]:

@@ -161,6 +161,10 @@ BOARD_SETTINGS = {  # [board] table of the config file: where the hardware is
     "dxl_port": str,  # "/dev/opencr" (udev rule) or "/dev/ttyACM0"
     "dxl_baudrate": int,
     "camera": (int, str),  # a V4L2 index, or a GStreamer pipeline (CSI: docs/jetson.md)
+    "camera_width": int,  # the capture size to ask the driver for
+    "camera_height": int,
+    # the lens's intrinsics and distortion: OpenCV or ROS YAML (relative to this file)
+    "camera_calibration": str,
 }
 
 
@@ -180,7 +184,13 @@ def apply_board_settings(cfg, path: str | None) -> None:
     if problems:
         raise ConfigError(path, problems)
     for k, v in tbl.items():
+        if k == "camera_calibration":
+            v = str(Path(path).parent / v)
         setattr(cfg, "camera_source" if k == "camera" else k, v)
+    if cfg.camera_calibration:
+        from firmware_app.board import board_calibration
+
+        board_calibration(cfg)  # checked now: a bad file is a configuration error
 
 
 def log_path(a: argparse.Namespace, board: str) -> str | None:
@@ -204,6 +214,25 @@ def cmd_replay(a: argparse.Namespace) -> int:
         raise CliError(f"no such log: {a.log_in}")
     res = run_replay(load_params(a.params), a.log_in, a.log)
     print(json.dumps(res))
+    return 0
+
+
+def cmd_calibrate_camera(a: argparse.Namespace) -> int:
+    """`calibrate camera FILE [--size WxH]`: the file as the cues will use it, or why
+    not (exit 2)."""
+    from firmware_app.camera_calibration import load_calibration
+
+    size = None
+    if a.size:
+        try:
+            w, h = (int(x) for x in a.size.lower().split("x"))
+        except ValueError:
+            raise CliError(f"--size {a.size!r}: expected WIDTHxHEIGHT", EXIT_CONFIG) from None
+        size = (w, h)
+    cal = load_calibration(a.file, size)
+    print(cal.summary())
+    if size is not None and size != (cal.width, cal.height):
+        print(f"used at {size[0]}x{size[1]}: {cal.camera(*size)}")
     return 0
 
 
@@ -272,6 +301,15 @@ def build_parser(
     rp.add_argument("--params", help="parameter overrides (TOML)")
     rp.set_defaults(func=cmd_replay)
 
+    ca = sub.add_parser("calibrate", help="calibration procedures and files")
+    csub = ca.add_subparsers(dest="what", required=True)
+    cc = csub.add_parser(
+        "camera", help="check a camera calibration file (OpenCV or ROS YAML) and print it"
+    )
+    cc.add_argument("file")
+    cc.add_argument("--size", metavar="WxH", help="the camera's capture size, checked too")
+    cc.set_defaults(func=cmd_calibrate_camera)
+
     pa = sub.add_parser("params", help="list the parameters")
     pa.add_argument("--markdown", action="store_true", help="print the parameter table")
     pa.add_argument("--params", help="check and apply this TOML first")
@@ -310,4 +348,4 @@ def main(argv: list[str] | None = None, parser: argparse.ArgumentParser | None =
 
 
 def _is_config_error(e: Exception) -> bool:
-    return type(e).__name__ in ("ScenarioError", "SchedulerError")
+    return type(e).__name__ in ("ScenarioError", "SchedulerError", "CalibrationError")

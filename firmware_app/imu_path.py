@@ -221,7 +221,8 @@ class ImuPath:
         self._vert_learnt_s += dt
         z = float(b @ up)
         said = self._vert_said
-        if self._vert_learnt_s >= 3 * fp.bias_tau and (said is None or abs(z - said) > math.radians(0.1)):
+        settled = self._vert_learnt_s >= 3 * fp.bias_tau
+        if settled and (said is None or abs(z - said) > math.radians(0.1)):
             self._vert_said = z
             self._emit(
                 "calibration",

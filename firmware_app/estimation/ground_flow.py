@@ -204,7 +204,12 @@ def camera_to_world(roll: float, pitch: float, yaw: float) -> np.ndarray:
 
 
 class GroundFlow:
-    def __init__(self, cam: PinholeCamera, params: FlowParams | None = None) -> None:
+    def __init__(
+        self, cam: PinholeCamera, params: FlowParams | None = None, undistort=None
+    ) -> None:
+        """`undistort(pts, width, height)`: pixels of a width × height frame → the pinhole
+        `cam` scaled to that size (camera_calibration.py); None for a pinhole lens. The
+        corners are tracked on the image as it is and undistorted for the fit."""
         self.levels = 0
         while cam.width > MAX_WIDTH:
             cam = cam.scaled(cam.width // 2, cam.height // 2)
@@ -212,6 +217,12 @@ class GroundFlow:
         self.cam = cam  # the camera of the image the flow works on
         self.params = params or FlowParams()
         self.key: _Keyframe | None = None
+        self._undistort = undistort
+
+    def _ideal(self, pts: np.ndarray) -> np.ndarray:
+        if self._undistort is None:
+            return pts
+        return self._undistort(pts, self.cam.width, self.cam.height)
 
     def observe(
         self,
@@ -269,7 +280,7 @@ class GroundFlow:
         )
         pts = np.zeros((0, 2), np.float32) if pts is None else pts.reshape(-1, 2)
         # at least MIN_DEP below the horizon: nearer it the ground is too far to move
-        wz = self.cam.unproject(pts) @ R_wc[2] if len(pts) else np.zeros(0)
+        wz = self.cam.unproject(self._ideal(pts)) @ R_wc[2] if len(pts) else np.zeros(0)
         pts = pts[wz < -math.sin(p.min_dep)][: p.max_pts].astype(np.float32)
         self.key = _Keyframe(
             t_ns, gray, pts, R_wc, h, pts.copy(), np.ones(len(pts), bool), gray, R_wc,
@@ -332,13 +343,14 @@ class GroundFlow:
         p = self.params
         if len(key.pts) < p.min_pts:
             return _invalid(key.t_ns, t_ns, f"{len(key.pts)} ground corners (no texture)")
-        rays_k = self.cam.unproject(key.pts) @ key.R_wc.T  # ENU
+        rays_k = self.cam.unproject(self._ideal(key.pts)) @ key.R_wc.T  # ENU
         self._refine(key, gray)
-        good = key.alive & (rays_k[:, 2] < -1e-3)
+        obs = self._ideal(key.cur.astype(float))
+        good = key.alive & (rays_k[:, 2] < -1e-3) & np.all(np.isfinite(obs), axis=1)
         if int(good.sum()) < p.min_pts:
             return _invalid(key.t_ns, t_ns, f"{int(good.sum())} corners tracked (< FLOW_MIN_PTS)")
         P = rays_k[good] * (key.h_m / -rays_k[good, 2:3])  # ground points, keyframe camera at 0
-        obs = key.cur[good].astype(float)
+        obs = obs[good]
         x, cov, rms, n = _solve(self.cam, P, obs, R_wc, h - key.h_m, p.rot_sd)
         dt = (t_ns - key.t_ns) * 1e-9
         if x is None:

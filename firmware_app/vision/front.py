@@ -35,10 +35,13 @@ def providers_text(providers: list[str], missing: list[str]) -> str:
 def start_vision(board, params, rng, emit: Emit) -> VisionFrontEnd | None:
     """The backend this board wants, or None (vision disabled: the reason is emitted and
     the gimbal runs IMU-only)."""
-    from firmware_app.vision.pipeline import VisionPipeline
+    from firmware_app.vision.pipeline import pipeline_from_table
     from firmware_app.vision.scheduler import VisionScheduler
 
     oracle = getattr(board, "oracle_masks", None)
+    calibration = getattr(board, "camera_calibration", None)
+    if calibration is not None:
+        emit("vision", Severity.INFO, f"camera calibration {calibration.summary()}")
     if board.realtime and params.get("SYS_VIS_PROC") and oracle is None:
         # The segmenter is loaded (model, sha256, providers) in the vision process only.
         # The loop does not wait: it runs on the IMU until the process says it is ready.
@@ -47,7 +50,10 @@ def start_vision(board, params, rng, emit: Emit) -> VisionFrontEnd | None:
         vision_rng = rng.spawn(1)[0]
         try:
             vp = VisionProcess(
-                params.values(), int(vision_rng.integers(2**63)), nice=params.get("SYS_VIS_NICE")
+                params.values(),
+                int(vision_rng.integers(2**63)),
+                nice=params.get("SYS_VIS_NICE"),
+                calibration=calibration,
             )
         except Exception as e:
             emit("vision", Severity.ERROR, f"vision disabled: {e}")
@@ -65,13 +71,7 @@ def start_vision(board, params, rng, emit: Emit) -> VisionFrontEnd | None:
         emit("vision", Severity.ERROR, f"vision disabled: {e}")
         return None
     vision_rng = rng.spawn(1)[0]  # the worker never shares the loop's generator
-    pipe = VisionPipeline(
-        seg,
-        params.snapshot("SKY_"),
-        params.get("CAM_FOVY"),
-        params.snapshot("GND_"),
-        flow_params=params.snapshot("FLOW_"),
-    )
+    pipe = pipeline_from_table(seg, params, calibration)
     sched = VisionScheduler(
         pipe, threaded=board.realtime, latency_ticks=params.get("FUS_LAT_TICKS")
     )

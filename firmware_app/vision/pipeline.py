@@ -81,8 +81,12 @@ class VisionPipeline:
         ground_params: GroundParams | None = None,
         keep_mask: bool = False,
         flow_params: FlowParams | None = None,
+        calibration=None,
     ) -> None:
+        """`calibration`: the lens's intrinsics and distortion (camera_calibration.py);
+        without one the camera is an ideal pinhole of vertical field `fovy_rad`."""
         self.seg = segmenter
+        self.calibration = calibration
         self.tracker_params = tracker_params
         self.ground_params = ground_params or GroundParams()
         self.flow_params = flow_params or FlowParams()
@@ -105,9 +109,18 @@ class VisionPipeline:
     def _tracker(self, frame: Frame) -> SkylineTracker:
         h, w = frame.image.shape[:2]
         if self.tracker is None or (self.tracker.cam.width, self.tracker.cam.height) != (w, h):
-            cam = PinholeCamera.from_fovy(self.fovy, w, h)
-            self.tracker = SkylineTracker(cam, self.tracker_params)
-            self.flow = GroundFlow(cam, self.flow_params)
+            cal = self.calibration
+            if cal is None:
+                cam = PinholeCamera.from_fovy(self.fovy, w, h)
+                self.tracker = SkylineTracker(cam, self.tracker_params)
+                self.flow = GroundFlow(cam, self.flow_params)
+            else:
+                cam = cal.camera(w, h)  # CalibrationError: frames of another resolution
+                und = cal.undistort_points if cal.distorted else None
+                self.tracker = SkylineTracker(
+                    cam, self.tracker_params, None if und is None else lambda p: und(p, w, h)
+                )
+                self.flow = GroundFlow(cam, self.flow_params, und)
         return self.tracker
 
     def process(
@@ -148,6 +161,18 @@ class VisionPipeline:
             mask=mask.prob if self.keep_mask else None,
             flow=flow,
         )
+
+
+def pipeline_from_table(segmenter, table, calibration=None) -> VisionPipeline:
+    """A pipeline with the parameter table's SKY_, CAM_FOVY, GND_ and FLOW_ values."""
+    return VisionPipeline(
+        segmenter,
+        table.snapshot("SKY_"),
+        table.get("CAM_FOVY"),
+        table.snapshot("GND_"),
+        flow_params=table.snapshot("FLOW_"),
+        calibration=calibration,
+    )
 
 
 @dataclass

@@ -30,7 +30,7 @@ from firmware_app.records import Frame
 from firmware_app.vision.pipeline import TrackerView, pending_view
 
 
-def _vision_main(cmd_conn, res_conn, values: dict, seed: int, nice: int) -> None:
+def _vision_main(cmd_conn, res_conn, values: dict, seed: int, nice: int, calibration=None) -> None:
     """The child: its own segmenter session and tracker; frames from shared memory."""
     if nice:
         try:
@@ -39,7 +39,7 @@ def _vision_main(cmd_conn, res_conn, values: dict, seed: int, nice: int) -> None
             pass
     from firmware_app.estimation import segmenter as seg_mod
     from firmware_app.param_table import build_param_table
-    from firmware_app.vision.pipeline import VisionPipeline
+    from firmware_app.vision.pipeline import pipeline_from_table
 
     table = build_param_table()
 
@@ -49,13 +49,7 @@ def _vision_main(cmd_conn, res_conn, values: dict, seed: int, nice: int) -> None
     try:
         apply(values)
         seg = seg_mod.Segmenter(params=table.snapshot("SEG_"))
-        pipe = VisionPipeline(
-            seg,
-            table.snapshot("SKY_"),
-            table.get("CAM_FOVY"),
-            table.snapshot("GND_"),
-            flow_params=table.snapshot("FLOW_"),
-        )
+        pipe = pipeline_from_table(seg, table, calibration)
     except Exception as e:
         res_conn.send(("fatal", f"{type(e).__name__}: {e}"))
         return
@@ -103,7 +97,14 @@ class VisionProcess:
 
     threaded = True
 
-    def __init__(self, values: dict, seed: int, nice: int = 0, wait_s: float | None = None) -> None:
+    def __init__(
+        self,
+        values: dict,
+        seed: int,
+        nice: int = 0,
+        wait_s: float | None = None,
+        calibration=None,
+    ) -> None:
         """Starts the child. With `wait_s` it waits that long for the segmenter to load
         and raises RuntimeError with the child's reason if it fails; without, it returns
         at once and the loop runs on the IMU until the child is ready (a TensorRT engine
@@ -114,7 +115,7 @@ class VisionProcess:
         self._res_r, self._res_w = ctx.Pipe(duplex=False)
         self.proc = ctx.Process(
             target=_vision_main,
-            args=(self._cmd_r, self._res_w, values, seed, nice),
+            args=(self._cmd_r, self._res_w, values, seed, nice, calibration),
             name="skyline-vision",
             daemon=True,
         )
