@@ -16,6 +16,7 @@ import math
 from dataclasses import dataclass, field
 
 from firmware_app.board import Board
+from firmware_app.calibration import Procedures
 from firmware_app.camera_input import CameraInput
 from firmware_app.control.gimbal_controller import MODES, ControllerParams, GimbalController
 from firmware_app.estimation import fusion as fusion_mod
@@ -103,6 +104,8 @@ class GimbalApp:
         self.vision = None
         self.mavlink = None
         self.config_path: str | None = None  # where a MAVLink "save parameters" writes
+        self.procedures = Procedures(self)  # calibration procedures (calibration.py)
+        self.stop_requested = False  # the runners end the run at the next tick
         self._last_gyro = (0.0, 0.0, 0.0)
         self._param_version = -1
         self._refresh_params()
@@ -200,6 +203,10 @@ class GimbalApp:
                 rec.update({"pitch_rad": new[1], "source": source})
                 self.log.write_json("/telemetry/command", "GimbalCommand", rec, self._tick_t_ns)
 
+    def start_level_calibration(self, source: str) -> bool:
+        """Start a level calibration (calibration.py); False while one runs."""
+        return self.procedures.start_level(source)
+
     def save_params(self) -> str | None:
         if self.config_path is None:
             return None
@@ -254,6 +261,7 @@ class GimbalApp:
                 )  # fmt: skip
         if fresh and self.vision is not None:
             self._publish_fused()
+        self.procedures.poll()
 
     def _task_fusion(self) -> None:
         if self.vision is not None and self.status.last_imu_ns is not None:
@@ -284,7 +292,10 @@ class GimbalApp:
             )
 
     def _calibrating(self) -> bool:
-        """Servos held at neutral for the boot gyro calibration (see gyro_cal.py)."""
+        """Servos held at neutral for the boot gyro calibration (see gyro_cal.py) or a
+        level calibration (level_cal.py)."""
+        if self.imu.level is not None:
+            return True
         cal = self.imu.gyro_cal
         if self._hold_over or cal.done or cal.failed or self._start_ns is None:
             return False

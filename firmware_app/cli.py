@@ -133,7 +133,9 @@ def run_realtime(a, table, cfg, url, key, board_factory=None) -> int:
         cpu=a.cpu,
         rt_priority=a.rt_priority,
         board_factory=board_factory,
+        procedure=getattr(a, "procedure", None),
     )
+    a.procedure_results = res["procedures"]
     st = res["stats"]
     loop = next((t for t in st.tasks if t.name == "control"), None)
     out = {
@@ -236,6 +238,26 @@ def cmd_calibrate_camera(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate_level(a: argparse.Namespace) -> int:
+    """`calibrate level`: a run that ends with the level calibration (calibration.py);
+    prints its result as JSON, exit 0 when it succeeded, 1 when not."""
+    a.procedure = "level"
+    if a.board in ("sim", "hwsim") and not getattr(a, "scenario", None):
+        a.scenario = "calibration"  # a level, still base (sim/scenarios/calibration.toml)
+    if a.duration is None:
+        a.duration = 30.0  # the procedure gives up after LEVEL_MAX_S (20 s) itself
+    if not a.params:
+        print("warning: no --params file: the trim is printed, not saved", file=sys.stderr)
+    elif not Path(a.params).exists():
+        Path(a.params).touch()  # the parameter file the trim is saved to starts here
+    cmd_run(a)
+    results = getattr(a, "procedure_results", None) or []
+    if not results:
+        raise CliError("the level calibration did not finish within --duration")
+    print(json.dumps(results[-1]))
+    return 0 if results[-1]["ok"] else 1
+
+
 def seconds(text: str) -> float:
     """argparse type: a finite duration > 0 (s)."""
     try:
@@ -247,23 +269,8 @@ def seconds(text: str) -> float:
     return v
 
 
-def build_parser(
-    boards: dict[str, BoardRunner] | None = None,
-    extend_run: Callable[[argparse.ArgumentParser], None] | None = None,
-    add_commands: Callable[[argparse._SubParsersAction], None] | None = None,
-    prog: str = "python -m firmware_app",
-) -> argparse.ArgumentParser:
-    """The firmware's parser; `boards` adds boards to `run` (the simulator's sim and
-    hwsim), `extend_run` their options, `add_commands` more commands."""
-    all_boards: dict[str, BoardRunner] = {"hw": run_hw_board, **(boards or {})}
-    from skyline_common.version import add_version_argument
-
-    p = argparse.ArgumentParser(prog=prog, description="skyline-gimbal firmware")
-    add_version_argument(p, "skyline-gimbal")
-    p.add_argument("--debug", action="store_true", help="show tracebacks")
-    sub = p.add_subparsers(dest="cmd", required=True)
-
-    r = sub.add_parser("run", help="run the loop on a board")
+def _add_run_options(r, all_boards, extend_run) -> None:
+    """The options of `run`, which the `calibrate` procedures (a run) share."""
     default = "sim" if "sim" in all_boards else "hw"
     r.add_argument("--board", choices=tuple(all_boards), default=default)
     r.add_argument("--log", help="flight log (MCAP) to write")
@@ -293,6 +300,26 @@ def build_parser(
     )
     if extend_run is not None:
         extend_run(r)
+
+
+def build_parser(
+    boards: dict[str, BoardRunner] | None = None,
+    extend_run: Callable[[argparse.ArgumentParser], None] | None = None,
+    add_commands: Callable[[argparse._SubParsersAction], None] | None = None,
+    prog: str = "python -m firmware_app",
+) -> argparse.ArgumentParser:
+    """The firmware's parser; `boards` adds boards to `run` (the simulator's sim and
+    hwsim), `extend_run` their options, `add_commands` more commands."""
+    all_boards: dict[str, BoardRunner] = {"hw": run_hw_board, **(boards or {})}
+    from skyline_common.version import add_version_argument
+
+    p = argparse.ArgumentParser(prog=prog, description="skyline-gimbal firmware")
+    add_version_argument(p, "skyline-gimbal")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    r = sub.add_parser("run", help="run the loop on a board")
+    _add_run_options(r, all_boards, extend_run)
     r.set_defaults(func=cmd_run, boards=all_boards)
 
     rp = sub.add_parser("replay", help="re-run the estimators over a log")
@@ -309,6 +336,13 @@ def build_parser(
     cc.add_argument("file")
     cc.add_argument("--size", metavar="WxH", help="the camera's capture size, checked too")
     cc.set_defaults(func=cmd_calibrate_camera)
+    cl = csub.add_parser(
+        "level",
+        help="level trim (AHRS_TRIM_X/Y): hold the camera level and still; the trim is "
+        "saved to --params",
+    )
+    _add_run_options(cl, all_boards, extend_run)
+    cl.set_defaults(func=cmd_calibrate_level, boards=all_boards)
 
     pa = sub.add_parser("params", help="list the parameters")
     pa.add_argument("--markdown", action="store_true", help="print the parameter table")

@@ -31,6 +31,7 @@ from firmware_app.estimation.geometry import (
     rot_z,
     up_in_body,
 )
+from firmware_app.estimation.level_cal import LevelCalibration, LevelResult, trim_rotation
 from firmware_app.estimation.madgwick import Madgwick
 from firmware_app.estimation.vel_aid import (
     PathAcceleration,
@@ -85,9 +86,13 @@ class ImuPath:
         self.vert_offset = np.zeros(3)
         self._vert_learnt_s = 0.0  # seconds of flow intervals it has been learnt from
         self._vert_said: float | None = None  # the offset last reported (rad/s)
+        self._R_trim: np.ndarray | None = None  # IMU → camera axes (AHRS_TRIM_X/Y)
+        self.level: LevelCalibration | None = None  # a level calibration in progress
 
     def set_params(self, ahrs) -> None:
         self.madgwick.params = ahrs
+        trim = (ahrs.trim_x, ahrs.trim_y)
+        self._R_trim = None if trim == (0.0, 0.0) else trim_rotation(*trim)
         if ahrs.vel_acc_s * 1e9 != self.path_acc.window_ns:
             self.path_acc = PathAcceleration(ahrs.vel_acc_s)
         if self.madgwick_raw is not None:
@@ -124,8 +129,13 @@ class ImuPath:
                     Severity.WARNING,
                     "gyro calibration: never still; offset not removed",
                 )
-        gyro = np.asarray(s.gyro_rad_s) - cal.bias - self.vert_offset
+        if self.level is not None and self.level.result is None:
+            self.level.add(s.t_ns, s.gyro_rad_s, s.accel_m_s2)  # the IMU's own axes
+        gyro = np.asarray(s.gyro_rad_s) - cal.bias
         accel = np.asarray(s.accel_m_s2)
+        if self._R_trim is not None:  # into the camera's axes (level_cal.py)
+            gyro, accel = self._R_trim @ gyro, self._R_trim @ accel
+        gyro = gyro - self.vert_offset
         aided = self._aided_accel(s.t_ns, dt, gyro - self.madgwick.state.gyro_bias, accel, motion)
         if aided is not None and self.madgwick_raw is None:
             # From the first velocity on, the plain filter runs beside the aided one, for
@@ -182,6 +192,20 @@ class ImuPath:
         elif self.vel_source == "flow" and self._flow is not None:
             sd = self._flow[1]
         return ImuUpdate(s.t_ns, dt, g, est, self.vel_aided, sd)
+
+    def start_level(self) -> bool:
+        """Start a level calibration (level_cal.py); False if one is running."""
+        if self.level is not None:
+            return False
+        self.level = LevelCalibration()
+        return True
+
+    def take_level_result(self) -> LevelResult | None:
+        """The finished level calibration's result, once."""
+        if self.level is None or self.level.result is None:
+            return None
+        res, self.level = self.level.result, None
+        return res
 
     def set_flow(self, fr, now_ns: int, fp) -> None:
         """A valid optical-flow result (ground_flow.FlowResult; `fp` the FLOW_ params).

@@ -12,6 +12,7 @@ from typing import Any
 
 from firmware_app.app import GimbalApp
 from firmware_app.board import BoardConfig, make_board
+from firmware_app.calibration import start_procedure
 from firmware_app.clock import perf_ns, thread_cpu_ns
 from firmware_app.flightlog import FlightLogWriter
 from firmware_app.params import ParamTable
@@ -94,6 +95,7 @@ def run_hw(
     on_stats=None,
     board_factory=None,
     notifier: SystemdNotifier | None = None,
+    procedure: str | None = None,
 ) -> dict:
     """Real-time loop on MonotonicClock (`kind` hw, or hwsim: the same loop on emulated
     devices in wall-clock time). SIGTERM/SIGINT end it cleanly: the log is finalised and
@@ -102,7 +104,8 @@ def run_hw(
     `board_factory(cfg)` builds the board (the simulator passes its hwsim board); by
     default `make_board(kind, cfg)`. Under systemd (`Type=notify`) the loop says READY
     once the board and the app are up and pings the watchdog from the tick (sdnotify.py);
-    `notifier` replaces the one read from the environment."""
+    `notifier` replaces the one read from the environment. `procedure`: a calibration to
+    run from the start ("level", calibration.py); the run ends with it."""
     notifier = notifier if notifier is not None else SystemdNotifier()
     board = board_factory(cfg) if board_factory is not None else make_board(kind, cfg)
     meta = {"board": kind}
@@ -112,6 +115,8 @@ def run_hw(
     app = GimbalApp(board, params, log, timer=perf_ns)
     app.scheduler.cpu_timer = thread_cpu_ns
     app.config_path = config_path
+    if procedure is not None:
+        start_procedure(app, procedure)
     for note in apply_realtime(cpu, rt_priority, bool(params.get("SYS_RT_IO"))):
         app.note(note)
     if mavlink is not None:
@@ -146,7 +151,7 @@ def run_hw(
     n = None if duration_s is None else int(duration_s * BASE_RATE_HZ)
     tick = 0
     try:
-        while not stop["flag"] and (n is None or tick < n):
+        while not stop["flag"] and not app.stop_requested and (n is None or tick < n):
             due = t0 + tick * TICK_NS
             clock.sleep_until_ns(due)
             late = clock.now_ns() - due
@@ -186,6 +191,7 @@ def run_hw(
         "jitter_p50_us": app.scheduler.jitter_percentile_us(50),
         "jitter_p99_us": app.scheduler.jitter_percentile_us(99),
         "messages": list(app.status.messages or []),
+        "procedures": list(app.procedures.results),
     }
 
 

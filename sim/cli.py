@@ -68,7 +68,9 @@ def run_sim_board(a: argparse.Namespace, table, url, key) -> int:
             config_path=a.params,
             should_stop=lambda: stop["flag"],
             oracle_masks=a.oracle_masks,
+            procedure=getattr(a, "procedure", None),
         )
+    a.procedure_results = summ.procedures
     if stop["flag"]:
         print(f"{sc.name}: stopped by a signal", file=sys.stderr)
     if progress:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -64,6 +64,7 @@ class RunSummary:
     log_path: str | None
     realtime_factor: float
     notes: list[str]
+    procedures: list[dict] = field(default_factory=list)  # calibration results (if any)
 
 
 def run_scenario(
@@ -84,6 +85,7 @@ def run_scenario(
     on_tick=None,
     should_stop=None,
     oracle_masks: bool = False,
+    procedure: str | None = None,
 ) -> RunSummary:
     """Run one scenario in lockstep and write its flight log. Deterministic given
     (scenario, seed, params) and no MAVLink peer: only the /loop/stats channel holds
@@ -93,10 +95,12 @@ def run_scenario(
     `realtime` paces lockstep to the wall clock, so a ground station sees true rates;
     without it the sim runs as fast as it can and telemetry rates are in sim time.
     `on_tick(tick, app, world)` runs after each tick (tests drive peers with it);
-    `should_stop()` true ends the run early, cleanly (the CLI wires SIGTERM to it)."""
+    `should_stop()` true ends the run early, cleanly (the CLI wires SIGTERM to it).
+    `procedure`: a calibration to run from the start ("level"); the run ends with it."""
     from dataclasses import replace
 
     from firmware_app.app import GimbalApp, build_param_table
+    from firmware_app.calibration import start_procedure
     from firmware_app.clock import perf_ns
     from firmware_app.flightlog import FlightLogWriter
     from sim.boards import SimBoardConfig, make_sim_board
@@ -148,6 +152,8 @@ def run_scenario(
     sp = (math.radians(scenario.control.roll_deg), math.radians(scenario.control.pitch_deg))
     app = GimbalApp(board, table, log, mode=scenario.control.mode, setpoint_rad=sp, timer=perf_ns)
     app.config_path = config_path
+    if procedure is not None:
+        start_procedure(app, procedure)
     autopilot = ap_link = None
     if scenario.autopilot.enabled and mavlink is not None:
         # One parser per link: the virtual flight controller cannot share an external
@@ -182,7 +188,7 @@ def run_scenario(
     pace0 = pacer.now_ns() if pacer is not None else 0
     try:
         for tick in range(first_tick, total):
-            if should_stop is not None and should_stop():
+            if app.stop_requested or (should_stop is not None and should_stop()):
                 total = tick
                 break
             if pacer is not None:
@@ -227,4 +233,5 @@ def run_scenario(
         str(log_path) if log_path else None,
         sim_s / wall if wall > 0 else math.inf,
         list(app.status.messages or []),
+        list(app.procedures.results),
     )

@@ -120,6 +120,23 @@ PARAMS = ParamGroup(
             "velocity-aided: the boot calibration needs a still vehicle, a flying one gets "
             "its gyro offset estimated here instead (0: off)",
         ),
+        Param(
+            "TRIM_X",
+            float,
+            0.0,
+            range=(-0.1745, 0.1745),
+            units="rad",
+            doc="level trim, roll: the IMU's roll while the camera is level (calibrate "
+            "level; estimation/level_cal.py); every IMU sample is turned by it",
+        ),
+        Param(
+            "TRIM_Y",
+            float,
+            0.0,
+            range=(-0.1745, 0.1745),
+            units="rad",
+            doc="level trim, pitch: the IMU's pitch while the camera is level",
+        ),
     ],
 )
 

@@ -135,6 +135,7 @@ class GimbalDevice:
                 mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_message_interval,
                 mavlink.MAV_CMD_DO_MOUNT_CONTROL: self._cmd_mount_control,
                 mavlink.MAV_CMD_PREFLIGHT_STORAGE: self._cmd_preflight_storage,
+                mavlink.MAV_CMD_PREFLIGHT_CALIBRATION: self._cmd_preflight_calibration,
             }
         )
 
@@ -263,6 +264,19 @@ class GimbalDevice:
             self.ep.status(Severity.WARNING, "no config file to save to")
             return mavlink.MAV_RESULT_DENIED
         self.ep.status(Severity.INFO, f"params saved to {path}"[:200])
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _cmd_preflight_calibration(self, p: tuple, src: tuple[int, int]) -> int:
+        """MAV_CMD_PREFLIGHT_CALIBRATION: param5 = 2 is the level calibration (PX4's and
+        ArduPilot's "board level", QGroundControl's "level horizon"; calibration.py),
+        acked ACCEPTED when it starts, its result a STATUSTEXT when it ends. The other
+        procedures (gyro: the boot calibration does it; compass, pressure, radio,
+        accelerometer offsets: the BNO055 calibrates its own) are UNSUPPORTED."""
+        ask = [_int_param(finite_or(v, 0.0)) for v in p[:7]]
+        if ask[4] != 2 or any(v != 0 for i, v in enumerate(ask) if i != 4):
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        if not self.app.start_level_calibration(f"241 from {src}"):
+            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED  # one is running
         return mavlink.MAV_RESULT_ACCEPTED
 
     # ----- state out ------------------------------------------------------------------------

@@ -24,7 +24,7 @@ Messages, direction and rate (docs/mavlink.md lists which peer tested each):
     in  HEARTBEAT (sysid adoption from an autopilot), GIMBAL_DEVICE_SET_ATTITUDE 284,
         GIMBAL_MANAGER_SET_ATTITUDE 282, AUTOPILOT_STATE_FOR_GIMBAL_DEVICE 286 (both
         CRC-extras), ATTITUDE 30, COMMAND_LONG 76 / COMMAND_INT 75 (205, 511, 512, 1000,
-        1001, 245), PARAM_REQUEST_LIST 21, PARAM_REQUEST_READ 20, PARAM_SET 23.
+        1001, 245, 241), PARAM_REQUEST_LIST 21, PARAM_REQUEST_READ 20, PARAM_SET 23.
 """
 
 from __future__ import annotations

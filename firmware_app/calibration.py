@@ -1,0 +1,93 @@
+"""The calibration procedures a gimbal is set up with, run in the loop on command.
+
+- level (estimation/level_cal.py): the IMU's tilt on the camera → AHRS_TRIM_X/Y.
+
+Started by a `calibrate` command (firmware_app/cli.py: the run ends with the procedure)
+or over MAVLink (MAV_CMD_PREFLIGHT_CALIBRATION, telemetry/gimbal_device.py: the loop goes
+on). While one runs the servos hold neutral and GIMBAL_DEVICE_ATTITUDE_STATUS carries
+CALIBRATION_RUNNING. Each result is applied to the parameters, saved to the parameter
+file when there is one, written to the log (`/calibration`), said in a status event
+(STATUSTEXT) and kept in `results` for the command that asked.
+"""
+
+from __future__ import annotations
+
+import math
+
+from firmware_app.events import Severity
+
+
+class Procedures:
+    def __init__(self, app) -> None:
+        self.app = app
+        self.results: list[dict] = []
+        self.stop_after = False  # the run ends when the procedure in progress does
+
+    def start_level(self, source: str) -> bool:
+        """Start a level calibration; False while one runs."""
+        if not self.app.imu.start_level():
+            return False
+        self.app.emit(
+            "calibration",
+            Severity.INFO,
+            f"level calibration started ({source}): hold the camera level and still",
+        )
+        return True
+
+    @property
+    def running(self) -> bool:
+        return self.app.imu.level is not None
+
+    def poll(self) -> None:
+        """After the IMU task: finish a procedure that has its result."""
+        res = self.app.imu.take_level_result()
+        if res is not None:
+            self._finish_level(res)
+
+    def _finish_level(self, res) -> None:
+        app = self.app
+        rec = {
+            "procedure": "level",
+            "ok": res.ok,
+            "trim_x_rad": res.trim_x,
+            "trim_y_rad": res.trim_y,
+            "reason": res.reason,
+            "saved_to": None,
+        }
+        if res.ok:
+            t = app._tick_t_ns
+            for name, v in (("AHRS_TRIM_X", res.trim_x), ("AHRS_TRIM_Y", res.trim_y)):
+                ev = app.params.set_now(name, float(v), "calibration", t)
+                if app.log is not None:
+                    app.log.write_param_event(ev)
+            app._refresh_params()
+            text = (
+                f"level calibration: trim roll {math.degrees(res.trim_x):+.3f} deg, "
+                f"pitch {math.degrees(res.trim_y):+.3f} deg (AHRS_TRIM_X/Y)"
+            )
+            try:
+                rec["saved_to"] = app.save_params()
+            except Exception as e:  # a read-only or full disk: the trim holds until reboot
+                app.emit("calibration", Severity.ERROR, f"{text}; NOT saved: {e}")
+            else:
+                where = rec["saved_to"]
+                text += f", saved to {where}" if where else ", not saved (no parameter file)"
+                app.emit("calibration", Severity.INFO, text)
+        else:
+            app.emit("calibration", Severity.WARNING, f"level calibration failed: {res.reason}")
+        if app.log is not None:
+            app.log.write_json("/calibration", "CalibrationResult", rec, app._tick_t_ns)
+        self.results.append(rec)
+        if self.stop_after:
+            app.stop_requested = True
+
+
+PROCEDURES = ("level",)
+
+
+def start_procedure(app, name: str) -> None:
+    """A `calibrate` command's procedure, from the first tick; the run ends with it."""
+    if name not in PROCEDURES:
+        raise ValueError(f"no calibration procedure {name!r} (known: {', '.join(PROCEDURES)})")
+    app.procedures.stop_after = True
+    app.start_level_calibration("command line")

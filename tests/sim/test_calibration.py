@@ -1,0 +1,166 @@
+"""The calibration procedures in the HIL simulator, checked against what it injected."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from firmware_app.app import build_param_table
+from firmware_app.estimation.geometry import quat_to_rotmat, roll_pitch_from_up
+from firmware_app.flightlog import read_log
+from sim.evaluate import _truth, cue_errors
+from sim.hil import run_scenario
+from sim.scenario import load_scenario
+from tests.telemetry.test_mavlink_protocol import Peer, run
+
+SEED = 4242  # the BNO055 emulator of this seed: accel offset -0.6, +2.4, +4.3 mg
+
+
+def _imu_mean_error(log) -> tuple[float, float]:
+    res = read_log(log)
+    _, er, ep = cue_errors(res, "imu", _truth(res))
+    return float(np.mean(er)), float(np.mean(ep))
+
+
+def test_level_calibration_finds_the_injected_tilt_and_the_trim_removes_it(tmp_path):
+    """`calibrate level` on the bench scenario: the trim equals the tilt the emulated
+    accelerometer's offset gives the IMU's level on the level camera (to 0.01°), it is
+    saved to the parameter file and logged; a stabilise run with that file has the IMU's
+    mean level error gone, the same run without it shows the offset."""
+    cfg = tmp_path / "gimbal.toml"
+    cfg.touch()
+    seen = {}
+
+    def keep(tick, app, world):
+        seen["world"] = world
+
+    summ = run_scenario(
+        load_scenario("calibration"),
+        None,
+        tmp_path / "cal.mcap",
+        seed=SEED,
+        config_path=str(cfg),
+        procedure="level",
+        on_tick=keep,
+    )
+    (res,) = summ.procedures
+    assert res["ok"] and res["saved_to"] == str(cfg)
+    assert summ.sim_s < 10.0  # the run ended with the procedure
+    world = seen["world"]
+    up = quat_to_rotmat(world.physics.truth().cam_quat).T @ np.array([0.0, 0.0, 1.0])
+    expect = roll_pitch_from_up(9.80665 * up + world.bno.accel_offset)
+    assert res["trim_x_rad"] == pytest.approx(expect[0], abs=math.radians(0.01))
+    assert res["trim_y_rad"] == pytest.approx(expect[1], abs=math.radians(0.01))
+    assert [m.data for m in read_log(tmp_path / "cal.mcap").topic("/calibration")][0]["ok"]
+
+    table = build_param_table()
+    table.load_toml(cfg)
+    assert table.get("AHRS_TRIM_X") == pytest.approx(res["trim_x_rad"])
+    means = {}
+    for name, params in (("raw", None), ("trimmed", table)):
+        log = tmp_path / f"{name}.mcap"
+        run_scenario(load_scenario("gentle"), params, log, seed=SEED, duration_s=20.0,
+                     camera=False)  # fmt: skip
+        means[name] = _imu_mean_error(log)
+    raw, trimmed = (np.degrees(means[k]) for k in ("raw", "trimmed"))
+    print(f"IMU mean level error (roll, pitch deg): raw {raw}, trimmed {trimmed}")
+    assert abs(raw[0]) > 0.1  # the offset's tilt on roll (2.4 mg: 0.14°)
+    assert max(abs(trimmed[0]), abs(trimmed[1])) < 0.05
+
+
+def test_level_calibration_refuses_a_moving_or_tilted_camera():
+    from firmware_app.estimation.level_cal import LevelCalibration
+
+    g = 9.80665
+    tilted = LevelCalibration()
+    a = g * np.array([-math.sin(math.radians(15)), 0.0, math.cos(math.radians(15))])
+    res = None
+    for k in range(400):
+        res = res or tilted.add(k * 10_000_000, (0.0, 0.0, 0.0), a)
+    assert res is not None and not res.ok and "put the camera level" in res.reason
+    moving = LevelCalibration()
+    res = None
+    rng = np.random.default_rng(0)
+    for k in range(2200):
+        w = (0.0, 0.3 * math.sin(k * 0.05) + rng.normal(0, 0.05), 0.0)
+        res = res or moving.add(k * 10_000_000, w, (0.0, 0.0, g))
+    assert res is not None and not res.ok and "never still" in res.reason
+    free_fall = LevelCalibration()
+    res = None
+    for k in range(400):
+        res = res or free_fall.add(k * 10_000_000, (0.0, 0.0, 0.0), (0.0, 0.0, 2.0))
+    assert res is not None and not res.ok and "not 1 g" in res.reason
+
+
+def _statustexts(p: Peer) -> list[tuple[int, str]]:
+    """STATUSTEXTs with their MAVLink 2 chunks (same id, chunk_seq order) joined."""
+    out, chunks = [], {}
+    for t, m in p.timed("STATUSTEXT"):
+        if m.id == 0:
+            out.append((t, m.text))
+        else:
+            chunks.setdefault(m.id, (t, []))[1].append(m.text)
+    out += [(t, "".join(parts)) for t, parts in chunks.values()]
+    return sorted(out)
+
+
+def test_mavlink_level_calibration_reports_running_and_its_result(tmp_path):
+    """MAV_CMD_PREFLIGHT_CALIBRATION param5 = 2 (QGroundControl's "level horizon"):
+    ACCEPTED, CALIBRATION_RUNNING in the attitude status until it ends, a STATUSTEXT with
+    the trim, the parameter saved; a second request while it runs is TEMPORARILY_REJECTED
+    and the accelerometer's full calibration (param5 = 1) is UNSUPPORTED."""
+    cfg = tmp_path / "gimbal.toml"
+    cfg.touch()
+    p = Peer()
+
+    def cmd(param5):
+        def send(app, world):
+            p.send(mavlink.MAVLink_command_long_message(
+                1, 154, mavlink.MAV_CMD_PREFLIGHT_CALIBRATION, 0, 0, 0, 0, 0, param5, 0, 0
+            ))  # fmt: skip
+
+        return send
+
+    p.at(1200, cmd(1))  # after the boot gyro calibration's hold
+    p.at(1210, cmd(2))
+    p.at(1230, cmd(2))
+    run(p, 12.0, scenario="calibration", config_path=str(cfg))
+    acks = [
+        (t, m.result) for t, m in p.timed("COMMAND_ACK")
+        if m.command == mavlink.MAV_CMD_PREFLIGHT_CALIBRATION
+    ]  # fmt: skip
+    assert [r for _, r in acks] == [
+        mavlink.MAV_RESULT_UNSUPPORTED,
+        mavlink.MAV_RESULT_ACCEPTED,
+        mavlink.MAV_RESULT_TEMPORARILY_REJECTED,
+    ]
+    texts = [(t, x) for t, x in _statustexts(p) if "level calibration" in x]
+    done = [t for t, x in texts if "trim roll" in x]
+    assert len(done) == 1 and "saved to" in texts[-1][1]
+    started = acks[1][0]
+    cal = mavlink.GIMBAL_DEVICE_ERROR_FLAGS_CALIBRATION_RUNNING
+    att = p.timed("GIMBAL_DEVICE_ATTITUDE_STATUS")
+    during = [m.failure_flags & cal for t, m in att if started + 1e8 < t < done[0] - 1e8]
+    after = [m.failure_flags & cal for t, m in att if t > done[0] + 2e8]
+    assert during and all(during) and after and not any(after)
+    assert "AHRS_TRIM_X" in cfg.read_text()
+
+
+def test_calibrate_level_command_saves_the_trim_and_says_so(tmp_path, capsys):
+    import json
+
+    from skyline_gimbal.cli import main
+
+    cfg = tmp_path / "new" / "gimbal.toml"
+    cfg.parent.mkdir()
+    rc = main(["calibrate", "level", "--board", "sim", "--params", str(cfg),
+               "--seed", str(SEED), "--log", str(tmp_path / "cal.mcap")])  # fmt: skip
+    assert rc == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["ok"] and res["saved_to"] == str(cfg)
+    table = build_param_table()
+    table.load_toml(cfg)
+    assert table.get("AHRS_TRIM_X") == pytest.approx(res["trim_x_rad"])
