@@ -343,6 +343,11 @@ def not_emulated(sc) -> list[str]:
             "controller on the link): the gimbal runs without the autopilot's attitude and "
             "velocity; `--board sim` has it"
         )
+    if sc.realism.profile != "ideal" or sc.realism.overrides:
+        out.append(
+            "hwsim: the [realism] camera errors (lens, time stamp, compression, "
+            "vignetting) are not applied to the render process's frames; the IMU's are"
+        )
     return out
 
 

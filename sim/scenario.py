@@ -12,6 +12,7 @@
     [control]  mode = "stabilize" | "hold" | "neutral", roll_deg, pitch_deg (setpoint)
     [camera]   enabled, width, height, rate_hz, fovy_deg, exposure_s
     [sensors]  emulator overrides (see sim/devices/*: noise scales, offsets)
+    [realism]  profile = "ideal" | "field", and any drawn error fixed (sim/realism.py)
     [[faults]] t_s, kind, duration_s (kinds: sim/faults.py)
 Unknown sections or keys are errors, with the file name in the message.
 """
@@ -27,6 +28,7 @@ try:
 except ModuleNotFoundError:  # Python 3.10 (JetPack 6): the same parser, as a package
     import tomli as tomllib
 
+from sim.realism import RealismConfig, parse_realism
 from sim.terrain import WorldConfig
 
 SCENARIO_DIR = Path(__file__).with_name("scenarios")
@@ -112,6 +114,7 @@ class Scenario:
     faults: tuple[Fault, ...] = ()
     source: str = ""
     params: tuple[tuple[str, Any], ...] = field(default=())  # firmware param overrides
+    realism: RealismConfig = RealismConfig()
 
     def with_overrides(self, **kw: Any) -> Scenario:
         return replace(self, **kw)
@@ -180,7 +183,7 @@ def read_named_toml(
 
 
 def parse_scenario(data: dict[str, Any], where: str = "<scenario>") -> Scenario:
-    allowed = {"scenario", "faults", "sensors", "params", *_SECTIONS}
+    allowed = {"scenario", "faults", "sensors", "params", "realism", *_SECTIONS}
     for k in data:
         if k not in allowed:
             raise ScenarioError(f"{where}: unknown section [{k}]")
@@ -227,4 +230,5 @@ def parse_scenario(data: dict[str, Any], where: str = "<scenario>") -> Scenario:
     kw["faults"] = tuple(faults)
     kw["sensors"] = tuple(sorted(data.get("sensors", {}).items()))
     kw["params"] = tuple(data.get("params", {}).items())
+    kw["realism"] = parse_realism(data.get("realism", {}), where)
     return Scenario(**kw)

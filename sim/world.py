@@ -7,6 +7,7 @@ firmware's real drivers on top of them; the firmware never imports mujoco or the
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 from dataclasses import dataclass
@@ -57,13 +58,15 @@ class SimWorld:
     ) -> None:
         self.scenario = scenario
         self.physics = GimbalSim(scenario, Path(cache_dir or DEFAULT_CACHE))
-        r_bno, r_bmp, r_cam = rng.spawn(3)
+        r_bno, r_bmp, r_cam, r_real = rng.spawn(4)
+        self.errors = scenario.realism.errors(r_real)  # the rig's errors (sim/realism.py)
         sensors = dict(scenario.sensors)
         noise = Bno055Noise(
             vibration_m_s2=scenario.vehicle.vibration_m_s2,
             scale=float(sensors.get("bno_noise_scale", 1.0)),
         )
         self.bno = Bno055Emulator(r_bno, noise)
+        self.bno.apply_realism(self.errors)
         self.bmp = Bmp280Emulator(r_bmp, noise_pa=float(sensors.get("baro_noise_pa", 1.3)))
         self.i2c = SimI2cBus()
         self.i2c.attach(0x28, self.bno)
@@ -96,6 +99,7 @@ class SimWorld:
                 sun_dir_world=sun_direction(scenario.world),
                 haze=scenario.world.haze,
             )
+            self.camera.apply_realism(self.errors, math.radians(cc.fovy_deg))
         if imu_bus not in ("i2c", "uart", "pty"):
             raise ValueError(f"imu_bus must be i2c, uart or pty, not {imu_bus!r}")
         self.imu_uart: Any = Bno055UartPort(self.bno) if imu_bus == "uart" else None
@@ -131,9 +135,11 @@ class SimWorld:
         if t % (1_000_000_000 // Bmp280Emulator.ODR_HZ) == 0:
             tr = tr or self.physics.truth()
             self.bmp.update(t, tr.alt_m)
-        if self.camera is not None and t % self.cam_div == 0:
-            tr = tr or self.physics.truth()
-            self.camera.capture(t, tr.cam_quat, tr.gyro_rad_s)
+        if self.camera is not None:
+            self.camera.now_ns = t
+            if t % self.cam_div == 0:
+                tr = tr or self.physics.truth()
+                self.camera.capture(t, tr.cam_quat, tr.gyro_rad_s)
 
     def advance(self, steps: int = STEPS_PER_TICK) -> None:
         """Step physics; the servo emulators track their goals every physics step."""

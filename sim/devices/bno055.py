@@ -61,6 +61,22 @@ class Bno055Emulator:
         self.garbage = False
         self.gyro_bias_step = np.zeros(3)
         self.shake_m_s2 = 0.0  # extra vibration RMS (fault: the accelerometer saturates)
+        # field realism (sim/realism.py): the IMU's axes against the camera's (R_ic), the
+        # gyro offset's temperature coefficient and the board's warm-up
+        self.R_ic: np.ndarray | None = None
+        self.gyro_tco = np.zeros(3)  # rad/s per K
+        self.warmup_k, self.warmup_tau_s = 0.0, 240.0
+        self.temp_c = 30.0
+
+    def apply_realism(self, e) -> None:
+        """A rig's errors (realism.FieldErrors): mounting rotation, accelerometer offset,
+        the gyro offset's temperature drift over the board's warm-up."""
+        if any(e.imu_mount_deg):
+            self.R_ic = e.imu_mount_rotation.T
+        if e.accel_offset_mg is not None:
+            self.accel_offset = np.asarray(e.accel_offset_mg, float) * 1e-3 * G
+        self.gyro_tco = np.asarray(e.gyro_tco_dps_per_k, float) * _DEG
+        self.warmup_k, self.warmup_tau_s = e.warmup_k, e.warmup_tau_s
 
     def _power_on(self, t_ns: int) -> None:
         r = self.regs
@@ -128,8 +144,15 @@ class Bno055Emulator:
         if t_ns < self.mode_valid_at_ns or self.stuck:
             return
         bw = self.ODR_HZ / 2.0  # noise bandwidth of the sampled output
+        if self.R_ic is not None:  # the chip's axes are not the camera's
+            gyro_rad_s = self.R_ic @ np.asarray(gyro_rad_s)
+            accel_m_s2 = self.R_ic @ np.asarray(accel_m_s2)
+            quat = _quat_times_rot(np.asarray(quat, float), self.R_ic.T)
+        warm = self.warmup_k * (1.0 - math.exp(-t_ns * 1e-9 / self.warmup_tau_s))
+        self.temp_c = 30.0 + warm
         gyro = (
             np.asarray(gyro_rad_s)
+            + self.gyro_tco * warm
             + self.gyro_offset
             + self.gyro_bias_rw
             + self.gyro_bias_step
@@ -162,13 +185,20 @@ class Bno055Emulator:
         self._put(R.GYR_DATA_X_LSB, gyro * gyr_lsb)
         self._put(R.EUL_HEADING_LSB, np.array([yaw % (2 * math.pi), roll, pitch]) * eul_lsb)
         self._put(R.QUA_DATA_W_LSB, q * R.QUA_LSB)
-        self.regs[R.TEMP] = 30
+        self.regs[R.TEMP] = int(round(self.temp_c)) & 0xFF
         self.calib = 0xFF if t_ns > 2_000_000_000 else 0x3C
         self.regs[R.CALIB_STAT] = self.calib
 
     def _put(self, reg: int, values: np.ndarray) -> None:
         ints = np.clip(np.round(values), -32768, 32767).astype(int)
         self.regs[reg : reg + 2 * len(ints)] = struct.pack(f"<{len(ints)}h", *ints)
+
+
+def _quat_times_rot(q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """q ⊗ quat(R): the attitude of a frame turned by R (its axes → the parent's) inside q."""
+    from firmware_app.estimation.geometry import quat_to_rotmat, rotmat_to_quat
+
+    return rotmat_to_quat(quat_to_rotmat(q) @ R)
 
 
 class Bno055UartPort:

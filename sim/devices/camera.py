@@ -40,13 +40,16 @@ class CameraEmulator:
         self.rng = rng
         self.exposure_s = exposure_s
         self.renderer = mujoco.Renderer(model, height, width)
-        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_FOG] = haze > 0
+        self._fog = haze > 0
+        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_FOG] = self._fog
         self.cam_id = model.camera("cam").id
         fovy = math.radians(float(model.cam_fovy[self.cam_id]))
         self.intrinsics = PinholeCamera.from_fovy(fovy, width, height)
         self.sun_dir = sun_dir_world
         self.gain = 1.0
-        self._pending: tuple[int, np.ndarray] | None = None
+        # captured frames not yet read, by stamp (a driver's buffer queue: the reader
+        # gets the newest whose stamp has passed, older ones are dropped)
+        self._queue: list[tuple[int, np.ndarray]] = []
         self.frames = 0
         # fault state
         self.blackout = False
@@ -58,16 +61,90 @@ class CameraEmulator:
         # --oracle-masks: the ground-truth mask of every captured frame, by capture time.
         self.keep_masks = False
         self._masks: dict[int, np.ndarray] = {}
+        # field realism (sim/realism.py, apply_realism): the lens's remap from a wider
+        # pinhole render, the stamp's offset and jitter, compression, vignetting
+        self._lens_map: tuple[np.ndarray, np.ndarray] | None = None
+        self._stamp_offset_ns, self._jitter_ns = 0, 0.0
+        self._jpeg_quality = 0
+        self._vignette: np.ndarray | None = None
+        self.lens = None  # the true lens (camera_calibration.CameraCalibration), if not ideal
+        # the simulation's time, where the world keeps it: a frame is readable once its
+        # stamp is past (a stamp later than the exposure); None: always
+        self.now_ns: int | None = None
+
+    def apply_realism(self, e, fovy_rad: float) -> None:
+        """A rig's camera errors (realism.FieldErrors). The lens: the configured camera is
+        a pinhole of `fovy_rad` at the centre; the true one has its focal length scaled,
+        its principal point moved and the distortion. Frames are rendered as a pinhole
+        wide and large enough to hold the true lens's view, then remapped through it."""
+        import cv2
+
+        from firmware_app.camera_calibration import CameraCalibration
+
+        w, h = self.width, self.height
+        nominal = PinholeCamera.from_fovy(fovy_rad, w, h)
+        self._stamp_offset_ns = int(round(e.time_offset_ms * 1e6))
+        self._jitter_ns = e.jitter_ms * 1e6
+        self._jpeg_quality = int(e.jpeg_quality)
+        if e.vignetting > 0:
+            yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+            r2 = ((xx - nominal.cx) ** 2 + (yy - nominal.cy) ** 2) / nominal.fx**2
+            cos4 = 1.0 / (1.0 + r2) ** 2  # cos⁴ of the field angle
+            corner = 1.0 / (1.0 + (nominal.cx**2 + nominal.cy**2) / nominal.fx**2) ** 2
+            loss = (1.0 - cos4) / max(1.0 - corner, 1e-6) * e.vignetting
+            self._vignette = (1.0 - loss)[..., None].astype(np.float32)
+        if e.lens_is_ideal:
+            return
+        px = w / 640.0  # the principal point's spread is given at 640 px width
+        lens = CameraCalibration(
+            w, h, nominal.fx * e.focal_scale, nominal.fy * e.focal_scale,
+            nominal.cx + e.principal_px[0] * px, nominal.cy + e.principal_px[1] * px,
+            tuple(e.distortion), "simulated lens",
+        )  # fmt: skip
+        self.lens = lens
+        # The rays of every lens pixel, and the pinhole that holds them all.
+        vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+        pix = np.column_stack([uu.ravel(), vv.ravel()])
+        ideal = lens.undistort_points(pix, w, h)
+        x = (ideal[:, 0] - lens.cx) / lens.fx
+        y = (ideal[:, 1] - lens.cy) / lens.fy
+        ok = np.isfinite(x) & np.isfinite(y)
+        half_y = float(np.max(np.abs(y[ok]))) * 1.02
+        half_x = float(np.max(np.abs(x[ok]))) * 1.02
+        half = max(half_y, half_x * h / w)
+        scale = min(max(half / (0.5 * h / nominal.fy), 1.0), 1.6)
+        rw, rh = int(round(w * scale)) // 2 * 2, int(round(h * scale)) // 2 * 2
+        render_fovy = 2.0 * math.atan(half)
+        self.model.cam_fovy[self.cam_id] = math.degrees(render_fovy)
+        vis = self.model.vis.global_
+        vis.offwidth, vis.offheight = max(vis.offwidth, rw), max(vis.offheight, rh)
+        self.renderer.close()
+        self.renderer = self.mj.Renderer(self.model, rh, rw)
+        self.renderer.scene.flags[self.mj.mjtRndFlag.mjRND_FOG] = self._fog
+        f_r = 0.5 * rh / half
+        mx = np.where(ok, f_r * x + (rw - 1) / 2.0, -1.0).reshape(h, w).astype(np.float32)
+        my = np.where(ok, f_r * y + (rh - 1) / 2.0, -1.0).reshape(h, w).astype(np.float32)
+        self._lens_map = (mx, my)
+        self._cv2 = cv2
+
+    def _through_lens(self, img: np.ndarray, nearest: bool = False) -> np.ndarray:
+        if self._lens_map is None:
+            return img
+        cv2 = self._cv2
+        interp = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+        return cv2.remap(img, *self._lens_map, interp, borderMode=cv2.BORDER_REPLICATE)
 
     def capture(self, t_ns: int, cam_quat: np.ndarray, gyro_rad_s: np.ndarray) -> None:
         """Render a frame of the current physics state; it becomes readable via read()."""
         if self.frozen and self._last_img is not None:
-            self._pending = (t_ns, self._last_img)  # a stalled driver: the old buffer again
+            self._push(t_ns, self._last_img)  # a stalled driver: the old buffer again
             return
         self.renderer.update_scene(self.data, camera=self.cam_id)
-        rgb = self.renderer.render().astype(np.float32) / 255.0
+        rgb = self._through_lens(self.renderer.render()).astype(np.float32) / 255.0
         rgb = self._sun(rgb, cam_quat)
         rgb = self._blur(rgb, gyro_rad_s)
+        if self._vignette is not None:
+            rgb = rgb * self._vignette
         # Auto-exposure: a slow loop on the mean luminance, as camera ISPs do.
         lum = float(rgb.mean())
         if lum > 1e-3:
@@ -79,13 +156,21 @@ class CameraEmulator:
         noise = self.rng.standard_normal(sig.shape, dtype=np.float32)
         sig = sig + noise * np.sqrt(4.0 + 0.05 * sig)
         img = np.clip(sig, 0, 255).astype(np.uint8)
+        if self._jpeg_quality:
+            import cv2
+
+            ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, self._jpeg_quality])
+            img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if ok else img
         if self.blackout:
             img = np.zeros_like(img)
-        self._pending = (t_ns, img)
+        stamp = t_ns + self._stamp_offset_ns
+        if self._jitter_ns > 0:
+            stamp += int(round(self.rng.normal(0.0, self._jitter_ns)))
+        self._push(stamp, img)
         self._last_img = img
         self.frames += 1
         if self.keep_masks:
-            self._masks[t_ns] = self.sky_mask()
+            self._masks[stamp] = self.sky_mask()
             while len(self._masks) > 64:
                 self._masks.pop(next(iter(self._masks)))
 
@@ -169,14 +254,18 @@ class CameraEmulator:
             seg = r.render()
         finally:
             r.disable_segmentation_rendering()
-        return seg[..., 0] < 0
+        return self._through_lens((seg[..., 0] < 0).astype(np.uint8), nearest=True) > 0
 
     # ----- OpenCV VideoCapture look-alike ------------------------------------------------
+    def _push(self, stamp: int, img: np.ndarray) -> None:
+        self._queue = (self._queue + [(stamp, img)])[-3:]
+
     def read(self) -> tuple[bool, np.ndarray | None]:
-        if self._pending is None:
-            return False, None
-        self._last_t_ns, img = self._pending
-        self._pending = None
+        ready = [f for f in self._queue if self.now_ns is None or f[0] <= self.now_ns]
+        if not ready:
+            return False, None  # none, or stamped later than now (a late time stamp)
+        self._last_t_ns, img = ready[-1]
+        self._queue = [f for f in self._queue if f[0] > self._last_t_ns]
         return True, np.ascontiguousarray(img[..., ::-1])  # BGR, as OpenCV gives
 
     def capture_time_ns(self) -> int:

@@ -1,0 +1,156 @@
+"""How far the simulated rig is from an ideal one: the scenario's `[realism]` table.
+
+`profile = "ideal"` (the default) is the simulator as the unit tests and the thesis
+protocol's figures know it: the IMU square to the camera, a pinhole lens with the
+configured intrinsics, the frame stamped at its exposure, and the BNO055 emulator's own
+small offsets (sim/devices/bno055.py). `profile = "field"` draws, once per run from the
+run's seed, the errors a real rig of this build has, each from a range with its source:
+
+IMU (BNO055 on the camera's pitch link)
+- mounting rotation of the IMU's axes against the camera's: uniform within ±2° per axis
+  (a board on a printed or machined bracket; the reason flight controllers have
+  SENS_BOARD_X/Y/Z_OFF in PX4 and AHRS_TRIM in ArduPilot);
+- accelerometer zero-g offset: uniform within ±25 mg per axis, what is left after the
+  chip's own calibration of the ±80 mg (typ.) datasheet offset (BST-BNO055-DS000 table
+  0-2, "zero-g offset");
+- gyro zero-rate offset ±1 °/s (datasheet table 0-2), as the ideal profile has, plus its
+  temperature coefficient: uniform within ±0.03 °/s/K per axis (the BMG160 inside the
+  BNO055: BST-BMG160-DS000, "TCO"), over a warm-up of the board by 5-15 K with a time
+  constant of 2-6 min.
+
+Camera (Raspberry Pi camera v2 class: IMX219, a small M12 lens)
+- focal length off the configured one by up to ±2 %, principal point off the centre by up
+  to ±5 px at 640 px width (the spread of per-unit calibrations of one model);
+- radial and tangential distortion of a typical wide lens: k1 in [−0.32, −0.08], k2 in
+  [0, 0.14], p1, p2 within ±0.003 (public OpenCV / ROS camera_calibration results of
+  such lenses span this: e.g. k1 −0.31, k2 0.08, p1 0.003 for an 800×600 M12 camera);
+- camera-IMU time offset uniform within ±20 ms (frames stamped on arrival by V4L2 or
+  libargus, not at exposure) and frame-time jitter of 1-3 ms (1σ);
+- JPEG/H.264-like compression (JPEG quality 60-90) and vignetting (cos⁴ fall-off scaled
+  to 20-45 % at the corners).
+
+Not yet modelled (stated, so no figure claims them): rolling-shutter readout, servo
+backlash and load deflection, the vibration spectrum at the propeller frequencies.
+
+Every drawn value can be fixed in the table instead (the names of `FieldErrors`), which
+the calibration tests use to inject a known error.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+import numpy as np
+
+PROFILES = ("ideal", "field")
+_DEG = math.pi / 180.0
+
+
+@dataclass(frozen=True)
+class FieldErrors:
+    """One rig's errors (all zero / identity for the ideal profile)."""
+
+    imu_mount_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)  # roll, pitch, yaw (ZYX)
+    accel_offset_mg: tuple[float, float, float] | None = None  # None: the emulator's own
+    gyro_tco_dps_per_k: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    warmup_k: float = 0.0  # the board's temperature rise over the run
+    warmup_tau_s: float = 240.0
+    focal_scale: float = 1.0  # true focal length / configured
+    principal_px: tuple[float, float] = (0.0, 0.0)  # true principal point − centre, px
+    distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    time_offset_ms: float = 0.0  # frame stamp − true mid-exposure time
+    jitter_ms: float = 0.0  # 1σ of the stamp's jitter
+    jpeg_quality: int = 0  # 0: no compression
+    vignetting: float = 0.0  # fraction of light lost at the image corners
+
+    @property
+    def imu_mount_rotation(self) -> np.ndarray:
+        """R_ci: IMU axes → camera axes."""
+        from firmware_app.estimation.geometry import euler_zyx_to_rotmat
+
+        r, p, y = (a * _DEG for a in self.imu_mount_deg)
+        return euler_zyx_to_rotmat(y, p, r)
+
+    @property
+    def lens_is_ideal(self) -> bool:
+        return (
+            self.focal_scale == 1.0 and self.principal_px == (0.0, 0.0) and not any(self.distortion)
+        )
+
+
+@dataclass(frozen=True)
+class RealismConfig:
+    profile: str = "ideal"
+    overrides: tuple[tuple[str, Any], ...] = field(default=())
+
+    def errors(self, rng: np.random.Generator) -> FieldErrors:
+        """This run's errors: drawn from `rng` for the field profile, then the table's
+        fixed values on top."""
+        base = draw_field_errors(rng) if self.profile == "field" else FieldErrors()
+        return replace(base, **dict(self.overrides)) if self.overrides else base
+
+
+def draw_field_errors(rng: np.random.Generator) -> FieldErrors:
+    u = rng.uniform
+    return FieldErrors(
+        imu_mount_deg=tuple(float(x) for x in u(-2.0, 2.0, 3)),
+        accel_offset_mg=tuple(float(x) for x in u(-25.0, 25.0, 3)),
+        gyro_tco_dps_per_k=tuple(float(x) for x in u(-0.03, 0.03, 3)),
+        warmup_k=float(u(5.0, 15.0)),
+        warmup_tau_s=float(u(120.0, 360.0)),
+        focal_scale=float(1.0 + u(-0.02, 0.02)),
+        principal_px=(float(u(-5.0, 5.0)), float(u(-5.0, 5.0))),
+        distortion=(
+            float(u(-0.32, -0.08)),
+            float(u(0.0, 0.14)),
+            float(u(-0.003, 0.003)),
+            float(u(-0.003, 0.003)),
+            0.0,
+        ),
+        time_offset_ms=float(u(-20.0, 20.0)),
+        jitter_ms=float(u(1.0, 3.0)),
+        jpeg_quality=int(rng.integers(60, 91)),
+        vignetting=float(u(0.20, 0.45)),
+    )
+
+
+def parse_realism(data: dict[str, Any], where: str) -> RealismConfig:
+    """The `[realism]` table: `profile` and any `FieldErrors` field fixed."""
+    from sim.scenario import ScenarioError
+
+    d = dict(data)
+    profile = d.pop("profile", "ideal")
+    if profile not in PROFILES:
+        raise ScenarioError(f"{where} [realism]: profile must be one of {PROFILES}")
+    names = {f.name: f for f in fields(FieldErrors)}
+    out = []
+    for k, v in d.items():
+        if k not in names:
+            raise ScenarioError(
+                f"{where} [realism]: unknown key {k!r} (allowed: profile, {', '.join(names)})"
+            )
+        default = getattr(FieldErrors(), k)
+        try:
+            if isinstance(default, tuple) or (k == "accel_offset_mg"):
+                v = tuple(float(x) for x in v)
+                want = 2 if k == "principal_px" else 5 if k == "distortion" else 3
+                if len(v) != want:
+                    raise ValueError(f"needs {want} numbers")
+            elif isinstance(default, int) and not isinstance(default, bool):
+                v = int(v)
+            else:
+                v = float(v)
+        except (TypeError, ValueError) as e:
+            raise ScenarioError(f"{where} [realism]: {k}: {e}") from None
+        if not all(math.isfinite(x) for x in (v if isinstance(v, tuple) else (v,))):
+            raise ScenarioError(f"{where} [realism]: {k} must be finite")
+        out.append((k, v))
+    err = RealismConfig(profile, tuple(out))
+    e = replace(FieldErrors(), **dict(out))
+    if not (0.5 < e.focal_scale < 2.0 and 0 <= e.vignetting < 1 and 0 <= e.jpeg_quality <= 100):
+        raise ScenarioError(
+            f"{where} [realism]: focal_scale, vignetting or jpeg_quality out of range"
+        )
+    return err

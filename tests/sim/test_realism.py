@@ -1,0 +1,144 @@
+"""The simulator's field realism profile (sim/realism.py): drawn per seed within the stated
+ranges, each error where the real rig has it, and the calibrations finding what was put in."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from firmware_app.estimation.geometry import quat_to_rotmat, roll_pitch_from_up
+from sim.hil import run_scenario
+from sim.realism import RealismConfig, draw_field_errors, parse_realism
+from sim.scenario import ScenarioError, parse_scenario, read_scenario_file
+
+
+def test_field_errors_are_drawn_per_seed_within_their_ranges():
+    a = [draw_field_errors(np.random.default_rng(s)) for s in range(200)]
+    assert draw_field_errors(np.random.default_rng(7)) == draw_field_errors(
+        np.random.default_rng(7)
+    )
+    mount = np.array([e.imu_mount_deg for e in a])
+    assert np.all(np.abs(mount) <= 2.0) and np.max(np.abs(mount)) > 1.9
+    assert all(abs(e.focal_scale - 1) <= 0.02 and max(map(abs, e.principal_px)) <= 5 for e in a)
+    assert all(-0.32 <= e.distortion[0] <= -0.08 and abs(e.time_offset_ms) <= 20 for e in a)
+    assert all(60 <= e.jpeg_quality <= 90 and 0.2 <= e.vignetting <= 0.45 for e in a)
+    assert RealismConfig().errors(np.random.default_rng(0)).lens_is_ideal
+
+
+def test_the_realism_table_is_checked():
+    with pytest.raises(ScenarioError, match="profile must be"):
+        parse_realism({"profile": "lab"}, "x.toml")
+    with pytest.raises(ScenarioError, match="unknown key 'mount'"):
+        parse_realism({"mount": 1}, "x.toml")
+    with pytest.raises(ScenarioError, match="needs 3 numbers"):
+        parse_realism({"imu_mount_deg": [1, 2]}, "x.toml")
+    with pytest.raises(ScenarioError, match="out of range"):
+        parse_realism({"focal_scale": 3.0}, "x.toml")
+    cfg = parse_realism({"profile": "field", "time_offset_ms": 12}, "x.toml")
+    e = cfg.errors(np.random.default_rng(1))
+    assert e.time_offset_ms == 12.0 and not e.lens_is_ideal  # the rest drawn
+
+
+def _bench(realism: dict):
+    _, data = read_scenario_file("calibration")
+    data["realism"] = realism
+    return parse_scenario(data, "calibration+realism")
+
+
+def test_level_calibration_recovers_an_injected_imu_mounting_tilt(tmp_path):
+    """The IMU mounted 1.5° rolled and 1.0° pitched (and 0.7° yawed) on the camera, with
+    a 20 mg accelerometer offset: the level trim is the IMU's tilt that both make, to
+    0.01°, and the calibrated IMU estimate's mean level error on a level camera is gone."""
+    seen = {}
+
+    ups = []
+
+    def keep(tick, app, world):
+        seen["world"] = world
+        ups.append(quat_to_rotmat(world.physics.truth().cam_quat).T @ [0.0, 0.0, 1.0])
+
+    sc = _bench({"imu_mount_deg": [1.5, -1.0, 0.7], "accel_offset_mg": [20.0, -10.0, 5.0]})
+    summ = run_scenario(sc, None, None, seed=3, procedure="level", on_tick=keep)
+    (res,) = summ.procedures
+    assert res["ok"]
+    w = seen["world"]
+    up_cam = np.mean(ups[-600:], axis=0)  # the camera over the procedure's 3 s window
+    up_cam /= np.linalg.norm(up_cam)
+    f_imu = w.bno.R_ic @ (9.80665 * up_cam) + w.bno.accel_offset
+    expect = roll_pitch_from_up(f_imu)
+    # the IMU reads its own tilt: 1.5° of mount, −10 mg on y (−0.57°), the camera ±0.05°
+    assert math.degrees(expect[0]) == pytest.approx(1.5 - 0.57, abs=0.1)
+    assert res["trim_x_rad"] == pytest.approx(expect[0], abs=math.radians(0.01))
+    assert res["trim_y_rad"] == pytest.approx(expect[1], abs=math.radians(0.01))
+
+
+def _horizon_view(realism: dict):
+    """A level camera (stabilised, vision off) 30 m over the sea: the ground-truth sky
+    mask through the lens at 3.5 s, the lens, and the camera's true (roll, pitch)."""
+    _, data = read_scenario_file("calibration")
+    data["camera"] = {"enabled": True, "width": 320, "height": 240}
+    data["vehicle"] = {"altitude_m": 30.0}
+    data["world"] = {"terrain": "flat", "water": True}
+    data["control"] = {"mode": "stabilize", "pitch_deg": 6.0}  # the horizon above the centre
+    data["params"] = {"FUS_VISION": 0}
+    data["realism"] = realism
+    got = {}
+
+    def keep(tick, app, world):
+        if tick == 700:
+            got["mask"] = world.camera.sky_mask().astype(np.float32)
+            got["lens"] = world.camera.lens
+            up = quat_to_rotmat(world.physics.truth().cam_quat).T @ [0.0, 0.0, 1.0]
+            got["att"] = roll_pitch_from_up(up)
+
+    run_scenario(parse_scenario(data, "lens"), None, None, seed=1, duration_s=3.6, on_tick=keep)
+    return got
+
+
+def test_the_lens_bends_the_horizon_and_its_calibration_straightens_it():
+    """The same view through an ideal lens and through a field-profile one (k1 −0.25,
+    focal +1.5 %, principal point off by (3, −4) px): fitted on the ground-truth mask,
+    the bent lens's line has a higher RMS (0.74 against 0.44 px) and its apparent pitch
+    is off by 0.3°; with the lens's calibration (its boundary points undistorted) it agrees with
+    the ideal lens's to 0.03°."""
+    from firmware_app.estimation.geometry import PinholeCamera
+    from firmware_app.estimation.skyline import SkylineTracker
+
+    ideal = _horizon_view({})
+    bent = _horizon_view(
+        {"distortion": [-0.25, 0.06, 0.0, 0.0, 0.0], "focal_scale": 1.015,
+         "principal_px": [3.0, -4.0]}
+    )  # fmt: skip
+    rng = np.random.default_rng(0)
+    cam0 = PinholeCamera.from_fovy(math.radians(48.8), 320, 240)
+    ref = SkylineTracker(cam0).fit(0, ideal["mask"], None, rng).angles(cam0)
+    lens = bent["lens"]
+    cam = lens.camera()
+    und = SkylineTracker(cam, undistort=lambda p: lens.undistort_points(p, 320, 240))
+    fit_u = und.fit(0, bent["mask"], None, rng)
+    fit_r = SkylineTracker(cam0).fit(0, bent["mask"], None, rng)  # the configured pinhole
+    moved = np.subtract(bent["att"], ideal["att"])  # the two runs' cameras, ~0
+    assert np.max(np.abs(moved)) < math.radians(0.01)
+    err_u = np.abs(np.subtract(fit_u.angles(cam), ref))
+    err_r = np.abs(np.subtract(fit_r.angles(cam0), ref))
+    print(f"line RMS {fit_r.rms_px:.2f} px raw, {fit_u.rms_px:.2f} px undistorted; "
+          f"angle errors {np.degrees(err_r)} deg raw, {np.degrees(err_u)} undistorted")  # fmt: skip
+    assert fit_u.rms_px < 0.75 * fit_r.rms_px
+    assert np.max(err_u) < math.radians(0.03) < np.max(err_r)
+
+
+def test_frame_stamps_carry_the_injected_time_offset(tmp_path):
+    """A 12 ms camera-IMU time offset, no jitter: every frame the firmware logs is stamped
+    12 ms after its exposure (captures are on the 50 ms camera ticks)."""
+    from firmware_app.flightlog import read_log
+
+    _, data = read_scenario_file("calibration")
+    data["camera"] = {"enabled": True, "width": 160, "height": 120}
+    data["realism"] = {"time_offset_ms": 12.0, "jitter_ms": 0.0}
+    log = tmp_path / "t.mcap"
+    run_scenario(parse_scenario(data, "stamp"), None, log, seed=2, duration_s=1.5)
+    stamps = [m.data["t_ns"] for m in read_log(log).topic("/vision/line")]
+    assert len(stamps) >= 10
+    assert {int(t) % 50_000_000 for t in stamps} == {12_000_000}
