@@ -1,6 +1,8 @@
 """The calibration procedures a gimbal is set up with, run in the loop on command.
 
-- level (estimation/level_cal.py): the IMU's tilt on the camera → AHRS_TRIM_X/Y.
+- level (estimation/level_cal.py): the IMU's tilt on the camera → AHRS_TRIM_X/Y, and
+  CAM_REF_IMU = 1: with the IMU's level now the camera's, the skyline's first reference
+  takes the IMU's attitude instead of assuming the camera level when it is taken.
 
 Started by a `calibrate` command (firmware_app/cli.py: the run ends with the procedure)
 or over MAVLink (MAV_CMD_PREFLIGHT_CALIBRATION, telemetry/gimbal_device.py: the loop goes
@@ -56,8 +58,12 @@ class Procedures:
         }
         if res.ok:
             t = app._tick_t_ns
-            for name, v in (("AHRS_TRIM_X", res.trim_x), ("AHRS_TRIM_Y", res.trim_y)):
-                ev = app.params.set_now(name, float(v), "calibration", t)
+            # The IMU's level is now the camera's: the skyline's first reference takes
+            # it (CAM_REF_IMU) instead of assuming the camera level at that moment.
+            sets = (("AHRS_TRIM_X", float(res.trim_x)), ("AHRS_TRIM_Y", float(res.trim_y)),
+                    ("CAM_REF_IMU", 1))  # fmt: skip
+            for name, v in sets:
+                ev = app.params.set_now(name, v, "calibration", t)
                 if app.log is not None:
                     app.log.write_param_event(ev)
             app._refresh_params()

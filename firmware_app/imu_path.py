@@ -163,7 +163,11 @@ class ImuPath:
                 }[source],
             )
         if aided is None:
-            self.madgwick.update(gyro, accel, dt)
+            # A boot in motion left the gyro's offset in: Madgwick's drift compensation
+            # learns it from the level instead (as it does when aided), or the filter's
+            # level and every cue's prediction sit offset/β behind.
+            zeta = self.madgwick.params.zeta if self.gyro_cal.failed else 0.0
+            self.madgwick.update(gyro, accel, dt, zeta)
         else:
             a = self.madgwick.params
             boost = 1.0

@@ -67,6 +67,24 @@ class RunSummary:
     procedures: list[dict] = field(default_factory=list)  # calibration results (if any)
 
 
+def documented_calibration(scenario: Scenario) -> dict[str, float]:
+    """The parameters the level calibration gives this scenario's rig: the procedure run
+    on the bench (sim/scenarios/calibration.toml) with the same realism and seed, as a
+    user sets a gimbal up before flying it. ScenarioError if it fails."""
+    from dataclasses import replace
+
+    from sim.scenario import load_scenario
+
+    bench = load_scenario("calibration")
+    bench = replace(bench, seed=scenario.seed, realism=replace(scenario.realism, calibrated=False))
+    summ = run_scenario(bench, None, None, procedure="level")
+    res = summ.procedures[-1] if summ.procedures else None
+    if res is None or not res["ok"]:
+        why = res["reason"] if res else "it did not finish"
+        raise ScenarioError(f"{scenario.source or scenario.name}: level calibration: {why}")
+    return {"AHRS_TRIM_X": res["trim_x_rad"], "AHRS_TRIM_Y": res["trim_y_rad"], "CAM_REF_IMU": 1}
+
+
 def run_scenario(
     scenario: Scenario,
     params=None,
@@ -112,6 +130,9 @@ def run_scenario(
     table = params if params is not None else build_param_table()
     if scenario.params:
         table.apply_mapping(dict(scenario.params), f"{scenario.source} [params]", "scenario")
+    if scenario.realism.calibrated and procedure is None:
+        for name, value in documented_calibration(scenario).items():
+            table.set_now(name, value, "calibration")
     cfg = SimBoardConfig(
         seed=scenario.seed,
         scenario=scenario,
@@ -135,6 +156,8 @@ def run_scenario(
             "nothing would run"
         )
     world: SimWorld = board.world
+    if scenario.realism.calibrated and world.camera is not None:
+        board.camera_calibration = world.camera.lens  # None: the lens is the pinhole
     faults = FaultInjector(world, scenario.faults)
     log = None
     if log_path is not None:

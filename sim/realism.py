@@ -33,7 +33,8 @@ Not yet modelled (stated, so no figure claims them): rolling-shutter readout, se
 backlash and load deflection, the vibration spectrum at the propeller frequencies.
 
 Every drawn value can be fixed in the table instead (the names of `FieldErrors`), which
-the calibration tests use to inject a known error.
+the calibration tests use to inject a known error. `calibrated = true` flies the rig with
+its documented calibration (docs/calibration.md), as a user would after setting it up.
 """
 
 from __future__ import annotations
@@ -84,6 +85,11 @@ class FieldErrors:
 class RealismConfig:
     profile: str = "ideal"
     overrides: tuple[tuple[str, Any], ...] = field(default=())
+    # The firmware flies with the documented calibration (docs/calibration.md): the level
+    # calibration's result, from the procedure run on the bench scenario with the same
+    # rig (seed), and the lens's calibration file (the simulated lens's exact model: a
+    # perfect camera calibration).
+    calibrated: bool = False
 
     def errors(self, rng: np.random.Generator) -> FieldErrors:
         """This run's errors: drawn from `rng` for the field profile, then the table's
@@ -116,12 +122,16 @@ def draw_field_errors(rng: np.random.Generator) -> FieldErrors:
     )
 
 
-def parse_realism(data: dict[str, Any], where: str) -> RealismConfig:
-    """The `[realism]` table: `profile` and any `FieldErrors` field fixed."""
-    from sim.scenario import ScenarioError
-
+def parse_realism(
+    data: dict[str, Any], where: str, ScenarioError: type[Exception] = ValueError
+) -> RealismConfig:
+    """The `[realism]` table: `profile` and any `FieldErrors` field fixed; problems raise
+    `ScenarioError` (the scenario parser passes its own)."""
     d = dict(data)
     profile = d.pop("profile", "ideal")
+    calibrated = d.pop("calibrated", False)
+    if not isinstance(calibrated, bool):
+        raise ScenarioError(f"{where} [realism]: calibrated must be true or false")
     if profile not in PROFILES:
         raise ScenarioError(f"{where} [realism]: profile must be one of {PROFILES}")
     names = {f.name: f for f in fields(FieldErrors)}
@@ -129,7 +139,8 @@ def parse_realism(data: dict[str, Any], where: str) -> RealismConfig:
     for k, v in d.items():
         if k not in names:
             raise ScenarioError(
-                f"{where} [realism]: unknown key {k!r} (allowed: profile, {', '.join(names)})"
+                f"{where} [realism]: unknown key {k!r} (allowed: profile, calibrated, "
+                f"{', '.join(names)})"
             )
         default = getattr(FieldErrors(), k)
         try:
@@ -147,7 +158,7 @@ def parse_realism(data: dict[str, Any], where: str) -> RealismConfig:
         if not all(math.isfinite(x) for x in (v if isinstance(v, tuple) else (v,))):
             raise ScenarioError(f"{where} [realism]: {k} must be finite")
         out.append((k, v))
-    err = RealismConfig(profile, tuple(out))
+    err = RealismConfig(profile, tuple(out), calibrated)
     e = replace(FieldErrors(), **dict(out))
     if not (0.5 < e.focal_scale < 2.0 and 0 <= e.vignetting < 1 and 0 <= e.jpeg_quality <= 100):
         raise ScenarioError(

@@ -230,5 +230,5 @@ def parse_scenario(data: dict[str, Any], where: str = "<scenario>") -> Scenario:
     kw["faults"] = tuple(faults)
     kw["sensors"] = tuple(sorted(data.get("sensors", {}).items()))
     kw["params"] = tuple(data.get("params", {}).items())
-    kw["realism"] = parse_realism(data.get("realism", {}), where)
+    kw["realism"] = parse_realism(data.get("realism", {}), where, ScenarioError)
     return Scenario(**kw)

@@ -70,11 +70,11 @@ def replay(data, pf: PfParams | None = None, fu: FusionParams | None = None, lat
             t_ref, why, ref_r, ref_p = refs.pop(0)
             k = bisect.bisect_left(fit_ns, t_ref) - 1  # the last fitted frame before it
             att = f.attitude_at(fit_ns[k]) if k >= 0 else None
-            if why == "initial":
+            if why in ("initial", "imu"):
                 shifts.append((t_ref, 0.0, 0.0))
             elif att is not None and ref_r is not None:
                 shifts.append((t_ref, att[0] - ref_r, att[1] - ref_p))
-            f.new_reference(chained=why == "heading", inherits=why != "initial")
+            f.new_reference(why)
         batch = []
         while ci < len(cues) and cues[ci][0] <= t:
             s = cues[ci][1]

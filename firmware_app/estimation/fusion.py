@@ -353,17 +353,25 @@ class Fusion:
         self.gyro_bias[0] = min(max(self.gyro_bias[0] + d_wx, -lim), lim)
         self.gyro_bias[1] = min(max(self.gyro_bias[1] + d_wy, -lim), lim)
 
-    def new_reference(self, chained: bool = False, inherits: bool | None = None) -> None:
-        """The skyline took a new reference, at the fused attitude of its frame (which
-        already has the old offset removed): the offset starts again from zero, with the
-        fused estimate's variance as its own (the new reference inherits that error). The
-        first reference, taken static and level, starts with none. `chained`: a hand-over
-        at a new heading; `inherits` (default: chained): taken at the fused estimate."""
+    def new_reference(self, why: str) -> None:
+        """The skyline took a new reference; its offset starts again from zero, with the
+        reference's own error as its variance, and is tracked as `why` allows:
+        - "initial": taken static and level by procedure (the thesis's start): no error,
+          and better than an unaided IMU, so not tracked against it;
+        - "imu": taken at the IMU's level of that frame (CAM_REF_IMU, after a level
+          calibration): that instant's IMU error (FUS_IMU_SIGMA), then tracked against
+          the IMU's level like a hand-over, which averages the instant's error away;
+        - "heading" (a hand-over at a new heading) and "absolute" (on the ground
+          horizon): taken at the fused attitude of its frame (which already has the old
+          offset removed), so it inherits the fused estimate's variance; a hand-over is
+          tracked (FUS_CHAIN_TAU)."""
         var = 0.0
-        if (chained if inherits is None else inherits) and self.pf.initialised:
+        if why in ("heading", "absolute") and self.pf.initialised:
             _, _, cov = self.pf.estimate()
             var = float(np.trace(cov) / 2) if np.all(np.isfinite(cov)) else 0.0
-        self.ref.restart(var, chained)
+        elif why == "imu":
+            var = self.params.imu_sigma**2
+        self.ref.restart(var, chained=why in ("heading", "imu"))
 
     def _track_ref_offset(self, r: float, p: float, absolute: list, imu) -> None:
         """Track the skyline reference's offset against the absolute level of this frame:

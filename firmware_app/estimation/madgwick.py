@@ -117,8 +117,9 @@ PARAMS = ParamGroup(
             range=(0.0, 0.1),
             units="rad/s",
             doc="gyro bias drift gain (Madgwick 2010, eq. 47-48), used while the level is "
-            "velocity-aided: the boot calibration needs a still vehicle, a flying one gets "
-            "its gyro offset estimated here instead (0: off)",
+            "velocity-aided, and always when the boot calibration found no still window: "
+            "it needs a still vehicle, a flying one gets its gyro offset estimated here "
+            "instead (0: off)",
         ),
         Param(
             "TRIM_X",

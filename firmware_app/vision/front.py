@@ -126,9 +126,10 @@ class VisionFrontEnd:
         if fusion.absolute_pending():
             return  # the true horizon is about to be trusted: take the reference from it
         if abs(est.roll_rad) < lim and abs(est.pitch_rad) < lim:
-            r, p = (est.roll_rad, est.pitch_rad) if self.params.get("CAM_REF_IMU") else (0.0, 0.0)
+            imu = bool(self.params.get("CAM_REF_IMU"))
+            r, p = (est.roll_rad, est.pitch_rad) if imu else (0.0, 0.0)
             self.backend.set_reference(fit, r, p, status.baro_alt_m, est.yaw_rad)
-            self._new_reference("initial", r, p, est.yaw_rad, t_ns, fusion, log)
+            self._new_reference("imu" if imu else "initial", r, p, est.yaw_rad, t_ns, fusion, log)
             self._emit("vision", Severity.INFO, "skyline reference captured")
 
     def _maybe_rereference(self, st, t_ns, status, fusion, log) -> None:
@@ -158,7 +159,7 @@ class VisionFrontEnd:
     def _new_reference(why, roll, pitch, yaw, t_ns, fusion, log) -> None:
         """The fusion restarts its offset tracking, and the log records the hand-over
         (tools/fusion_replay.py replays them from it)."""
-        fusion.new_reference(chained=why == "heading", inherits=why != "initial")
+        fusion.new_reference(why)
         if log is not None:
             rec = {"t_ns": t_ns, "why": why, "roll_rad": roll, "pitch_rad": pitch}
             rec["yaw_rad"] = yaw

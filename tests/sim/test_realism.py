@@ -29,13 +29,13 @@ def test_field_errors_are_drawn_per_seed_within_their_ranges():
 
 def test_the_realism_table_is_checked():
     with pytest.raises(ScenarioError, match="profile must be"):
-        parse_realism({"profile": "lab"}, "x.toml")
+        parse_realism({"profile": "lab"}, "x.toml", ScenarioError)
     with pytest.raises(ScenarioError, match="unknown key 'mount'"):
-        parse_realism({"mount": 1}, "x.toml")
+        parse_realism({"mount": 1}, "x.toml", ScenarioError)
     with pytest.raises(ScenarioError, match="needs 3 numbers"):
-        parse_realism({"imu_mount_deg": [1, 2]}, "x.toml")
+        parse_realism({"imu_mount_deg": [1, 2]}, "x.toml", ScenarioError)
     with pytest.raises(ScenarioError, match="out of range"):
-        parse_realism({"focal_scale": 3.0}, "x.toml")
+        parse_realism({"focal_scale": 3.0}, "x.toml", ScenarioError)
     cfg = parse_realism({"profile": "field", "time_offset_ms": 12}, "x.toml")
     e = cfg.errors(np.random.default_rng(1))
     assert e.time_offset_ms == 12.0 and not e.lens_is_ideal  # the rest drawn

@@ -85,7 +85,7 @@ def _run_fusion(aided: bool, offset=(0.05, -0.03), drift=(0.0, 0.002), seconds=3
     """A level, still camera: the skyline says level + a reference offset that drifts
     (parallax); the IMU says level with 9 mrad of white noise."""
     f = Fusion(params=FusionParams(ref_tau=2.0, chain_tau=20.0))
-    f.new_reference(chained=chained)
+    f.new_reference("heading" if chained else "initial")
     rng = np.random.default_rng(1)
     noise = np.random.default_rng(2)
     t = 0
@@ -117,7 +117,7 @@ def test_new_reference_restarts_the_offset():
     f = Fusion(params=FusionParams(ref_tau=2.0))
     f.ref.offset[:] = (0.1, 0.1)
     f.ref.drift[:] = (0.01, 0.01)
-    f.new_reference()
+    f.new_reference("initial")
     assert not f.ref.offset.any() and not f.ref.drift.any()
 
 
