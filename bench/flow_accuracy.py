@@ -8,8 +8,9 @@ the camera's heading at the interval's middle (the estimate's own heading, the t
 the firmware has no magnetometer, its heading drifts with the gyro's offset, and the IMU's
 velocity aiding uses the velocity in that frame, never in absolute ENU. Prints, per
 height, the median and p90 of |v − v_true| / |v_true| over all intervals and seeds, the
-fraction of intervals with a valid velocity, and the ratio of the median to the issue's
-10 % goal.
+fraction of intervals with a valid velocity, the ratio of the median to the issue's
+10 % goal, and how far the gyro's vertical-axis offset learnt from the flow's heading rate
+(ImuPath.vert_offset, at the run's end) is from the emulator's.
 
     python bench/flow_accuracy.py                 # 60, 120, 250, 400 m; seeds 0-2; 30 s
     python bench/flow_accuracy.py --heights 400 --seeds 0 1 2 3 4 --ground snow
@@ -55,12 +56,15 @@ def one_run(height: float, seed: int, duration: float, ground: str, scenario: st
 
     worlds = []
 
+    learnt = {}
+
     def on_tick(tick, app, world):
         tr = world.physics.truth()
         ts.append(tr.t_ns)
         pos.append(tr.pos_m[:2].copy())
         yaws.append(_heading(tr.cam_quat))
         worlds[:1] = [world]
+        learnt["b"] = app.imu.vert_offset.copy()
 
     capture = CameraEmulator.capture
 
@@ -80,6 +84,9 @@ def one_run(height: float, seed: int, duration: float, ground: str, scenario: st
         finally:
             CameraEmulator.capture = capture
         flows = [m.data for m in read_log(log).topic("/vision/flow")]
+    bno = worlds[0].bno
+    b_true = float((bno.gyro_offset + bno.gyro_bias_rw)[2])  # the camera is held level
+    b_err = abs(float(learnt["b"][2]) - b_true) if not oracle else math.nan
     if oracle:
         flows = _oracle_flows(frames)
     t = np.array(ts, float)
@@ -100,7 +107,7 @@ def one_run(height: float, seed: int, duration: float, ground: str, scenario: st
         )
         err = math.hypot(a[0] - b[0], a[1] - b[1])
         errs.append(err / max(float(np.hypot(*v_true)), 1e-6))
-    return errs, n_valid, len(flows)
+    return errs, n_valid, len(flows), (b_true, b_err)
 
 
 def _heading(q) -> float:
@@ -152,12 +159,13 @@ def main() -> None:
     a = ap.parse_args()
     rows = []
     for h in a.heights:
-        errs, valid, total = [], 0, 0
+        errs, valid, total, b_errs = [], 0, 0, []
         for s in a.seeds:
-            e, v, n = one_run(h, s, a.duration, a.ground, a.scenario, a.oracle)
+            e, v, n, (b_true, b_err) = one_run(h, s, a.duration, a.ground, a.scenario, a.oracle)
             errs += e
             valid += v
             total += n
+            b_errs.append(b_err)
         med = float(np.median(errs)) if errs else math.nan
         p90 = float(np.percentile(errs, 90)) if errs else math.nan
         rows.append(
@@ -170,13 +178,16 @@ def main() -> None:
                 "valid": valid,
                 "median_rel_err": med,
                 "p90_rel_err": p90,
+                "gyro_vertical_offset_err_dps": [math.degrees(b) for b in b_errs],
             }
         )
         print(
             f"{h:6.0f} m {a.ground}{' (oracle inputs)' if a.oracle else ''}: "
             f"median |v-v_true|/|v_true| {med * 100:.1f} % "
             f"(p90 {p90 * 100:.1f} %), valid {valid}/{total} intervals, seeds {a.seeds}; "
-            f"ratio to the 10 % goal {med / 0.10:.2f}",
+            f"ratio to the 10 % goal {med / 0.10:.2f}; the gyro's vertical offset learnt "
+            f"from the flow off by {math.degrees(float(np.median(b_errs))):.3f} deg/s at the "
+            f"median (per seed: {', '.join(f'{math.degrees(b):.3f}' for b in b_errs)})",
             flush=True,
         )
     if a.json:
