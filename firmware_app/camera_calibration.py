@@ -40,21 +40,13 @@ class CalibrationError(ValueError):
         self.problem = problem
 
 
-@dataclass(frozen=True)
-class CameraCalibration:
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    dist: tuple[float, ...]  # OpenCV order: k1, k2, p1, p2[, k3[, k4, k5, k6]]
+@dataclass(frozen=True, slots=True)
+class CameraCalibration(PinholeCamera):
+    """A pinhole camera (its K, at the calibrated resolution) and the lens's distortion."""
+
+    dist: tuple[float, ...] = ()  # OpenCV order: k1, k2, p1, p2[, k3[, k4, k5, k6]]
     name: str = ""
     source: str = ""
-
-    @property
-    def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
     @property
     def distorted(self) -> bool:
