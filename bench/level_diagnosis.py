@@ -79,9 +79,10 @@ def main() -> None:
             f"pitch mean {ep.mean():+.3f} rms {np.sqrt(np.mean(ep**2)):.3f}"
         )
     for m in res.topic("/vision/reference"):
-        i = min(int(np.searchsorted(truth["t_ns"], m.log_time_ns)), len(truth["t_ns"]) - 1)
+        t_ref = m.data.get("frame_t_ns") or m.data["t_ns"]  # the frame it was taken on
+        i = min(int(np.searchsorted(truth["t_ns"], t_ref)), len(truth["t_ns"]) - 1)
         print(
-            f"  reference ({m.data.get('why')}) at {m.log_time_ns * 1e-9:.2f} s: taken as "
+            f"  reference ({m.data.get('why')}) on the frame of {t_ref * 1e-9:.2f} s: taken as "
             f"roll {math.degrees(m.data['roll_rad']):+.3f} pitch "
             f"{math.degrees(m.data['pitch_rad']):+.3f}; the camera was at roll "
             f"{math.degrees(truth['cam_roll_rad'][i]):+.3f} pitch "

@@ -72,6 +72,9 @@ class AppStatus:
     control_source: str = "imu"
     baro_alt_m: float | None = None
     calibrating: bool = False  # servos held still for the boot gyro calibration
+    # the base moved during the boot calibration: the start was not the still, level one
+    # that "level by procedure" (CAM_REF_IMU = 0) assumes
+    moving_start: bool = False
 
     @property
     def messages(self) -> list[str]:
@@ -300,6 +303,7 @@ class GimbalApp:
         if self._hold_over or cal.done or cal.failed or self._start_ns is None:
             return False
         moved = cal.last_restart_ns is not None and cal.last_restart_ns - self._start_ns > 3e8
+        self.status.moving_start = self.status.moving_start or moved
         if moved or self._tick_t_ns - self._start_ns >= cal.params.hold_s * 1e9:
             self._hold_over = True
             if moved:

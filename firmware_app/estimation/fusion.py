@@ -456,13 +456,15 @@ class Fusion:
                 self.ref.reseat((float(off[0]), float(off[1])), var)
         return [(c[0], r, pi, var) if c[0] == "skyline" else c for c in cues]
 
-    def attitude_at(self, t_ns: int) -> tuple[float, float, float] | None:
-        """(roll, pitch, yaw) at an earlier time t_ns: today's estimate carried back by the
-        gyro rotation since then (yaw is the IMU's). None when t_ns is older than the
-        gyro history or the filter has no estimate."""
-        if not self.pf.initialised:
+    def attitude_at(
+        self, t_ns: int, now: tuple[float, float] | None = None
+    ) -> tuple[float, float, float] | None:
+        """(roll, pitch, yaw) at an earlier time t_ns: today's estimate (or `now`'s roll
+        and pitch, the IMU's) carried back by the gyro rotation since then (yaw is the
+        IMU's). None when t_ns is older than the gyro history or there is no estimate."""
+        if now is None and not self.pf.initialised:
             return None
-        roll, pitch, _ = self.pf.estimate()
+        roll, pitch = now if now is not None else self.pf.estimate()[:2]
         dR = self.hist.delta(t_ns, self.t_ns)
         if dR is None or not (math.isfinite(roll) and math.isfinite(pitch)):
             return None

@@ -120,17 +120,32 @@ class VisionFrontEnd:
             att = fusion.attitude_at(fit.t_ns)
             if att is not None:
                 self.backend.set_reference(fit, att[0], att[1], status.baro_alt_m, att[2])
-                self._new_reference("absolute", *att, t_ns, fusion, log)
+                self._new_reference("absolute", *att, t_ns, fusion, log, fit.t_ns)
                 self._emit("vision", Severity.INFO, "skyline reference captured (ground horizon)")
                 return
         if fusion.absolute_pending():
             return  # the true horizon is about to be trusted: take the reference from it
         if abs(est.roll_rad) < lim and abs(est.pitch_rad) < lim:
-            imu = bool(self.params.get("CAM_REF_IMU"))
-            r, p = (est.roll_rad, est.pitch_rad) if imu else (0.0, 0.0)
-            self.backend.set_reference(fit, r, p, status.baro_alt_m, est.yaw_rad)
-            self._new_reference("imu" if imu else "initial", r, p, est.yaw_rad, t_ns, fusion, log)
-            self._emit("vision", Severity.INFO, "skyline reference captured")
+            # "Level by procedure" needs the still, level start of the thesis's protocol;
+            # after a start in motion the camera may be degrees off level when the IMU
+            # first says it is within CAM_REF_LEVEL, so the IMU's level is taken instead
+            # (and tracked: Fusion.new_reference).
+            moving = bool(getattr(status, "moving_start", False))
+            imu = bool(self.params.get("CAM_REF_IMU")) or moving
+            r, p, y = 0.0, 0.0, est.yaw_rad
+            if imu:
+                # The IMU's level at the fitted frame's capture, not now: the frame is a
+                # vision latency old, and a camera still settling moves degrees in it.
+                if fit.t_ns is None:
+                    return
+                at = fusion.attitude_at(fit.t_ns, (est.roll_rad, est.pitch_rad))
+                if at is None:
+                    return
+                r, p, y = at
+            self.backend.set_reference(fit, r, p, status.baro_alt_m, y)
+            self._new_reference("imu" if imu else "initial", r, p, y, t_ns, fusion, log, fit.t_ns)
+            how = " at the IMU's level (the start was not still)" if moving else ""
+            self._emit("vision", Severity.INFO, "skyline reference captured" + how)
 
     def _maybe_rereference(self, st, t_ns, status, fusion, log) -> None:
         est, fused = status.imu_estimate, status.fused
@@ -148,7 +163,7 @@ class VisionFrontEnd:
         att = fusion.attitude_at(fit.t_ns) if fit.t_ns is not None else None
         r, p, y = att if att is not None else (fused.roll_rad, fused.pitch_rad, est.yaw_rad)
         self.backend.set_reference(fit, r, p, status.baro_alt_m, y)
-        self._new_reference("heading", r, p, y, t_ns, fusion, log)
+        self._new_reference("heading", r, p, y, t_ns, fusion, log, fit.t_ns)
         self.rerefs += 1
         if self.rerefs in (1, 10, 100) or self.rerefs % 1000 == 0:
             self._emit(
@@ -156,13 +171,15 @@ class VisionFrontEnd:
             )
 
     @staticmethod
-    def _new_reference(why, roll, pitch, yaw, t_ns, fusion, log) -> None:
+    def _new_reference(why, roll, pitch, yaw, t_ns, fusion, log, frame_t_ns=None) -> None:
         """The fusion restarts its offset tracking, and the log records the hand-over
-        (tools/fusion_replay.py replays them from it)."""
+        (tools/fusion_replay.py replays them from it): when it was taken (`t_ns`), the
+        capture time of the frame it was taken on, and the attitude given to it."""
         fusion.new_reference(why)
         if log is not None:
             rec = {"t_ns": t_ns, "why": why, "roll_rad": roll, "pitch_rad": pitch}
             rec["yaw_rad"] = yaw
+            rec["frame_t_ns"] = frame_t_ns
             log.write_json("/vision/reference", "SkylineReference", rec, t_ns)
 
     # ----- fusion task: results released by now into the fusion --------------------------
