@@ -128,7 +128,6 @@ class GimbalApp:
         }
         self._tick_t_ns = 0
         self._tick = 0
-        self._hold_over = False
         self._record: LoopRecord | None = None
         self._start_ns: int | None = None
         if board.camera is not None and self.params.get("FUS_VISION"):
@@ -205,10 +204,6 @@ class GimbalApp:
                 rec = {"t_ns": self._tick_t_ns, "mode": mode, "roll_rad": new[0]}
                 rec.update({"pitch_rad": new[1], "source": source})
                 self.log.write_json("/telemetry/command", "GimbalCommand", rec, self._tick_t_ns)
-
-    def start_level_calibration(self, source: str) -> bool:
-        """Start a level calibration (calibration.py); False while one runs."""
-        return self.procedures.start_level(source)
 
     def save_params(self) -> str | None:
         if self.config_path is None:
@@ -294,27 +289,6 @@ class GimbalApp:
                 f, self._tick, self._tick_t_ns, self._start_ns, self.status, self.fusion, self.log
             )
 
-    def _calibrating(self) -> bool:
-        """Servos held at neutral for the boot gyro calibration (see gyro_cal.py) or a
-        level calibration (level_cal.py)."""
-        if self.imu.level is not None:
-            return True
-        cal = self.imu.gyro_cal
-        if self._hold_over or cal.done or cal.failed or self._start_ns is None:
-            return False
-        moved = cal.last_restart_ns is not None and cal.last_restart_ns - self._start_ns > 3e8
-        self.status.moving_start = self.status.moving_start or moved
-        if moved or self._tick_t_ns - self._start_ns >= cal.params.hold_s * 1e9:
-            self._hold_over = True
-            if moved:
-                self.emit(
-                    "calibration",
-                    Severity.WARNING,
-                    "gyro calibration: the base is moving; stabilising without it",
-                )
-            return False
-        return True
-
     def _imu_valid(self) -> bool:
         last = self.status.last_imu_ns
         return last is not None and (self._tick_t_ns - last) <= self.sys.imu_timeout * 1e9
@@ -339,7 +313,7 @@ class GimbalApp:
         jr = st.servo.roll_rad if st.servo else math.nan
         jp = st.servo.pitch_rad if st.servo else math.nan
         mode, sp = st.mode, self.setpoint
-        st.calibrating = self._calibrating()
+        st.calibrating = self.procedures.holding(self._tick_t_ns, self._start_ns)
         if st.calibrating:
             mode, sp = "hold", (0.0, 0.0)  # a still camera for the gyro offset (gyro_cal.py)
         cmd = self.controller.step(

@@ -1,5 +1,6 @@
 """The calibration procedures a gimbal is set up with, run in the loop on command.
 
+- the boot gyro calibration's servo hold (estimation/gyro_cal.py does the measuring);
 - level (estimation/level_cal.py): the IMU's tilt on the camera → AHRS_TRIM_X/Y, and
   CAM_REF_IMU = 1: with the IMU's level now the camera's, the skyline's first reference
   takes the IMU's attitude instead of assuming the camera level when it is taken.
@@ -24,6 +25,30 @@ class Procedures:
         self.app = app
         self.results: list[dict] = []
         self.stop_after = False  # the run ends when the procedure in progress does
+        self._boot_hold_over = False
+
+    def holding(self, t_ns: int, start_ns: int | None) -> bool:
+        """Servos held at neutral: for a level calibration, or for the boot gyro
+        calibration (gyro_cal.py) until it ends, GCAL_HOLD_S passes or the base is seen to
+        move (then the start was not still: AppStatus.moving_start)."""
+        app = self.app
+        if app.imu.level is not None:
+            return True
+        cal = app.imu.gyro_cal
+        if self._boot_hold_over or cal.done or cal.failed or start_ns is None:
+            return False
+        moved = cal.last_restart_ns is not None and cal.last_restart_ns - start_ns > 3e8
+        app.status.moving_start = app.status.moving_start or moved
+        if moved or t_ns - start_ns >= cal.params.hold_s * 1e9:
+            self._boot_hold_over = True
+            if moved:
+                app.emit(
+                    "calibration",
+                    Severity.WARNING,
+                    "gyro calibration: the base is moving; stabilising without it",
+                )
+            return False
+        return True
 
     def start_level(self, source: str) -> bool:
         """Start a level calibration; False while one runs."""
@@ -35,10 +60,6 @@ class Procedures:
             f"level calibration started ({source}): hold the camera level and still",
         )
         return True
-
-    @property
-    def running(self) -> bool:
-        return self.app.imu.level is not None
 
     def poll(self) -> None:
         """After the IMU task: finish a procedure that has its result."""
@@ -96,4 +117,4 @@ def start_procedure(app, name: str) -> None:
     if name not in PROCEDURES:
         raise ValueError(f"no calibration procedure {name!r} (known: {', '.join(PROCEDURES)})")
     app.procedures.stop_after = True
-    app.start_level_calibration("command line")
+    app.procedures.start_level("command line")

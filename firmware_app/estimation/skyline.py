@@ -274,11 +274,8 @@ def robust_line(
 
 
 class SkylineTracker:
-    def __init__(
-        self, camera: PinholeCamera, params: SkylineParams | None = None, undistort=None
-    ) -> None:
-        """`undistort`: (N, 2) pixels of the frame → where `camera`, the pinhole model of
-        the calibrated lens, sees them (camera_calibration.py); None for a pinhole lens."""
+    def __init__(self, camera: PinholeCamera, params=None, undistort=None) -> None:
+        """`undistort(pts, w, h)`: a lens's pixels → `camera`'s (camera_calibration.py)."""
         self.cam = camera
         self.params = params or SkylineParams()
         self.state = SkylineState()
@@ -298,10 +295,8 @@ class SkylineTracker:
         full = np.stack([pts[:, 0] * sx - 0.5, pts[:, 1] * sy - 0.5], 1)
         full = refine_on_image(full, gray, p.refine_px)
         if self.undistort is not None:  # the points, not the image: the line is a pinhole's
-            full = self.undistort(full)
+            full = self.undistort(full, self.cam.width, self.cam.height)
             full = full[np.all(np.isfinite(full), axis=1)]
-            if len(full) == 0:
-                return None
         pred = self.predict(t_ns)
         if pred is not None:  # the constant-rate prediction bounds the search
             m, b = pred

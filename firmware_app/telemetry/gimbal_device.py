@@ -275,7 +275,7 @@ class GimbalDevice:
         ask = [_int_param(finite_or(v, 0.0)) for v in p[:7]]
         if ask[4] != 2 or any(v != 0 for i, v in enumerate(ask) if i != 4):
             return mavlink.MAV_RESULT_UNSUPPORTED
-        if not self.app.start_level_calibration(f"241 from {src}"):
+        if not self.app.procedures.start_level(f"241 from {src}"):
             return mavlink.MAV_RESULT_TEMPORARILY_REJECTED  # one is running
         return mavlink.MAV_RESULT_ACCEPTED
 

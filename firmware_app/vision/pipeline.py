@@ -110,17 +110,11 @@ class VisionPipeline:
         h, w = frame.image.shape[:2]
         if self.tracker is None or (self.tracker.cam.width, self.tracker.cam.height) != (w, h):
             cal = self.calibration
-            if cal is None:
-                cam = PinholeCamera.from_fovy(self.fovy, w, h)
-                self.tracker = SkylineTracker(cam, self.tracker_params)
-                self.flow = GroundFlow(cam, self.flow_params)
-            else:
-                cam = cal.camera(w, h)  # CalibrationError: frames of another resolution
-                und = cal.undistort_points if cal.distorted else None
-                self.tracker = SkylineTracker(
-                    cam, self.tracker_params, None if und is None else lambda p: und(p, w, h)
-                )
-                self.flow = GroundFlow(cam, self.flow_params, und)
+            # CalibrationError: frames of another resolution than the calibration's
+            cam = PinholeCamera.from_fovy(self.fovy, w, h) if cal is None else cal.camera(w, h)
+            und = cal.undistort_points if cal is not None and cal.distorted else None
+            self.tracker = SkylineTracker(cam, self.tracker_params, und)
+            self.flow = GroundFlow(cam, self.flow_params, und)
         return self.tracker
 
     def process(

@@ -116,7 +116,7 @@ def test_the_lens_bends_the_horizon_and_its_calibration_straightens_it():
     ref = SkylineTracker(cam0).fit(0, ideal["mask"], None, rng).angles(cam0)
     lens = bent["lens"]
     cam = lens.camera()
-    und = SkylineTracker(cam, undistort=lambda p: lens.undistort_points(p, 320, 240))
+    und = SkylineTracker(cam, undistort=lens.undistort_points)
     fit_u = und.fit(0, bent["mask"], None, rng)
     fit_r = SkylineTracker(cam0).fit(0, bent["mask"], None, rng)  # the configured pinhole
     moved = np.subtract(bent["att"], ideal["att"])  # the two runs' cameras, ~0

@@ -152,7 +152,7 @@ def test_the_skyline_line_is_a_pinholes_only_once_its_points_are_undistorted():
         assert fit is not None
         return fit.angles(cam)
 
-    und = angles(lambda p: cal.undistort_points(p, 640, 480))
+    und = angles(cal.undistort_points)
     raw = angles(None)
     # the reference: the same fit on the same view through an ideal pinhole lens
     ideal_cal = CameraCalibration(640, 480, 540.0, 541.0, 322.5, 236.0, (0.0,) * 5)
