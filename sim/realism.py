@@ -123,22 +123,22 @@ def draw_field_errors(rng: np.random.Generator) -> FieldErrors:
 
 
 def parse_realism(
-    data: dict[str, Any], where: str, ScenarioError: type[Exception] = ValueError
+    data: dict[str, Any], where: str, error: type[Exception] = ValueError
 ) -> RealismConfig:
     """The `[realism]` table: `profile` and any `FieldErrors` field fixed; problems raise
-    `ScenarioError` (the scenario parser passes its own)."""
+    `error` (the scenario parser passes its ScenarioError)."""
     d = dict(data)
     profile = d.pop("profile", "ideal")
     calibrated = d.pop("calibrated", False)
     if not isinstance(calibrated, bool):
-        raise ScenarioError(f"{where} [realism]: calibrated must be true or false")
+        raise error(f"{where} [realism]: calibrated must be true or false")
     if profile not in PROFILES:
-        raise ScenarioError(f"{where} [realism]: profile must be one of {PROFILES}")
+        raise error(f"{where} [realism]: profile must be one of {PROFILES}")
     names = {f.name: f for f in fields(FieldErrors)}
     out = []
     for k, v in d.items():
         if k not in names:
-            raise ScenarioError(
+            raise error(
                 f"{where} [realism]: unknown key {k!r} (allowed: profile, calibrated, "
                 f"{', '.join(names)})"
             )
@@ -154,14 +154,12 @@ def parse_realism(
             else:
                 v = float(v)
         except (TypeError, ValueError) as e:
-            raise ScenarioError(f"{where} [realism]: {k}: {e}") from None
+            raise error(f"{where} [realism]: {k}: {e}") from None
         if not all(math.isfinite(x) for x in (v if isinstance(v, tuple) else (v,))):
-            raise ScenarioError(f"{where} [realism]: {k} must be finite")
+            raise error(f"{where} [realism]: {k} must be finite")
         out.append((k, v))
     err = RealismConfig(profile, tuple(out), calibrated)
     e = replace(FieldErrors(), **dict(out))
     if not (0.5 < e.focal_scale < 2.0 and 0 <= e.vignetting < 1 and 0 <= e.jpeg_quality <= 100):
-        raise ScenarioError(
-            f"{where} [realism]: focal_scale, vignetting or jpeg_quality out of range"
-        )
+        raise error(f"{where} [realism]: focal_scale, vignetting or jpeg_quality out of range")
     return err
