@@ -156,6 +156,7 @@ class GimbalApp:
         if self.params.version == self._param_version:
             return
         self.imu.set_params(self.params.snapshot("AHRS_"))
+        self.imu.set_accel_cal(self.params.snapshot("INS_"))
         self.controller.set_params(
             ControllerParams.from_snapshots(
                 self.params.snapshot("MNT_"), self.params.snapshot("CTL_")

@@ -238,22 +238,28 @@ def cmd_calibrate_camera(a: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_calibrate_level(a: argparse.Namespace) -> int:
-    """`calibrate level`: a run that ends with the level calibration (calibration.py);
-    prints its result as JSON, exit 0 when it succeeded, 1 when not."""
-    a.procedure = "level"
+# calibrate PROCEDURE: the simulator's bench scenario for it, the run's default length
+_BENCH = {"level": ("calibration", 30.0), "imu": ("calibration_imu", 200.0)}
+
+
+def cmd_calibrate_procedure(a: argparse.Namespace) -> int:
+    """`calibrate level|imu`: a run that ends with the procedure (calibration.py); prints
+    its result as JSON, exit 0 when it succeeded, 1 when not."""
+    a.procedure = a.what
+    scenario, duration = _BENCH[a.what]
     if a.board in ("sim", "hwsim") and not getattr(a, "scenario", None):
-        a.scenario = "calibration"  # a level, still base (sim/scenarios/calibration.toml)
+        a.scenario = scenario  # sim/scenarios/<scenario>.toml: the bench it needs
+        duration = None  # the bench scenario's own length
     if a.duration is None:
-        a.duration = 30.0  # the procedure gives up after LEVEL_MAX_S (20 s) itself
+        a.duration = duration  # the procedures give up by themselves before this
     if not a.params:
-        print("warning: no --params file: the trim is printed, not saved", file=sys.stderr)
+        print("warning: no --params file: the result is printed, not saved", file=sys.stderr)
     elif not Path(a.params).exists():
-        Path(a.params).touch()  # the parameter file the trim is saved to starts here
+        Path(a.params).touch()  # the parameter file the result is saved to starts here
     cmd_run(a)
     results = getattr(a, "procedure_results", None) or []
     if not results:
-        raise CliError("the level calibration did not finish within --duration")
+        raise CliError(f"the {a.what} calibration did not finish within the run")
     print(json.dumps(results[-1]))
     return 0 if results[-1]["ok"] else 1
 
@@ -342,7 +348,15 @@ def build_parser(
         "saved to --params",
     )
     _add_run_options(cl, all_boards, extend_run)
-    cl.set_defaults(func=cmd_calibrate_level, boards=all_boards)
+    cl.set_defaults(func=cmd_calibrate_procedure, boards=all_boards)
+    ci = csub.add_parser(
+        "imu",
+        help="BNO055 calibration profile (BNO_*) and six-position accelerometer offsets and "
+        "scales (INS_ACCOFFS/ACCSCAL): hold the gimbal still in six positions; saved to "
+        "--params",
+    )
+    _add_run_options(ci, all_boards, extend_run)
+    ci.set_defaults(func=cmd_calibrate_procedure, boards=all_boards)
 
     pa = sub.add_parser("params", help="list the parameters")
     pa.add_argument("--markdown", action="store_true", help="print the parameter table")

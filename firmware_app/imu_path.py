@@ -14,6 +14,9 @@ the velocity aiding takes for real, |b|·v/g of level error (1 °/s at 25 m/s: 2
 optical flow measures it, as the heading the ground turned by against the heading the
 gyro integrated (FlowResult.yaw_rate_err), and it is learnt from there (FLOW_BIAS_TAU)
 and removed from every sample before the filters.
+
+Every sample first gets the accelerometer's six-position calibration (INS_ACCOFFS/SCAL,
+accel_cal.py), then the level trim (AHRS_TRIM_X/Y, level_cal.py) into the camera's axes.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_app.estimation import gyro_cal as gcal_mod
+from firmware_app.estimation.accel_cal import AccelResult, SixPositionCalibration
 from firmware_app.estimation.geometry import (
     quat_to_euler_zyx,
     roll_pitch_from_up,
@@ -88,6 +92,9 @@ class ImuPath:
         self._vert_said: float | None = None  # the offset last reported (rad/s)
         self._R_trim: np.ndarray | None = None  # IMU → camera axes (AHRS_TRIM_X/Y)
         self.level: LevelCalibration | None = None  # a level calibration in progress
+        self.accel_cal: SixPositionCalibration | None = None  # `calibrate imu` in progress
+        self._acc_ofs: np.ndarray | None = None  # INS_ACCOFFS (None: no correction)
+        self._acc_scl = np.ones(3)  # INS_ACCSCAL
 
     def set_params(self, ahrs) -> None:
         self.madgwick.params = ahrs
@@ -98,6 +105,13 @@ class ImuPath:
         if self.madgwick_raw is not None:
             self.madgwick_raw.params = ahrs
 
+    def set_accel_cal(self, ins) -> None:
+        """The INS_ parameters (accel_cal.py): offset and scale, identity by default."""
+        ofs = np.array([ins.accoffs_x, ins.accoffs_y, ins.accoffs_z], float)
+        scl = np.array([ins.accscal_x, ins.accscal_y, ins.accscal_z], float)
+        ident = not np.any(ofs) and np.all(scl == 1.0)
+        self._acc_ofs, self._acc_scl = (None, np.ones(3)) if ident else (ofs, scl)
+
     def on_sample(self, s, motion: MotionSource | None, log) -> ImuUpdate | None:
         """One sample; None when it was rejected (non-finite values)."""
         if not all(math.isfinite(v) for v in (*s.gyro_rad_s, *s.accel_m_s2)):
@@ -107,16 +121,22 @@ class ImuPath:
                     "imu", Severity.WARNING, f"IMU: non-finite sample rejected (#{self.rejected})"
                 )
             return None
+        if self.accel_cal is not None:  # the data registers, before any correction
+            self.accel_cal.add(s.t_ns, s.gyro_rad_s, s.accel_m_s2)
+        accel = np.asarray(s.accel_m_s2)
+        if self._acc_ofs is not None:
+            accel = self._acc_scl * (accel - self._acc_ofs)
         dt = 0.01 if self._last_t is None else (s.t_ns - self._last_t) * 1e-9
         self._last_t = s.t_ns
         if dt <= 0.0 or dt > 0.5:
             dt = 0.01
-            self.madgwick.init_from_accel(np.asarray(s.accel_m_s2))
+            a0 = accel if self._R_trim is None else self._R_trim @ accel
+            self.madgwick.init_from_accel(a0)
             if self.madgwick_raw is not None:
-                self.madgwick_raw.init_from_accel(np.asarray(s.accel_m_s2))
+                self.madgwick_raw.init_from_accel(a0)
         cal = self.gyro_cal
         if not (cal.done or cal.failed):
-            if cal.add(s.t_ns, s.gyro_rad_s, s.accel_m_s2):
+            if cal.add(s.t_ns, s.gyro_rad_s, accel):
                 b = np.degrees(cal.bias)
                 self._emit(
                     "calibration",
@@ -130,9 +150,8 @@ class ImuPath:
                     "gyro calibration: never still; offset not removed",
                 )
         if self.level is not None and self.level.result is None:
-            self.level.add(s.t_ns, s.gyro_rad_s, s.accel_m_s2)  # the IMU's own axes
+            self.level.add(s.t_ns, s.gyro_rad_s, accel)  # the IMU's own axes
         gyro = np.asarray(s.gyro_rad_s) - cal.bias
-        accel = np.asarray(s.accel_m_s2)
         if self._R_trim is not None:  # into the camera's axes (level_cal.py)
             gyro, accel = self._R_trim @ gyro, self._R_trim @ accel
         gyro = gyro - self.vert_offset
@@ -203,6 +222,20 @@ class ImuPath:
             return False
         self.level = LevelCalibration()
         return True
+
+    def start_accel_cal(self) -> bool:
+        """Start a six-position calibration (accel_cal.py); False if one is running."""
+        if self.accel_cal is not None:
+            return False
+        self.accel_cal = SixPositionCalibration()
+        return True
+
+    def take_accel_result(self) -> AccelResult | None:
+        """The finished six-position calibration's result, once."""
+        if self.accel_cal is None or self.accel_cal.result is None:
+            return None
+        res, self.accel_cal = self.accel_cal.result, None
+        return res
 
     def take_level_result(self) -> LevelResult | None:
         """The finished level calibration's result, once."""

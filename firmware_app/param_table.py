@@ -175,6 +175,8 @@ SRV_PARAMS = ParamGroup(
 
 def param_groups() -> list[ParamGroup]:
     """Every declared parameter group, in the fixed order that gives MAVLink indices."""
+    from firmware_app.drivers.bno055 import PARAMS as BNO_PARAMS
+    from firmware_app.estimation.accel_cal import PARAMS as INS_PARAMS
     from firmware_app.telemetry.endpoint import PARAMS as MAV_PARAMS
     from firmware_app.vision import CAM_PARAMS
 
@@ -193,6 +195,8 @@ def param_groups() -> list[ParamGroup]:
         fusion_mod.PARAMS,
         MAV_PARAMS,
         flow_mod.PARAMS,
+        INS_PARAMS,
+        BNO_PARAMS,
     ]
 
 

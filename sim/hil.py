@@ -68,21 +68,32 @@ class RunSummary:
 
 
 def documented_calibration(scenario: Scenario) -> dict[str, float]:
-    """The parameters the level calibration gives this scenario's rig: the procedure run
-    on the bench (sim/scenarios/calibration.toml) with the same realism and seed, as a
-    user sets a gimbal up before flying it. ScenarioError if it fails."""
+    """The parameters the documented calibration (docs/calibration.md) gives this
+    scenario's rig: `calibrate imu` on its bench (sim/scenarios/calibration_imu.toml),
+    then `calibrate level` on its bench (calibration.toml) with the IMU's result, both
+    with the same realism and seed, as a user sets a gimbal up before flying it.
+    ScenarioError if either fails."""
     from dataclasses import replace
 
+    from firmware_app.app import build_param_table
     from sim.scenario import load_scenario
 
-    bench = load_scenario("calibration")
-    bench = replace(bench, seed=scenario.seed, realism=replace(scenario.realism, calibrated=False))
-    summ = run_scenario(bench, None, None, procedure="level")
-    res = summ.procedures[-1] if summ.procedures else None
-    if res is None or not res["ok"]:
-        why = res["reason"] if res else "it did not finish"
-        raise ScenarioError(f"{scenario.source or scenario.name}: level calibration: {why}")
-    return {"AHRS_TRIM_X": res["trim_x_rad"], "AHRS_TRIM_Y": res["trim_y_rad"], "CAM_REF_IMU": 1}
+    table = build_param_table()
+    out: dict[str, float] = {}
+    for procedure, bench_name in (("imu", "calibration_imu"), ("level", "calibration")):
+        bench = load_scenario(bench_name)
+        bench = replace(
+            bench, seed=scenario.seed, realism=replace(scenario.realism, calibrated=False)
+        )
+        before = table.values()
+        summ = run_scenario(bench, table, None, procedure=procedure)  # sets its results
+        res = summ.procedures[-1] if summ.procedures else None
+        if res is None or not res["ok"]:
+            why = res["reason"] if res else "it did not finish"
+            where = scenario.source or scenario.name
+            raise ScenarioError(f"{where}: {procedure} calibration: {why}")
+        out.update({n: v for n, v in table.values().items() if v != before[n]})
+    return out
 
 
 def run_scenario(
@@ -114,7 +125,8 @@ def run_scenario(
     without it the sim runs as fast as it can and telemetry rates are in sim time.
     `on_tick(tick, app, world)` runs after each tick (tests drive peers with it);
     `should_stop()` true ends the run early, cleanly (the CLI wires SIGTERM to it).
-    `procedure`: a calibration to run from the start ("level"); the run ends with it."""
+    `procedure`: a calibration to run from the start ("level", "imu"); the run ends with
+    it."""
     from dataclasses import replace
 
     from firmware_app.app import GimbalApp, build_param_table

@@ -10,9 +10,13 @@ IMU (BNO055 on the camera's pitch link)
 - mounting rotation of the IMU's axes against the camera's: uniform within ±2° per axis
   (a board on a printed or machined bracket; the reason flight controllers have
   SENS_BOARD_X/Y/Z_OFF in PX4 and AHRS_TRIM in ArduPilot);
-- accelerometer zero-g offset: uniform within ±25 mg per axis, what is left after the
-  chip's own calibration of the ±80 mg (typ.) datasheet offset (BST-BNO055-DS000 table
-  0-2, "zero-g offset");
+- accelerometer zero-g offset before the chip's own calibration: uniform within ±80 mg
+  per axis (BST-BNO055-DS000 table 0-2, "zero-g offset", typ.), what the data registers
+  show from power-on until the chip has calibrated itself (six still positions) or the
+  host restores a saved calibration profile (sim/devices/bno055.py models both);
+- what is left after the chip's own calibration: uniform within ±25 mg per axis (the
+  chip's fit over six positions leaves a residual that a six-position calibration on the
+  host removes; `calibrate imu`, docs/calibration.md);
 - gyro zero-rate offset ±1 °/s (datasheet table 0-2), as the ideal profile has, plus its
   temperature coefficient: uniform within ±0.03 °/s/K per axis (the BMG160 inside the
   BNO055: BST-BMG160-DS000, "TCO"), over a warm-up of the board by 5-15 K with a time
@@ -55,6 +59,8 @@ class FieldErrors:
 
     imu_mount_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)  # roll, pitch, yaw (ZYX)
     accel_offset_mg: tuple[float, float, float] | None = None  # None: the emulator's own
+    # before the chip's own calibration; None: no chip calibration is modelled (ideal)
+    accel_offset_raw_mg: tuple[float, float, float] | None = None
     gyro_tco_dps_per_k: tuple[float, float, float] = (0.0, 0.0, 0.0)
     warmup_k: float = 0.0  # the board's temperature rise over the run
     warmup_tau_s: float = 240.0
@@ -119,6 +125,8 @@ def draw_field_errors(rng: np.random.Generator) -> FieldErrors:
         jitter_ms=float(u(1.0, 3.0)),
         jpeg_quality=int(rng.integers(60, 91)),
         vignetting=float(u(0.20, 0.45)),
+        accel_offset_raw_mg=tuple(float(x) for x in u(-80.0, 80.0, 3)),  # drawn last: the
+        # draws above stay what they were before it was modelled
     )
 
 
@@ -144,7 +152,7 @@ def parse_realism(
             )
         default = getattr(FieldErrors(), k)
         try:
-            if isinstance(default, tuple) or (k == "accel_offset_mg"):
+            if isinstance(default, tuple) or k in ("accel_offset_mg", "accel_offset_raw_mg"):
                 v = tuple(float(x) for x in v)
                 want = 2 if k == "principal_px" else 5 if k == "distortion" else 3
                 if len(v) != want:

@@ -3,7 +3,17 @@
 Only `init()` may wait (chip-id poll and datasheet mode-switch delays, through the clock).
 `read()` never blocks: on an I/O error or garbage it returns None and counts it; after a
 chip reset (seen as OPR_MODE back in CONFIG) it re-initialises over the next calls, without
-sleeping. Outputs are SI at the boundary: rad/s, m/s², unit quaternion (w, x, y, z).
+sleeping.
+
+The chip's calibration profile (datasheet 3.6.4, 3.11: accelerometer, magnetometer and
+gyro offsets and two radii, 22 bytes from ACC_OFFSET_X_LSB) is lost at every power-on;
+the host saves it and writes it back. Both need CONFIG mode, so both are requested and
+then done by `read()` over the next calls, without sleeping: `request_profile()` reads it
+(into `profile`, `profile_seq` counts the reads), `set_profile()` writes it (and every
+re-initialisation after a chip reset writes it again). `read()` returns None for the
+~26 ms this takes (CONFIG and back: 19 + 7 ms, table 3-6).
+
+Outputs are SI at the boundary: rad/s, m/s², unit quaternion (w, x, y, z).
 The chip is mounted with its axes on the camera body's FLU axes (AXIS_MAP default, P1).
 """
 
@@ -12,11 +22,13 @@ from __future__ import annotations
 import errno
 import math
 import struct
+import threading
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 from firmware_app.clock import Clock
 from firmware_app.drivers import bno055_registers as R
+from firmware_app.params import Param, ParamGroup
 from firmware_app.records import ImuSample
 
 _DEG = math.pi / 180.0
@@ -28,6 +40,80 @@ _STUCK_READS = 5  # identical data blocks in a row: the registers are frozen
 
 class Bno055Error(RuntimeError):
     pass
+
+
+PROFILE_FIELDS = (
+    "ACC_OFS_X",
+    "ACC_OFS_Y",
+    "ACC_OFS_Z",
+    "MAG_OFS_X",
+    "MAG_OFS_Y",
+    "MAG_OFS_Z",
+    "GYR_OFS_X",
+    "GYR_OFS_Y",
+    "GYR_OFS_Z",
+    "ACC_RAD",
+    "MAG_RAD",
+)  # fmt: skip  (the register order, datasheet 4.2)
+_PROFILE_RANGE = {"ACC": 4000, "MAG": 6400, "GYR": 32000, "ACC_RAD": 1000, "MAG_RAD": 960}
+
+
+@dataclass(frozen=True)
+class Bno055Profile:
+    """The chip's calibration profile as its registers hold it (int16 each, in the units
+    UNIT_SEL sets: the driver's are m/s² (100 LSB), µT (16 LSB), °/s (16 LSB))."""
+
+    values: tuple[int, ...]  # PROFILE_FIELDS order
+
+    @classmethod
+    def from_bytes(cls, raw: bytes) -> Bno055Profile:
+        if len(raw) != R.CALIB_LEN:
+            raise ValueError(f"a BNO055 profile is {R.CALIB_LEN} bytes, not {len(raw)}")
+        return cls(tuple(struct.unpack("<11h", raw)))
+
+    def to_bytes(self) -> bytes:
+        return struct.pack("<11h", *self.values)
+
+    @property
+    def acc_offset_m_s2(self) -> tuple[float, float, float]:
+        return tuple(v / R.ACC_LSB_PER_M_S2 for v in self.values[0:3])
+
+    @property
+    def gyr_offset_rad_s(self) -> tuple[float, float, float]:
+        return tuple(v / R.GYR_LSB_PER_DPS * _DEG for v in self.values[6:9])
+
+
+def _profile_range(name: str) -> tuple[int, int]:
+    lim = _PROFILE_RANGE.get(name, _PROFILE_RANGE.get(name[:3], 0))
+    return (-lim, lim)
+
+
+# The saved profile (`calibrate imu`, firmware_app/calibration.py), restored at boot.
+PARAMS = ParamGroup(
+    "BNO_",
+    [
+        Param(
+            "CAL_SET",
+            int,
+            0,
+            range=(0, 1),
+            doc="1: the saved calibration profile (the BNO_ values) is written to the "
+            "BNO055 at boot and after every chip reset (calibrate imu)",
+        ),
+        Param(
+            "CAL_STAT",
+            int,
+            0,
+            range=(0, 255),
+            doc="the chip's CALIB_STAT when the profile was saved (sys/gyro/acc/mag, 2 bits "
+            "each, 3 = calibrated)",
+        ),
+        *(
+            Param(name, int, 0, range=_profile_range(name), doc=f"saved BNO055 profile: {name}")
+            for name in PROFILE_FIELDS
+        ),
+    ],
+)
 
 
 class RegisterIO(Protocol):
@@ -113,9 +199,28 @@ class Bno055:
         self._last_raw = b""
         self._same_raw = 0
         self.calib_status = 0
+        self.status_reads = 0  # CALIB_STAT reads so far (calib_status means nothing before)
         self.temperature_c: float | None = None
         self._ready_at_ns: int | None = None  # set while a non-blocking re-init settles
         self._reinit_step = 0
+        self._pending: set[str] = set()  # profile work waiting for CONFIG mode
+        self._pending_lock = threading.Lock()  # asked from the loop, done in the reader thread
+        self._cycle: set[str] = set()  # the profile work of the CONFIG visit in progress
+        self.profile: Bno055Profile | None = None  # the last profile read
+        self.profile_seq = 0
+
+    # ----- calibration profile (done by read(), in CONFIG mode) -----------------------------
+    def set_profile(self, raw: bytes) -> None:
+        """Write this profile now (over the next reads) and after every chip reset."""
+        Bno055Profile.from_bytes(raw)  # the length check
+        with self._pending_lock:
+            self.calib_offsets = bytes(raw)
+            self._pending.add("write")
+
+    def request_profile(self) -> None:
+        """Read the chip's current profile over the next reads (`profile`, `profile_seq`)."""
+        with self._pending_lock:
+            self._pending.add("read")
 
     # ----- init (may wait) ------------------------------------------------------------------
     def init(self, timeout_ns: int = R.POR_NS + 200_000_000) -> None:
@@ -157,6 +262,8 @@ class Bno055:
     def read(self) -> ImuSample | None:
         now = self.clock.now_ns()
         self.stats.reads += 1
+        if self._ready_at_ns is None and self._pending:
+            return self._enter_config(now)
         if self._ready_at_ns is not None:
             return self._continue_reinit(now)
         try:
@@ -165,6 +272,7 @@ class Bno055:
                 tc = self.io.read(R.TEMP, 2)
                 self.temperature_c = float(struct.unpack("<b", tc[:1])[0])
                 self.calib_status = tc[1]
+                self.status_reads += 1
         except OSError:
             return self._fail(io=True)
         if len(raw) != _BLOCK:
@@ -220,10 +328,37 @@ class Bno055:
             self._reinit_step = 0
             self.stats.reinits += 1
 
-    def _continue_reinit(self, now: int) -> None:
-        """Non-blocking re-init after a chip reset: one step per call, waits via timestamps."""
+    def _enter_config(self, now: int) -> None:
+        """Start a CONFIG visit for the pending profile work (one step of the re-init's
+        step machine: _continue_reinit does the rest)."""
         try:
-            if self._reinit_step == 0:
+            self.io.write(R.OPR_MODE, R.MODE_CONFIG)
+        except OSError:
+            return self._fail(io=True)
+        with self._pending_lock:
+            self._cycle, self._pending = self._pending, set()
+        self._ready_at_ns = now + R.SWITCH_TO_CONFIG_NS
+        self._reinit_step = 2
+        return None
+
+    def _continue_reinit(self, now: int) -> None:
+        """Non-blocking re-init after a chip reset, or a CONFIG visit for the profile: one
+        step per call, waits via timestamps."""
+        try:
+            if self._reinit_step == 2:  # in CONFIG mode once SWITCH_TO_CONFIG has passed
+                if now < self._ready_at_ns:
+                    return None
+                if "read" in self._cycle:
+                    raw = self.io.read(R.ACC_OFFSET_X_LSB, R.CALIB_LEN)
+                    self.profile = Bno055Profile.from_bytes(bytes(raw))
+                    self.profile_seq += 1
+                if "write" in self._cycle:
+                    self._configure()
+                self._cycle = set()
+                self.io.write(R.OPR_MODE, self.mode)
+                self._ready_at_ns = now + R.SWITCH_FROM_CONFIG_NS
+                self._reinit_step = 1
+            elif self._reinit_step == 0:
                 if self.io.read(R.CHIP_ID, 1)[0] != R.CHIP_ID_VALUE:
                     return self._fail(io=False)
                 self._configure()

@@ -111,6 +111,12 @@ class GyroCalibrator:
         if self.params.s <= 0.0:
             self.done = True
 
+    def restart(self) -> None:
+        """Start the still window again (the samples so far carry another offset: the
+        BNO055 recalibrated its gyro, calibration.py)."""
+        if not (self.done or self.failed):
+            self._g, self._a, self._t0 = [], [], None
+
     def add(self, t_ns: int, gyro, accel) -> bool:
         """Feed one sample; returns True on the sample that completes the calibration."""
         if self.done or self.failed:

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from firmware_app.estimation.geometry import euler_zyx_to_rotmat, roll_pitch_from_up
+from firmware_app.estimation.still import StillWindow
 
 LEVEL_S = 3.0  # still time averaged
 LEVEL_MAX_S = 20.0  # give up when no still window of LEVEL_S comes within this
@@ -53,9 +54,7 @@ class LevelCalibration:
     LEVEL_S gives the trim, or LEVEL_MAX_S passes without one."""
 
     start_ns: int | None = None  # the first sample's time, when not given
-    _g: list = field(default_factory=list)
-    _a: list = field(default_factory=list)
-    _t0: int | None = None
+    _still: StillWindow = field(default_factory=lambda: StillWindow(GYRO_STD, ACCEL_STD))
     result: LevelResult | None = None
 
     def add(self, t_ns: int, gyro, accel) -> LevelResult | None:
@@ -67,16 +66,8 @@ class LevelCalibration:
             return None
         if self.start_ns is None:
             self.start_ns = t_ns
-        if self._t0 is None:
-            self._t0 = t_ns
-        self._g.append(g)
-        self._a.append(a)
-        if len(self._g) >= 10:
-            if np.any(np.std(self._g, axis=0) > GYRO_STD) or np.any(
-                np.std(self._a, axis=0) > ACCEL_STD
-            ):
-                self._g, self._a, self._t0 = [], [], None  # moved: start again
-        if self._t0 is not None and (t_ns - self._t0) * 1e-9 >= LEVEL_S and len(self._a) >= 20:
+        w = self._still
+        if w.add(t_ns, g, a) and w.held_s(t_ns) >= LEVEL_S and len(w) >= 20:
             self.result = self._solve()
             return self.result
         if (t_ns - self.start_ns) * 1e-9 > LEVEL_MAX_S:
@@ -87,7 +78,7 @@ class LevelCalibration:
         return None
 
     def _solve(self) -> LevelResult:
-        a = np.mean(self._a, axis=0)
+        a = self._still.mean_accel()
         n = float(np.linalg.norm(a))
         if not 0.8 * 9.80665 < n < 1.2 * 9.80665:
             return LevelResult(False, reason=f"the accelerometer reads {n:.2f} m/s², not 1 g")

@@ -268,15 +268,21 @@ class GimbalDevice:
 
     def _cmd_preflight_calibration(self, p: tuple, src: tuple[int, int]) -> int:
         """MAV_CMD_PREFLIGHT_CALIBRATION: param5 = 2 is the level calibration (PX4's and
-        ArduPilot's "board level", QGroundControl's "level horizon"; calibration.py),
-        acked ACCEPTED when it starts, its result a STATUSTEXT when it ends. The other
-        procedures (gyro: the boot calibration does it; compass, pressure, radio,
-        accelerometer offsets: the BNO055 calibrates its own) are UNSUPPORTED."""
+        ArduPilot's "board level", QGroundControl's "level horizon"), param5 = 1 the
+        accelerometer calibration (ArduPilot's six positions: here `calibrate imu`, with
+        the BNO055's profile; calibration.py). Acked ACCEPTED when it starts (the
+        positions are asked for in STATUSTEXT), its result a STATUSTEXT when it ends;
+        TEMPORARILY_REJECTED while one runs, or for imu on a board without the chip. The
+        other procedures (gyro: the boot calibration does it; compass, pressure, radio,
+        simple accelerometer) are UNSUPPORTED."""
         ask = [_int_param(finite_or(v, 0.0)) for v in p[:7]]
-        if ask[4] != 2 or any(v != 0 for i, v in enumerate(ask) if i != 4):
+        start = {1: self.app.procedures.start_imu, 2: self.app.procedures.start_level}
+        if ask[4] not in start or any(v != 0 for i, v in enumerate(ask) if i != 4):
             return mavlink.MAV_RESULT_UNSUPPORTED
-        if not self.app.procedures.start_level(f"241 from {src}"):
+        if self.app.imu.level is not None or self.app.imu.accel_cal is not None:
             return mavlink.MAV_RESULT_TEMPORARILY_REJECTED  # one is running
+        if not start[ask[4]](f"241 from {src}"):
+            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
         return mavlink.MAV_RESULT_ACCEPTED
 
     # ----- state out ------------------------------------------------------------------------

@@ -9,6 +9,21 @@ Noise and errors follow the datasheet (BST-BNO055-DS000 table 0-1/0-2):
   1/16 °/s, 1/16 °, 2⁻¹⁴).
 The fused quaternion and Euler outputs are truth plus a small error; the firmware does
 not use them (the thesis's baseline is our own Madgwick on raw gyro + accel).
+
+The chip's calibration profile (datasheet 3.6.4, 3.10, 3.11): in fusion modes the data
+registers are offset-compensated ("the fusion algorithm output offset compensated ...
+data", 3.6.5) by the chip's current offsets. Those start at zero at power-on, can be
+written in CONFIG mode (the host restoring a saved profile; they take effect when the chip
+leaves CONFIG) and read in CONFIG mode (entering it copies the chip's current estimate
+into the offset registers). With `self_cal` (the field profile) the chip also calibrates
+itself as the datasheet's section 3.11 describes: the gyro after a still period of a few
+seconds (1.5 s here; re-estimated at every later still period), the accelerometer once it
+has been still in six different positions (2 s each here), leaving the residual offset
+`acc_cal_residual`; CALIB_STAT follows (gyro 3 once calibrated, accelerometer 1/2/3 after
+2/4/6 positions, system the lower of the two, magnetometer 0 in IMU mode). A restored
+profile compensates at once but, as on the chip, does not raise CALIB_STAT by itself.
+Without `self_cal` (the ideal profile) no background calibration runs and CALIB_STAT reads
+3/3/3/3 after 2 s, as before.
 Also UART framing (datasheet 4.7) for `Bno055Uart`, as an in-process pyserial-like port.
 """
 
@@ -67,6 +82,10 @@ class Bno055Emulator:
         self.gyro_tco = np.zeros(3)  # rad/s per K
         self.warmup_k, self.warmup_tau_s = 0.0, 240.0
         self.temp_c = 30.0
+        # the chip's calibration (see the module docstring)
+        self.self_cal = False
+        self.acc_cal_residual = np.zeros(3)  # m/s²: what its accelerometer calibration leaves
+        self.gyr_cal_sd = 0.02 * _DEG  # rad/s: its gyro calibration's error (1σ)
 
     def apply_realism(self, e) -> None:
         """A rig's errors (realism.FieldErrors): mounting rotation, accelerometer offset,
@@ -75,6 +94,10 @@ class Bno055Emulator:
             self.R_ic = e.imu_mount_rotation.T
         if e.accel_offset_mg is not None:
             self.accel_offset = np.asarray(e.accel_offset_mg, float) * 1e-3 * G
+        if e.accel_offset_raw_mg is not None:  # before the chip's own calibration
+            self.self_cal = True
+            self.acc_cal_residual = self.accel_offset
+            self.accel_offset = np.asarray(e.accel_offset_raw_mg, float) * 1e-3 * G
         self.gyro_tco = np.asarray(e.gyro_tco_dps_per_k, float) * _DEG
         self.warmup_k, self.warmup_tau_s = e.warmup_k, e.warmup_tau_s
 
@@ -90,6 +113,16 @@ class Bno055Emulator:
         self.mode_valid_at_ns = t_ns
         self.reset_until_ns = t_ns  # not answering before this
         self.calib = 0
+        # the chip's current offsets (chip axes, SI): lost at power-off
+        self.acc_est = np.zeros(3)
+        self.gyr_est = np.zeros(3)
+        self.acc_radius, self.mag_radius = 0, 0
+        self._profile_written = False
+        self._faces: list[np.ndarray] = []  # gravity directions of the still positions seen
+        self._still_since: int | None = None
+        self._gyr_done_this_still = False
+        self._face_done_this_still = False
+        self._gyr_level = 0
 
     # ----- bus side -------------------------------------------------------------------------
     def _check_alive(self) -> None:
@@ -109,6 +142,10 @@ class Bno055Emulator:
         if reg == R.OPR_MODE:
             new = value & 0x0F
             delay = R.SWITCH_TO_CONFIG_NS if new == R.MODE_CONFIG else R.SWITCH_FROM_CONFIG_NS
+            if new == R.MODE_CONFIG and self.mode != R.MODE_CONFIG:
+                self._profile_to_regs()
+            elif new != R.MODE_CONFIG and self.mode == R.MODE_CONFIG and self._profile_written:
+                self._profile_from_regs()
             self.mode = new
             self.mode_valid_at_ns = self.t_ns + delay
             self.regs[R.OPR_MODE] = new
@@ -120,7 +157,66 @@ class Bno055Emulator:
         elif self.mode == R.MODE_CONFIG or reg in (R.PWR_MODE,):
             # Most configuration registers are writable only in CONFIG mode (section 3.3).
             self.regs[reg] = value
+            if R.ACC_OFFSET_X_LSB <= reg <= R.MAG_RADIUS_MSB:
+                self._profile_written = True
         # Writes to read-only or locked registers are ignored, as the chip does.
+
+    def _units(self) -> tuple[float, float]:
+        """LSB per m/s² and per rad/s of the offset and data registers (UNIT_SEL)."""
+        unit = self.regs[R.UNIT_SEL]
+        acc = R.ACC_LSB_PER_MG / (1e-3 * G) if unit & R.UNIT_ACC_MG else R.ACC_LSB_PER_M_S2
+        gyr = R.GYR_LSB_PER_RPS if unit & R.UNIT_GYR_RPS else R.GYR_LSB_PER_DPS / _DEG
+        return acc, gyr
+
+    def _profile_to_regs(self) -> None:
+        acc, gyr = self._units()
+        self._put(R.ACC_OFFSET_X_LSB, self.acc_est * acc)
+        self._put(R.ACC_OFFSET_X_LSB + 6, np.zeros(3))  # magnetometer: unused in IMU mode
+        self._put(R.ACC_OFFSET_X_LSB + 12, self.gyr_est * gyr)
+        self._put(R.ACC_OFFSET_X_LSB + 18, np.array([self.acc_radius, self.mag_radius]))
+        self._profile_written = False
+
+    def _profile_from_regs(self) -> None:
+        acc, gyr = self._units()
+        v = struct.unpack("<11h", bytes(self.regs[R.ACC_OFFSET_X_LSB : R.MAG_RADIUS_MSB + 1]))
+        self.acc_est = np.array(v[0:3], float) / acc
+        self.gyr_est = np.array(v[6:9], float) / gyr
+        self.acc_radius, self.mag_radius = v[9], v[10]
+        self._profile_written = False
+
+    def _self_calibrate(self, t_ns: int, gyro_true: np.ndarray, accel_true: np.ndarray,
+                        gyro_offset: np.ndarray) -> None:  # fmt: skip
+        """The chip's background calibration (datasheet 3.11), on the truth's stillness."""
+        still = float(np.linalg.norm(gyro_true)) < 0.3 * _DEG and (
+            abs(float(np.linalg.norm(accel_true)) - G) < 0.2
+        )
+        if not still:
+            self._still_since = None
+            return
+        if self._still_since is None:
+            self._still_since = t_ns
+            self._gyr_done_this_still = self._face_done_this_still = False
+        held = (t_ns - self._still_since) * 1e-9
+        if held >= 1.5 and not self._gyr_done_this_still:
+            self._gyr_done_this_still = True
+            self.gyr_est = gyro_offset + self.rng.normal(0.0, self.gyr_cal_sd, 3)
+            self._gyr_level = 3
+        if held >= 2.0 and not self._face_done_this_still:
+            self._face_done_this_still = True
+            d = accel_true / np.linalg.norm(accel_true)
+            if all(float(d @ f) < math.cos(math.radians(45.0)) for f in self._faces):
+                self._faces.append(d)
+                if len(self._faces) == 6:  # its accelerometer calibration completes
+                    self.acc_est = self.accel_offset - self.acc_cal_residual
+                    self.acc_radius = 1000
+
+    def _calib_stat(self, t_ns: int) -> int:
+        if not self.self_cal:
+            return 0xFF if t_ns > 2_000_000_000 else 0x3C
+        n = len(self._faces)
+        acc = 3 if n >= 6 else 2 if n >= 4 else 1 if n >= 2 else 0
+        sys_ = min(acc, self._gyr_level)
+        return (sys_ << 6) | (self._gyr_level << 4) | (acc << 2)
 
     def reset(self, t_ns: int) -> None:
         """Chip reset (SYS_TRIGGER RST_SYS or a brown-out): 650 ms without answers."""
@@ -150,6 +246,9 @@ class Bno055Emulator:
             quat = _quat_times_rot(np.asarray(quat, float), self.R_ic.T)
         warm = self.warmup_k * (1.0 - math.exp(-t_ns * 1e-9 / self.warmup_tau_s))
         self.temp_c = 30.0 + warm
+        if self.self_cal and self.mode in R.FUSION_MODES:
+            off = self.gyro_tco * warm + self.gyro_offset + self.gyro_bias_rw + self.gyro_bias_step
+            self._self_calibrate(t_ns, np.asarray(gyro_rad_s), np.asarray(accel_m_s2), off)
         gyro = (
             np.asarray(gyro_rad_s)
             + self.gyro_tco * warm
@@ -163,6 +262,9 @@ class Bno055Emulator:
             + self.accel_offset
             + self.rng.normal(0, n.accel_nd_ug_rthz * 1e-6 * G * math.sqrt(bw) * s, 3)
         )
+        if self.mode in R.FUSION_MODES:  # offset-compensated outputs (datasheet 3.6.5)
+            gyro = gyro - self.gyr_est
+            accel = accel - self.acc_est
         if n.vibration_m_s2 > 0:
             accel = accel + self.rng.normal(0, n.vibration_m_s2 / math.sqrt(3), 3)
         if self.shake_m_s2 > 0:
@@ -172,8 +274,7 @@ class Bno055Emulator:
         gyro = np.clip(gyro, -gmax, gmax)
         accel = np.clip(accel, -amax, amax)
         unit = self.regs[R.UNIT_SEL]
-        acc_lsb = R.ACC_LSB_PER_MG / (1e-3 * G) if unit & R.UNIT_ACC_MG else R.ACC_LSB_PER_M_S2
-        gyr_lsb = R.GYR_LSB_PER_RPS if unit & R.UNIT_GYR_RPS else R.GYR_LSB_PER_DPS / _DEG
+        acc_lsb, gyr_lsb = self._units()
         eul_lsb = R.EUL_LSB_PER_RAD if unit & R.UNIT_EUL_RAD else R.EUL_LSB_PER_DEG / _DEG
         q = np.asarray(quat, dtype=float)
         if n.quat_err_deg > 0:
@@ -186,7 +287,7 @@ class Bno055Emulator:
         self._put(R.EUL_HEADING_LSB, np.array([yaw % (2 * math.pi), roll, pitch]) * eul_lsb)
         self._put(R.QUA_DATA_W_LSB, q * R.QUA_LSB)
         self.regs[R.TEMP] = int(round(self.temp_c)) & 0xFF
-        self.calib = 0xFF if t_ns > 2_000_000_000 else 0x3C
+        self.calib = self._calib_stat(t_ns)
         self.regs[R.CALIB_STAT] = self.calib
 
     def _put(self, reg: int, values: np.ndarray) -> None:

@@ -114,3 +114,47 @@ def test_uart_error_status_is_an_io_error():
     clock, chip, drv = _setup(uart=True)
     chip.silent = True
     assert drv.read() is None and drv.stats.io_errors == 1
+
+
+@pytest.mark.parametrize("uart", [False, True])
+def test_calibration_profile_is_read_and_written_in_config_mode_without_blocking(uart):
+    """request_profile() / set_profile(): done by read() over the next calls (CONFIG mode
+    and back: ~26 ms without samples, no sleep); a written profile compensates the outputs
+    (fusion modes, datasheet 3.6.5), reads back the same, and survives a chip reset."""
+    from firmware_app.drivers.bno055 import Bno055Profile
+
+    clock, chip, drv = _setup(uart=uart)
+    chip.accel_offset = np.array([0.5, -0.3, 0.2])  # m/s², what the chip's data carries
+    t = 0
+
+    def step(n=1):
+        nonlocal t
+        out = []
+        for _ in range(n):
+            t += 10_000_000
+            _tick(clock, chip, t, (0, 0, 0), (0, 0, 9.8))
+            out.append(drv.read())
+        return out
+
+    first = step()[0]
+    np.testing.assert_allclose(first.accel_m_s2, (0.5, -0.3, 10.0), atol=0.006)
+    drv.request_profile()
+    got = step(5)
+    assert got[0] is None and got[-1] is not None and sum(s is None for s in got) <= 4
+    assert drv.profile_seq == 1 and drv.profile.values == (0,) * 11  # nothing learnt
+    prof = Bno055Profile((50, -30, 20, 0, 0, 0, 16, 0, -16, 1000, 0))
+    drv.set_profile(prof.to_bytes())
+    step(5)
+    s = step()[0]
+    np.testing.assert_allclose(s.accel_m_s2, (0.0, 0.0, 9.8), atol=0.006)  # compensated
+    np.testing.assert_allclose(s.gyro_rad_s, (-math.radians(1), 0, math.radians(1)), atol=2e-3)
+    drv.request_profile()
+    step(5)
+    assert drv.profile == prof and drv.profile.acc_offset_m_s2 == (0.5, -0.3, 0.2)
+    chip.reset(t + T0)  # a brown-out loses the chip's profile; the re-init writes it back
+    for s in step(120)[::-1]:
+        if s is not None:
+            break
+    np.testing.assert_allclose(s.accel_m_s2, (0.0, 0.0, 9.8), atol=0.006)
+    with pytest.raises(ValueError):
+        drv.set_profile(b"\x00" * 21)
