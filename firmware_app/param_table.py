@@ -177,6 +177,7 @@ def param_groups() -> list[ParamGroup]:
     """Every declared parameter group, in the fixed order that gives MAVLink indices."""
     from firmware_app.drivers.bno055 import PARAMS as BNO_PARAMS
     from firmware_app.estimation.accel_cal import PARAMS as INS_PARAMS
+    from firmware_app.estimation.cam_imu import PARAMS as CAMIMU_PARAMS
     from firmware_app.telemetry.endpoint import PARAMS as MAV_PARAMS
     from firmware_app.vision import CAM_PARAMS
 
@@ -197,6 +198,7 @@ def param_groups() -> list[ParamGroup]:
         flow_mod.PARAMS,
         INS_PARAMS,
         BNO_PARAMS,
+        CAMIMU_PARAMS,
     ]
 
 

@@ -19,8 +19,11 @@ drifting.
 
 from __future__ import annotations
 
+import math
+
 from firmware_app.estimation import segmenter as seg_mod
 from firmware_app.estimation import skyline as sky_mod
+from firmware_app.estimation.cam_imu import CameraImuEstimator
 from firmware_app.events import Emit, Severity
 from firmware_app.records import AttitudeEstimate
 
@@ -89,6 +92,10 @@ class VisionFrontEnd:
         self.seg_reason = ""  # the segmenter's verdict on the last frame ("" when usable)
         self.on_flow = None  # called with each valid optical-flow velocity (ImuPath.set_flow)
         self._flow_state: str | None = None  # "" while the flow velocity is valid, or why not
+        self.cam_imu = CameraImuEstimator(params.snapshot("CAMIMU_")) if params.get(
+            "CAMIMU_ON"
+        ) else None  # fmt: skip
+        self._cam_imu_logged = 0
 
     # ----- camera task: a new frame ---------------------------------------------------------
     def on_frame(self, f, tick: int, t_ns: int, start_ns: int | None, status, fusion, log):
@@ -204,6 +211,12 @@ class VisionFrontEnd:
             if res.flow is not None:
                 self._flow(res.flow, now_ns, log)
             cues = [res.skyline] + ([res.ground] if res.ground is not None else [])
+            cim = self.cam_imu
+            if cim is not None:
+                if res.skyline.valid:
+                    cim.add_frame(res.skyline.t_ns, res.skyline.roll_rad, res.skyline.pitch_rad)
+                if cim.converged:  # the cues at their capture time, in the IMU's axes
+                    cues = [cim.apply(ob) for ob in cues]
             fusion.on_cues(cues, app_rng)
             fused_any = True
             if log is None:
@@ -230,7 +243,30 @@ class VisionFrontEnd:
                         ob.t_ns, ob.cue, ob.roll_rad, ob.pitch_rad, 0.0, ob.var_rad2
                     )
                     log.write(f"/estimate/{ob.cue}", est, log_time_ns=now_ns)
+        if self.cam_imu is not None:
+            self._update_cam_imu(fusion, now_ns, log)
         return fused_any
+
+    def _update_cam_imu(self, fusion, now_ns: int, log) -> None:
+        """The online camera-IMU estimate (cam_imu.py): said once it converges, logged on
+        /vision/cam_imu every 100 pairs."""
+        cim = self.cam_imu
+        if cim.update(fusion.hist):
+            e = cim.estimate()
+            self._emit(
+                "calibration",
+                Severity.INFO,
+                f"camera-IMU: frame stamps {e.dt_s * 1e3:+.1f} +- {e.dt_sd * 1e3:.1f} ms late, "
+                f"camera yawed {math.degrees(e.yaw_rad):+.2f} +- "
+                f"{math.degrees(e.yaw_sd):.2f} deg on the IMU: used by the cues from now",
+            )
+        if log is not None and cim.n >= self._cam_imu_logged + 100:
+            self._cam_imu_logged = cim.n
+            e = cim.estimate()
+            rec = {"t_ns": now_ns, "dt_s": e.dt_s, "dt_sd_s": e.dt_sd, "yaw_rad": e.yaw_rad,
+                   "yaw_sd_rad": e.yaw_sd, "n": e.n, "rejected": cim.rejected,
+                   "residual_rad": e.residual_rad, "converged": e.converged}  # fmt: skip
+            log.write_json("/vision/cam_imu", "CameraImuEstimate", rec, now_ns)
 
     def _flow(self, fr, now_ns: int, log) -> None:
         """An optical-flow result: to the IMU path when valid, to the log
