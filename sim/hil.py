@@ -82,9 +82,9 @@ def documented_calibration(scenario: Scenario) -> dict[str, float]:
     out: dict[str, float] = {}
     for procedure, bench_name in (("imu", "calibration_imu"), ("level", "calibration")):
         bench = load_scenario(bench_name)
-        bench = replace(
-            bench, seed=scenario.seed, realism=replace(scenario.realism, calibrated=False)
-        )
+        rig = scenario.realism  # this rig, with the bench's own conditions (motors off)
+        rig = replace(rig, calibrated=False, overrides=rig.overrides + bench.realism.overrides)
+        bench = replace(bench, seed=scenario.seed, realism=rig)
         before = table.values()
         summ = run_scenario(bench, table, None, procedure=procedure)  # sets its results
         res = summ.procedures[-1] if summ.procedures else None

@@ -33,8 +33,24 @@ Camera (Raspberry Pi camera v2 class: IMX219, a small M12 lens)
 - JPEG/H.264-like compression (JPEG quality 60-90) and vignetting (cos⁴ fall-off scaled
   to 20-45 % at the corners).
 
-Not yet modelled (stated, so no figure claims them): rolling-shutter readout, servo
-backlash and load deflection, the vibration spectrum at the propeller frequencies.
+- rolling-shutter readout of 20-33 ms per frame, top row first (a sensor read out within
+  the frame period at 30 fps takes at most 33 ms): each row is rendered at its own
+  attitude (the camera's rotation over the readout; the translation's part, a fraction
+  of a pixel at the scenes' distances, is not modelled).
+
+Gimbal and vehicle
+- servo backlash 0.20-0.35° (ROBOTIS e-Manual, X series: 15 arcmin = 0.25°, new; wear
+  adds to it), the emulator's 0.15° otherwise;
+- the camera module's centre of mass off the axes' intersection by up to ±3 mm per axis
+  (a camera balanced by hand), so gravity and the base's accelerations load the servos
+  and deflect them through the position loop's stiffness;
+- the vehicle's vibration at the propellers' blade-pass frequency (90-160 Hz: 4-8 k rpm,
+  two blades), 10-30 m/s² RMS per axis at the frame (ArduPilot's guidance: below 30 m/s²
+  is acceptable) and 3-10 °/s of angular vibration, through the gimbal's rubber dampers
+  (a mass-spring of 15-30 Hz, damping ratio 0.15) and the BNO055's own low-pass filters
+  (accelerometer 62.5 Hz, gyro 32 Hz: the default sensor settings, datasheet table 3-4), then sampled
+  at its 100 Hz output rate, so what is left aliases to low frequencies. The camera does
+  not see it (no jello rendered).
 
 Every drawn value can be fixed in the table instead (the names of `FieldErrors`), which
 the calibration tests use to inject a known error. `calibrated = true` flies the rig with
@@ -61,6 +77,13 @@ class FieldErrors:
     accel_offset_mg: tuple[float, float, float] | None = None  # None: the emulator's own
     # before the chip's own calibration; None: no chip calibration is modelled (ideal)
     accel_offset_raw_mg: tuple[float, float, float] | None = None
+    rolling_shutter_ms: float = 0.0  # the readout's duration, top row to bottom row
+    servo_backlash_deg: float | None = None  # None: the emulator's own
+    cg_offset_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the camera's centre of mass
+    prop_hz: float = 0.0  # blade-pass frequency (0: no vibration)
+    vib_frame_m_s2: float = 0.0  # RMS per axis at the frame, before the dampers
+    vib_frame_dps: float = 0.0  # angular, RMS per axis
+    damper_hz: float = 25.0  # the dampers' natural frequency
     gyro_tco_dps_per_k: tuple[float, float, float] = (0.0, 0.0, 0.0)
     warmup_k: float = 0.0  # the board's temperature rise over the run
     warmup_tau_s: float = 240.0
@@ -125,8 +148,15 @@ def draw_field_errors(rng: np.random.Generator) -> FieldErrors:
         jitter_ms=float(u(1.0, 3.0)),
         jpeg_quality=int(rng.integers(60, 91)),
         vignetting=float(u(0.20, 0.45)),
-        accel_offset_raw_mg=tuple(float(x) for x in u(-80.0, 80.0, 3)),  # drawn last: the
-        # draws above stay what they were before it was modelled
+        accel_offset_raw_mg=tuple(float(x) for x in u(-80.0, 80.0, 3)),  # drawn after the
+        # ones above, so each seed keeps the values it had before these were modelled
+        rolling_shutter_ms=float(u(20.0, 33.0)),
+        servo_backlash_deg=float(u(0.20, 0.35)),
+        cg_offset_mm=tuple(float(x) for x in u(-3.0, 3.0, 3)),
+        prop_hz=float(u(90.0, 160.0)),
+        vib_frame_m_s2=float(u(10.0, 30.0)),
+        vib_frame_dps=float(u(3.0, 10.0)),
+        damper_hz=float(u(15.0, 30.0)),
     )
 
 
@@ -157,6 +187,8 @@ def parse_realism(
                 want = 2 if k == "principal_px" else 5 if k == "distortion" else 3
                 if len(v) != want:
                     raise ValueError(f"needs {want} numbers")
+            elif k == "servo_backlash_deg":
+                v = float(v)
             elif isinstance(default, int) and not isinstance(default, bool):
                 v = int(v)
             else:

@@ -72,6 +72,12 @@ class SimWorld:
         self.i2c.attach(0x28, self.bno)
         self.i2c.attach(0x76, self.bmp)
         self.servos = [Xm430(1), Xm430(2)]
+        if self.errors.servo_backlash_deg is not None:
+            for sv in self.servos:
+                sv.backlash_rad = math.radians(self.errors.servo_backlash_deg)
+        if any(self.errors.cg_offset_mm):  # the camera module's imbalance on its axes
+            m = self.physics.model
+            m.body_ipos[m.body("pitch_link").id] += np.asarray(self.errors.cg_offset_mm) * 1e-3
         self.servo_center = (2048, 2048)
         self.servo_direction = (1, 1)
         self.dxl = DynamixelBusEmulator(self.servos)

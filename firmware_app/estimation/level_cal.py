@@ -3,7 +3,7 @@
 The BNO055 sits on the camera's pitch link, but not exactly square to the camera's optical
 frame: the board is screwed to a bracket (a mounting tilt of up to a degree or two), and
 the accelerometer's residual zero-g offset after the chip's own calibration (±80 mg
-uncalibrated, a few mg after, datasheet table 3-4) tilts its level by offset/g too. Both
+uncalibrated, datasheet table 0-2; tens of mg after) tilts its level by offset/g too. Both
 show as a camera that the gimbal holds "level" a fixed angle off. A real gimbal removes
 them with a level calibration, as a flight controller does with "calibrate level": with
 the camera held level (on a level surface, or the gimbal in its jig), the accelerometer's

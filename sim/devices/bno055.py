@@ -86,6 +86,12 @@ class Bno055Emulator:
         self.self_cal = False
         self.acc_cal_residual = np.zeros(3)  # m/s²: what its accelerometer calibration leaves
         self.gyr_cal_sd = 0.02 * _DEG  # rad/s: its gyro calibration's error (1σ)
+        # the vehicle's propeller vibration as it reaches the data (apply_realism): per
+        # axis, the amplitude after the dampers and the chip's low-pass, and a phase
+        self._vib_hz = 0.0
+        self._vib_acc = np.zeros(3)
+        self._vib_gyr = np.zeros(3)
+        self._vib_phase = np.zeros(6)
 
     def apply_realism(self, e) -> None:
         """A rig's errors (realism.FieldErrors): mounting rotation, accelerometer offset,
@@ -100,6 +106,16 @@ class Bno055Emulator:
             self.accel_offset = np.asarray(e.accel_offset_raw_mg, float) * 1e-3 * G
         self.gyro_tco = np.asarray(e.gyro_tco_dps_per_k, float) * _DEG
         self.warmup_k, self.warmup_tau_s = e.warmup_k, e.warmup_tau_s
+        if e.prop_hz > 0 and (e.vib_frame_m_s2 > 0 or e.vib_frame_dps > 0):
+            f = e.prop_hz
+            damper = _transmissibility(f, e.damper_hz, 0.15)
+            lpf_acc = 1.0 / math.hypot(1.0, f / 62.5)  # the chip's filters (table 3-4)
+            lpf_gyr = 1.0 / math.hypot(1.0, f / 32.0)
+            amp = math.sqrt(2.0) * damper  # RMS → amplitude of a sinusoid
+            self._vib_hz = f
+            self._vib_acc = np.full(3, e.vib_frame_m_s2 * amp * lpf_acc)
+            self._vib_gyr = np.full(3, e.vib_frame_dps * _DEG * amp * lpf_gyr)
+            self._vib_phase = self.rng.uniform(0.0, 2.0 * math.pi, 6)
 
     def _power_on(self, t_ns: int) -> None:
         r = self.regs
@@ -265,6 +281,10 @@ class Bno055Emulator:
         if self.mode in R.FUSION_MODES:  # offset-compensated outputs (datasheet 3.6.5)
             gyro = gyro - self.gyr_est
             accel = accel - self.acc_est
+        if self._vib_hz > 0:  # sampled at the output rate: it aliases
+            ph = 2.0 * math.pi * self._vib_hz * t_ns * 1e-9 + self._vib_phase
+            accel = accel + self._vib_acc * np.sin(ph[:3])
+            gyro = gyro + self._vib_gyr * np.sin(ph[3:])
         if n.vibration_m_s2 > 0:
             accel = accel + self.rng.normal(0, n.vibration_m_s2 / math.sqrt(3), 3)
         if self.shake_m_s2 > 0:
@@ -293,6 +313,12 @@ class Bno055Emulator:
     def _put(self, reg: int, values: np.ndarray) -> None:
         ints = np.clip(np.round(values), -32768, 32767).astype(int)
         self.regs[reg : reg + 2 * len(ints)] = struct.pack(f"<{len(ints)}h", *ints)
+
+
+def _transmissibility(f: float, fn: float, zeta: float) -> float:
+    """A base-excited mass-spring-damper's amplitude ratio at f (a rubber damper mount)."""
+    r = f / fn
+    return math.sqrt((1 + (2 * zeta * r) ** 2) / ((1 - r * r) ** 2 + (2 * zeta * r) ** 2))
 
 
 def _quat_times_rot(q: np.ndarray, R: np.ndarray) -> np.ndarray:

@@ -6,7 +6,11 @@
 - shot and read noise (σ_read = 2 DN, shot ∝ √signal);
 - motion blur: linear blur from the camera's angular rate × exposure time (roll about the
   optical axis approximated by a rotational average);
-- frames are stamped at mid-exposure (the physics state they are rendered from).
+- frames are stamped at mid-exposure (the physics state they are rendered from);
+- with the field profile's rolling shutter (apply_realism), each row is read at its own
+  time over the readout, top row first: the frame rendered at mid-readout is remapped so
+  that each row shows the view of the attitude of its own time (the camera's rotation at
+  its angular rate over the readout; the translation's parallax is not modelled).
 It offers OpenCV's VideoCapture interface (`read() -> (ok, bgr)`), so the real
 `OpenCvCamera` driver runs on top of it, plus `capture_time_ns()`.
 """
@@ -68,6 +72,12 @@ class CameraEmulator:
         self._jpeg_quality = 0
         self._vignette: np.ndarray | None = None
         self.lens = None  # the true lens (camera_calibration.CameraCalibration), if not ideal
+        # rolling shutter: the readout time, every sensor pixel's ray (normalised, in the
+        # render camera's frame) and the render camera (focal, centre) they map into
+        self._rs_s = 0.0
+        self._rays: tuple[np.ndarray, np.ndarray] | None = None
+        self._render_cam: tuple[float, float, float] | None = None
+        self._map: tuple[np.ndarray, np.ndarray] | None = None  # the last frame's remap
         # the simulation's time, where the world keeps it: a frame is readable once its
         # stamp is past (a stamp later than the exposure); None: always
         self.now_ns: int | None = None
@@ -93,6 +103,14 @@ class CameraEmulator:
             corner = 1.0 / (1.0 + (nominal.cx**2 + nominal.cy**2) / nominal.fx**2) ** 2
             loss = (1.0 - cos4) / max(1.0 - corner, 1e-6) * e.vignetting
             self._vignette = (1.0 - loss)[..., None].astype(np.float32)
+        if e.rolling_shutter_ms > 0:
+            import cv2
+
+            self._cv2 = cv2
+            self._rs_s = e.rolling_shutter_ms * 1e-3
+            vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+            self._rays = ((uu - nominal.cx) / nominal.fx, (vv - nominal.cy) / nominal.fy)
+            self._render_cam = (nominal.fx, nominal.cx, nominal.cy)
         if e.lens_is_ideal:
             return
         px = w / 640.0  # the principal point's spread is given at 640 px width
@@ -126,19 +144,42 @@ class CameraEmulator:
         my = np.where(ok, f_r * y + (rh - 1) / 2.0, -1.0).reshape(h, w).astype(np.float32)
         self._lens_map = (mx, my)
         self._cv2 = cv2
+        if self._rs_s > 0:
+            far = 1e6  # a ray the lens does not have: mapped outside the render
+            self._rays = (np.where(ok, x, far).reshape(h, w), np.where(ok, y, far).reshape(h, w))
+            self._render_cam = (f_r, (rw - 1) / 2.0, (rh - 1) / 2.0)
+
+    def _rolling_map(self, gyro_rad_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Each sensor pixel's place in the mid-readout render: its ray turned by the
+        camera's rotation between its row's read time and mid-readout."""
+        w_c = R_BODY_CAM.T @ np.asarray(gyro_rad_s, float)  # OpenCV camera axes
+        x, y = self._rays
+        h = x.shape[0]
+        dt = ((np.arange(h) / max(h - 1, 1)) - 0.5)[:, None] * self._rs_s  # top row first
+        # r' = r + dt (ω × r), r = (x, y, 1)
+        rx = x + dt * (w_c[1] - w_c[2] * y)
+        ry = y + dt * (w_c[2] * x - w_c[0])
+        rz = 1.0 + dt * (w_c[0] * y - w_c[1] * x)
+        f, cx, cy = self._render_cam
+        return (f * rx / rz + cx).astype(np.float32), (f * ry / rz + cy).astype(np.float32)
 
     def _through_lens(self, img: np.ndarray, nearest: bool = False) -> np.ndarray:
-        if self._lens_map is None:
+        """The render through the lens and the rolling shutter of the frame being made
+        (`_map`), or the lens alone."""
+        m = self._map if self._map is not None else self._lens_map
+        if m is None:
             return img
         cv2 = self._cv2
         interp = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
-        return cv2.remap(img, *self._lens_map, interp, borderMode=cv2.BORDER_REPLICATE)
+        return cv2.remap(img, *m, interp, borderMode=cv2.BORDER_REPLICATE)
 
     def capture(self, t_ns: int, cam_quat: np.ndarray, gyro_rad_s: np.ndarray) -> None:
         """Render a frame of the current physics state; it becomes readable via read()."""
         if self.frozen and self._last_img is not None:
             self._push(t_ns, self._last_img)  # a stalled driver: the old buffer again
             return
+        if self._rs_s > 0:
+            self._map = self._rolling_map(gyro_rad_s)
         self.renderer.update_scene(self.data, camera=self.cam_id)
         rgb = self._through_lens(self.renderer.render()).astype(np.float32) / 255.0
         rgb = self._sun(rgb, cam_quat)
