@@ -48,8 +48,8 @@ Gimbal and vehicle
   two blades), 10-30 m/s² RMS per axis at the frame (ArduPilot's guidance: below 30 m/s²
   is acceptable) and 3-10 °/s of angular vibration, through the gimbal's rubber dampers
   (a mass-spring of 15-30 Hz, damping ratio 0.15) and the BNO055's own low-pass filters
-  (accelerometer 62.5 Hz, gyro 32 Hz: the default sensor settings, datasheet table 3-4), then sampled
-  at its 100 Hz output rate, so what is left aliases to low frequencies. The camera does
+  (accelerometer 62.5 Hz, gyro 32 Hz: its default sensor settings, datasheet table 3-4),
+  then sampled at its 100 Hz output rate, so what is left aliases to low frequencies. The camera does
   not see it (no jello rendered).
 
 Every drawn value can be fixed in the table instead (the names of `FieldErrors`), which

@@ -180,8 +180,9 @@ def _imu_bench(**realism):
     from sim.realism import RealismConfig
 
     bench = load_scenario("calibration_imu")
-    fixed = {**dict(bench.realism.overrides), "accel_offset_raw_mg": RAW_MG,
-             "accel_offset_mg": RESIDUAL_MG, "imu_mount_deg": (0.0, 0.0, 0.0), **realism}  # fmt: skip
+    fixed = dict(bench.realism.overrides)  # the bench's motors off
+    fixed.update(accel_offset_raw_mg=RAW_MG, accel_offset_mg=RESIDUAL_MG)
+    fixed.update(imu_mount_deg=(0.0, 0.0, 0.0), **realism)
     return replace(bench, realism=RealismConfig("field", tuple(fixed.items())))
 
 
