@@ -49,8 +49,8 @@ Gimbal and vehicle
   is acceptable) and 3-10 °/s of angular vibration, through the gimbal's rubber dampers
   (a mass-spring of 15-30 Hz, damping ratio 0.15) and the BNO055's own low-pass filters
   (accelerometer 62.5 Hz, gyro 32 Hz: its default sensor settings, datasheet table 3-4),
-  then sampled at its 100 Hz output rate, so what is left aliases to low frequencies. The camera does
-  not see it (no jello rendered).
+  then sampled at its 100 Hz output rate, so what is left aliases to low frequencies. The
+  camera does not see it (no jello rendered).
 
 Every drawn value can be fixed in the table instead (the names of `FieldErrors`), which
 the calibration tests use to inject a known error. `calibrated = true` flies the rig with
