@@ -25,6 +25,61 @@ def test_field_errors_are_drawn_per_seed_within_their_ranges():
     assert all(-0.32 <= e.distortion[0] <= -0.08 and abs(e.time_offset_ms) <= 20 for e in a)
     assert all(60 <= e.jpeg_quality <= 90 and 0.2 <= e.vignetting <= 0.45 for e in a)
     assert RealismConfig().errors(np.random.default_rng(0)).lens_is_ideal
+    assert all(20 <= e.rolling_shutter_ms <= 33 and 0.2 <= e.servo_backlash_deg <= 0.35 for e in a)
+    assert all(max(map(abs, e.accel_offset_raw_mg)) <= 80 and 90 <= e.prop_hz <= 160 for e in a)
+
+
+def test_propeller_vibration_reaches_the_data_through_the_dampers_and_aliases():
+    """At rest with the vibration on, the accelerometer's scatter is the sinusoid's after
+    the damper and the chip's 62.5 Hz filter (not the frame's 10-30 m/s²), and it shows
+    at the alias frequency |f - 100 Hz| of the 100 Hz output."""
+    from dataclasses import replace
+
+    from firmware_app.drivers import bno055_registers as R
+    from sim.devices.bno055 import Bno055Emulator, Bno055Noise, _transmissibility
+    from sim.realism import FieldErrors
+
+    chip = Bno055Emulator(np.random.default_rng(0), Bno055Noise(scale=0.0, quat_err_deg=0.0))
+    e = replace(FieldErrors(), prop_hz=117.0, vib_frame_m_s2=20.0, damper_hz=20.0)
+    chip.apply_realism(e)
+    chip.write_reg(R.OPR_MODE, R.MODE_IMU)
+    xs = []
+    for k in range(2000):
+        chip.update(100_000_000 + k * 10_000_000, np.zeros(3), np.array([0, 0, 9.80665]),
+                    np.array([1.0, 0, 0, 0]))  # fmt: skip
+        xs.append(np.frombuffer(bytes(chip.regs[R.ACC_DATA_X_LSB : R.ACC_DATA_X_LSB + 2]), "<i2"))
+    x = np.array(xs, float).ravel() / 100.0
+    expect = 20.0 * _transmissibility(117.0, 20.0, 0.15) / math.hypot(1.0, 117.0 / 62.5)
+    assert np.std(x) == pytest.approx(expect, rel=0.1)
+    assert 0.3 < expect < 2.0  # well below the frame's 20 m/s²
+    spec = np.abs(np.fft.rfft(x - x.mean()))
+    assert np.argmax(spec) * 100.0 / len(x) == pytest.approx(17.0, abs=0.2)
+
+
+def test_rolling_shutter_remaps_each_row_to_its_own_attitude():
+    """A pitch rate of 1 rad/s over a 30 ms readout: the middle row is where the render
+    has it, the top and bottom rows f·ω·15 ms·(1 + y²) away, in opposite directions."""
+    from dataclasses import replace
+
+    from sim.scenario import load_scenario
+    from sim.world import SimWorld
+
+    sc = load_scenario("gentle_field")
+    sc = replace(sc, realism=RealismConfig("ideal", (("rolling_shutter_ms", 30.0),)))
+    w = SimWorld(sc, np.random.default_rng(0))
+    try:
+        cam = w.camera
+        mx, my = cam._rolling_map(np.array([0.0, 1.0, 0.0]))
+        h = mx.shape[0]
+        vv = np.arange(h)[:, None]
+        shift = (my - vv).mean(axis=1)
+        f, _, cy = cam._render_cam  # the render camera the rows are mapped into
+        y = (np.array([0, h - 1]) - cy) / f  # a pitch turns a ray at y by (1 + y²) more
+        assert abs(shift[h // 2]) < 0.05 * f * 0.015
+        assert shift[0] == pytest.approx(-f * 0.015 * (1 + y[0] ** 2), rel=0.02)
+        assert shift[-1] == pytest.approx(f * 0.015 * (1 + y[1] ** 2), rel=0.02)
+    finally:
+        w.close()
 
 
 def test_the_realism_table_is_checked():
