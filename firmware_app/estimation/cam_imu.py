@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_app.estimation.geometry import quat_to_rotmat, rot_z
+from firmware_app.estimation.geometry import rot_z
 from firmware_app.params import Param, ParamGroup
 
 PARAMS = ParamGroup(
@@ -132,9 +132,15 @@ class CameraImuEstimator:
         was = self.converged
         while self._pending and self._pending[0][0] + 70_000_000 <= t_end:
             t, u = self._pending.popleft()
-            if ts is None:
-                ts = np.array([e[0] for e in hist.buf], np.int64)
-                qs = np.array([e[1] for e in hist.buf])
+            if ts is None:  # the history's tail back to the oldest frame's window
+                tail = []
+                for e in reversed(hist.buf):
+                    tail.append(e)
+                    if e[0] < t - 80_000_000:
+                        break
+                tail.reverse()
+                ts = np.array([e[0] for e in tail], np.int64)
+                qs = np.array([e[1] for e in tail])
             grid = _interp_quats(ts, qs, t + (_GRID_S * 1e9).astype(np.int64))
             if grid is None:
                 continue
@@ -222,22 +228,36 @@ def _interp_quats(ts: np.ndarray, qs: np.ndarray, at: np.ndarray) -> np.ndarray 
     return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
-def _quat_at(grid: np.ndarray, dt: float) -> np.ndarray:
-    """The gyro attitude at the frame's stamp − dt, from its grid."""
-    f = float(np.clip((-dt - _GRID_S[0]) / 0.005, 0.0, len(_GRID_S) - 1.000001))
+def _quat_at(grid: np.ndarray, dt: float) -> tuple[float, float, float, float]:
+    """The gyro attitude at the frame's stamp − dt, from its grid (plain floats: the pair
+    is solved on every frame, in the loop)."""
+    f = min(max((-dt - _GRID_S[0]) / 0.005, 0.0), len(_GRID_S) - 1.000001)
     i = int(f)
     w = f - i
-    q1 = grid[i + 1] if grid[i] @ grid[i + 1] >= 0 else -grid[i + 1]
-    q = (1.0 - w) * grid[i] + w * q1
-    return q / np.linalg.norm(q)
+    a, b = grid[i], grid[i + 1]
+    sgn = 1.0 if float(a @ b) >= 0.0 else -1.0
+    q = [(1.0 - w) * float(a[k]) + w * sgn * float(b[k]) for k in range(4)]
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return q[0] / n, q[1] / n, q[2] / n, q[3] / n
+
+
+def _rotate(q, v, inverse: bool = False) -> tuple[float, float, float]:
+    """R(q) v (or R(q)ᵀ v): v + 2w (u × v) + 2 u × (u × v), u the vector part."""
+    w, x, y, z = q
+    if inverse:
+        x, y, z = -x, -y, -z
+    vx, vy, vz = v
+    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+    return (vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz),
+            vz + w * tz + (x * ty - y * tx))  # fmt: skip
 
 
 def _residual(x, u0, g0, u1, g1) -> np.ndarray:
     """u_c(k) measured against Eᵀ ΔRᵀ E u_c(k'): the small rotation between them (camera
     x and y components, rad)."""
     dt, yaw = float(x[0]), float(x[1])
-    R0 = quat_to_rotmat(_quat_at(g0, dt))
-    R1 = quat_to_rotmat(_quat_at(g1, dt))
-    E = rot_z(yaw)
-    pred = E.T @ (R1.T @ (R0 @ (E @ u0)))
-    return np.cross(pred, u1)[:2]
+    c, s = math.cos(yaw), math.sin(yaw)
+    v = (c * u0[0] - s * u0[1], s * u0[0] + c * u0[1], float(u0[2]))  # E u0
+    v = _rotate(_quat_at(g1, dt), _rotate(_quat_at(g0, dt), v), inverse=True)  # R1ᵀ R0 v
+    p = (c * v[0] + s * v[1], -s * v[0] + c * v[1], v[2])  # Eᵀ v
+    return np.array([p[1] * u1[2] - p[2] * u1[1], p[2] * u1[0] - p[0] * u1[2]])
