@@ -299,3 +299,30 @@ def test_calibrate_imu_command_saves_the_profile_and_the_offsets(tmp_path, capsy
         list(table.get(f"BNO_{f}") for f in ("ACC_OFS_X", "ACC_OFS_Y", "ACC_OFS_Z"))
         == (res["chip_profile"][:3])
     )
+
+
+def test_mavlink_imu_calibration_runs_to_its_result(tmp_path):
+    """MAV_CMD_PREFLIGHT_CALIBRATION param5 = 1 on the six-position bench: ACCEPTED, a
+    STATUSTEXT per position taken, CALIBRATION_RUNNING until the result, the BNO055
+    profile and the offsets saved."""
+    cfg = tmp_path / "gimbal.toml"
+    cfg.touch()
+    p = Peer()
+    p.at(400, lambda app, world: p.send(mavlink.MAVLink_command_long_message(
+        1, 154, mavlink.MAV_CMD_PREFLIGHT_CALIBRATION, 0, 0, 0, 0, 0, 1, 0, 0)))  # fmt: skip
+    run(p, 75.0, scenario="calibration_imu", config_path=str(cfg), seed=SEED)
+    acks = [m.result for _, m in p.timed("COMMAND_ACK")
+            if m.command == mavlink.MAV_CMD_PREFLIGHT_CALIBRATION]  # fmt: skip
+    assert acks == [mavlink.MAV_RESULT_ACCEPTED]
+    texts = [(t, x) for t, x in _statustexts(p) if "IMU calibration" in x]
+    assert sum("positions; still to do" in x for _, x in texts) == 5
+    done = [t for t, x in texts if "profile saved" in x]
+    assert len(done) == 1 and "saved to" in texts[-1][1]
+    cal = mavlink.GIMBAL_DEVICE_ERROR_FLAGS_CALIBRATION_RUNNING
+    att = p.timed("GIMBAL_DEVICE_ATTITUDE_STATUS")
+    during = [m.failure_flags & cal for t, m in att if 3e9 < t < done[0] - 1e8]
+    after = [m.failure_flags & cal for t, m in att if t > done[0] + 2e8]
+    assert during and all(during) and after and not any(after)
+    table = build_param_table()
+    table.load_toml(cfg)
+    assert table.get("BNO_CAL_SET") == 1 and table.get("INS_ACCSCAL_Z") != 1.0
