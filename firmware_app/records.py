@@ -159,20 +159,35 @@ class LoopStats:
     tasks: tuple[TaskStats, ...] = field(default_factory=tuple)
 
 
+_FIELD_NAMES: dict[type, tuple[str, ...]] = {}  # a record class's fields, looked up once
+_SCALARS = (float, int, bool, str, type(None))
+
+
 def to_dict(rec: Any) -> dict[str, Any]:
-    """Record → JSON-ready dict (tuples become lists, numpy scalars become Python numbers)."""
-    if not dataclasses.is_dataclass(rec):
-        raise TypeError(f"not a record: {type(rec).__name__}")
+    """Record → JSON-ready dict (tuples become lists, numpy scalars become Python numbers).
+    On the loop's hot path (several records a tick): the field names are cached per class
+    and plain scalars pass through untouched."""
+    cls = type(rec)
+    names = _FIELD_NAMES.get(cls)
+    if names is None:
+        if not dataclasses.is_dataclass(rec) or isinstance(rec, type):
+            raise TypeError(f"not a record: {cls.__name__}")
+        names = _FIELD_NAMES[cls] = tuple(f.name for f in dataclasses.fields(rec))
     out: dict[str, Any] = {}
-    for f in dataclasses.fields(rec):
-        v = getattr(rec, f.name)
-        if isinstance(v, np.ndarray):
+    for name in names:
+        v = getattr(rec, name)
+        if type(v) in _SCALARS:
+            out[name] = v
+        elif isinstance(v, np.ndarray):
             continue  # images travel separately (flightlog CompressedImage channel)
-        out[f.name] = _plain(v)
+        else:
+            out[name] = _plain(v)
     return out
 
 
 def _plain(v: Any) -> Any:
+    if type(v) in _SCALARS:
+        return v
     if dataclasses.is_dataclass(v):
         return to_dict(v)
     if isinstance(v, (tuple, list)):
