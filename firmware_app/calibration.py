@@ -44,6 +44,7 @@ class Procedures:
         self._imu: dict | None = None  # the imu procedure's state while it runs
         self._chip_stat: int | None = None  # the BNO055's CALIB_STAT last seen
         self._restored = False  # the saved profile handed to the driver (first poll)
+        self._restore_writes: int | None = None  # the driver's count before it, until done
 
     def _chip(self):
         """The IMU driver when it has the BNO055's calibration registers, else None."""
@@ -62,6 +63,7 @@ class Procedures:
         from firmware_app.drivers.bno055 import PROFILE_FIELDS, Bno055Profile
 
         prof = Bno055Profile(tuple(int(p.get("BNO_" + f)) for f in PROFILE_FIELDS))
+        self._restore_writes = chip.profile_writes
         chip.set_profile(prof.to_bytes())
         self.app.emit(
             "calibration",
@@ -126,6 +128,12 @@ class Procedures:
         progress the chip's offsets, finish a procedure that has its result."""
         if not self._restored:
             self._restore_profile()
+        elif self._restore_writes is not None:
+            chip = self._chip()
+            if chip.profile_writes > self._restore_writes:
+                # the samples before it were uncompensated (up to ±80 mg): level again
+                self._restore_writes = None
+                self.app.imu.restart()
         self._watch_chip()
         res = self.app.imu.take_level_result()
         if res is not None:

@@ -46,6 +46,9 @@ from firmware_app.estimation.vel_aid import (
 from firmware_app.events import Emit, Severity
 from firmware_app.records import AttitudeEstimate
 
+# The filters' first level: the mean of this many samples (0.25 s), not the first one.
+LEVEL_INIT_N = 25
+
 # The optical-flow velocity's uncertainty is at least this fraction of the speed: its
 # median error against the simulator's truth (docs/results/flow.md) is 3-4 %.
 FLOW_SD_REL = 0.05
@@ -95,6 +98,9 @@ class ImuPath:
         self.accel_cal: SixPositionCalibration | None = None  # `calibrate imu` in progress
         self._acc_ofs: np.ndarray | None = None  # INS_ACCOFFS (None: no correction)
         self._acc_scl = np.ones(3)  # INS_ACCSCAL
+        self._reinit = False  # level the filters on the next sample (restart())
+        self._level_n = 0  # samples into the initial level (_initial_level)
+        self._level_v = np.zeros(3)
 
     def set_params(self, ahrs) -> None:
         self.madgwick.params = ahrs
@@ -104,6 +110,32 @@ class ImuPath:
             self.path_acc = PathAcceleration(ahrs.vel_acc_s)
         if self.madgwick_raw is not None:
             self.madgwick_raw.params = ahrs
+
+    def _initial_level(self, gyro: np.ndarray, accel: np.ndarray, dt: float) -> None:
+        """The filters' first level from LEVEL_INIT_N samples, not one: the sum of the
+        accelerometer readings, each carried into the latest sample's axes by the gyro's
+        rotation since (so the base may move meanwhile). One sample of a vibrating airframe
+        is degrees off (the propellers' vibration, aliased: sim/realism.py), and the
+        skyline's first reference may take this level a second later."""
+        if self._level_n == 0:
+            self._level_v = np.array(accel, float)
+        else:
+            v = self._level_v
+            self._level_v = v - dt * np.cross(gyro, v) + accel
+        self._level_n += 1
+        if self._level_n == LEVEL_INIT_N:
+            self.madgwick.init_from_accel(self._level_v)
+            if self.madgwick_raw is not None:
+                self.madgwick_raw.init_from_accel(self._level_v)
+
+    def restart(self) -> None:
+        """The samples so far carry other offsets (the BNO055's profile was just written
+        back): the filters level again on the next sample, the boot gyro calibration's
+        window starts again."""
+        self._last_t = None
+        self._reinit = True
+        self._level_n = 0
+        self.gyro_cal.restart()
 
     def set_accel_cal(self, ins) -> None:
         """The INS_ parameters (accel_cal.py): offset and scale, identity by default."""
@@ -128,7 +160,8 @@ class ImuPath:
             accel = self._acc_scl * (accel - self._acc_ofs)
         dt = 0.01 if self._last_t is None else (s.t_ns - self._last_t) * 1e-9
         self._last_t = s.t_ns
-        if dt <= 0.0 or dt > 0.5:
+        if dt <= 0.0 or dt > 0.5 or self._reinit:
+            self._reinit = False
             dt = 0.01
             a0 = accel if self._R_trim is None else self._R_trim @ accel
             self.madgwick.init_from_accel(a0)
@@ -155,6 +188,8 @@ class ImuPath:
         if self._R_trim is not None:  # into the camera's axes (level_cal.py)
             gyro, accel = self._R_trim @ gyro, self._R_trim @ accel
         gyro = gyro - self.vert_offset
+        if self._level_n < LEVEL_INIT_N:
+            self._initial_level(gyro, accel, dt)
         aided = self._aided_accel(s.t_ns, dt, gyro - self.madgwick.state.gyro_bias, accel, motion)
         if aided is not None and self.madgwick_raw is None:
             # From the first velocity on, the plain filter runs beside the aided one, for

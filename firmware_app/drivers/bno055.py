@@ -208,6 +208,7 @@ class Bno055:
         self._cycle: set[str] = set()  # the profile work of the CONFIG visit in progress
         self.profile: Bno055Profile | None = None  # the last profile read
         self.profile_seq = 0
+        self.profile_writes = 0  # profiles written (set_profile's, done by read())
 
     # ----- calibration profile (done by read(), in CONFIG mode) -----------------------------
     def set_profile(self, raw: bytes) -> None:
@@ -354,6 +355,7 @@ class Bno055:
                     self.profile_seq += 1
                 if "write" in self._cycle:
                     self._configure()
+                    self.profile_writes += 1
                 self._cycle = set()
                 self.io.write(R.OPR_MODE, self.mode)
                 self._ready_at_ns = now + R.SWITCH_FROM_CONFIG_NS
