@@ -144,7 +144,15 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
 
     if not Path(a.log).exists():
         raise CliError(f"no such log: {a.log}")
-    rep = evaluate_log(a.log)
+    from sim.evaluate import EvaluateError
+
+    try:
+        rep = evaluate_log(a.log)
+    except EvaluateError as e:
+        if not a.plot:
+            raise
+        rep = None  # a hardware log has no truth to score: the plot is all there is
+        print(f"no report: {e}", file=sys.stderr)
     if a.plot:
         plot_log(a.log, a.plot)
     if a.video:
@@ -152,7 +160,7 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
 
         n = write_video(a.log, a.video)
         print(f"video {a.video}: {n} frames", file=sys.stderr)
-    if a.json or not (a.plot or a.video):
+    if rep is not None and (a.json or not (a.plot or a.video)):
         print(dumps(rep) if a.json else _table(rep))
     return 0
 

@@ -133,21 +133,29 @@ def _rate(t: np.ndarray) -> float:
 
 
 def plot_log(path: str | Path, out_png: str | Path) -> None:
+    """Roll and pitch (the estimates, the setpoint, and the truth when the log has it),
+    the servo commands against the servos' positions, and the health flags. A log
+    recorded on hardware has no /sim/truth: it plots without it."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     res = read_log(path)
-    truth = _truth(res)
-    t0 = truth["t_ns"][0]
-    ts = (truth["t_ns"] - t0) * 1e-9
-    fig, axes = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
-    for ax, key, label in ((axes[0], "roll", "roll"), (axes[1], "pitch", "pitch")):
-        ax.plot(ts, np.degrees(truth[f"cam_{key}_rad"]), "k", lw=1.2, label="camera (truth)")
-        ax.plot(
-            ts, np.degrees(truth[f"base_{key}_rad"]), color="0.7", lw=1, label="vehicle (truth)"
-        )
+    truth = _truth(res) if res.topic("/sim/truth") else None
+    loops = [m.data for m in res.topic("/loop")]
+    if truth is None and not loops:
+        raise EvaluateError(f"{path}: neither /sim/truth nor /loop: nothing to plot")
+    t0 = truth["t_ns"][0] if truth is not None else loops[0]["t_ns"]
+    ts = (truth["t_ns"] - t0) * 1e-9 if truth is not None else None
+    tl = (np.array([m["t_ns"] for m in loops], float) - t0) * 1e-9
+    fig, axes = plt.subplots(4, 1, figsize=(11, 10), sharex=True,
+                             gridspec_kw={"height_ratios": [3, 3, 3, 1]})  # fmt: skip
+    for ax, key in ((axes[0], "roll"), (axes[1], "pitch")):
+        if truth is not None:
+            ax.plot(ts, np.degrees(truth[f"cam_{key}_rad"]), "k", lw=1.2, label="camera (truth)")
+            ax.plot(ts, np.degrees(truth[f"base_{key}_rad"]), color="0.7", lw=1,
+                    label="vehicle (truth)")  # fmt: skip
         for cue, color in (
             ("imu", "tab:blue"),
             ("skyline", "tab:green"),
@@ -157,35 +165,43 @@ def plot_log(path: str | Path, out_png: str | Path) -> None:
             msgs = res.topic(f"/estimate/{cue}")
             if msgs:
                 t = (np.array([m.data["t_ns"] for m in msgs]) - t0) * 1e-9
-                ax.plot(
-                    t,
-                    np.degrees([m.data[f"{key}_rad"] for m in msgs]),
-                    color=color,
-                    lw=0.8,
-                    label=f"estimate: {cue}",
-                )
-        ax.set_ylabel(f"{label} (deg)")
+                ax.plot(t, np.degrees([m.data[f"{key}_rad"] for m in msgs]), color=color,
+                        lw=0.8, label=f"estimate: {cue}")  # fmt: skip
+        if loops:
+            sp = [m.get(f"setpoint_{key}_rad") for m in loops]
+            sp = np.array([np.nan if v is None else v for v in sp], float)
+            ax.plot(tl, np.degrees(sp), ":", color="tab:purple", lw=1, label="setpoint")
+        ax.set_ylabel(f"{key} (deg)")
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=7, ncol=3)
-    loops = [m.data for m in res.topic("/loop") if m.data.get("command")]
-    if loops:
-        t = (np.array([m["t_ns"] for m in loops]) - t0) * 1e-9
-        axes[2].plot(
-            t, np.degrees([m["command"]["roll_rad"] for m in loops]), label="roll servo cmd"
-        )
-        axes[2].plot(
-            t, np.degrees([m["command"]["pitch_rad"] for m in loops]), label="pitch servo cmd"
-        )
-    axes[2].plot(ts, np.degrees(truth["joint_roll_rad"]), "--", lw=0.8, label="roll joint (truth)")
-    axes[2].plot(
-        ts, np.degrees(truth["joint_pitch_rad"]), "--", lw=0.8, label="pitch joint (truth)"
-    )
-    axes[2].set_ylabel("joint (deg)")
-    axes[2].set_xlabel("time (s)")
+    cmd = [(t, m["command"]) for t, m in zip(tl, loops) if m.get("command")]
+    if cmd:
+        t = np.array([c[0] for c in cmd])
+        for key in ("roll", "pitch"):
+            axes[2].plot(t, np.degrees([c[1][f"{key}_rad"] for c in cmd]), lw=0.9,
+                         label=f"{key} servo command")  # fmt: skip
+    srv = [(t, m["servo"]) for t, m in zip(tl, loops) if m.get("servo")]
+    if srv:
+        t = np.array([c[0] for c in srv])
+        for key in ("roll", "pitch"):
+            axes[2].plot(t, np.degrees([c[1][f"{key}_rad"] for c in srv]), "--", lw=0.8,
+                         label=f"{key} servo position")  # fmt: skip
+    if truth is not None:
+        for key in ("roll", "pitch"):
+            axes[2].plot(ts, np.degrees(truth[f"joint_{key}_rad"]), ":", lw=0.8,
+                         label=f"{key} joint (truth)")  # fmt: skip
+    axes[2].set_ylabel("servo (deg)")
     axes[2].grid(alpha=0.3)
-    axes[2].legend(loc="upper right", fontsize=7, ncol=2)
+    axes[2].legend(loc="upper right", fontsize=7, ncol=3)
+    if loops:
+        axes[3].step(tl, [int(m.get("health") or 0) for m in loops], where="post", lw=0.9)
+    axes[3].set_ylabel("health flags")
+    axes[3].set_xlabel("time (s)")
+    axes[3].grid(alpha=0.3)
     meta = res.metadata.get("run", {})
-    fig.suptitle(f"{meta.get('scenario', Path(path).stem)} (seed {meta.get('seed', '?')})")
+    what = meta.get("scenario") or meta.get("board") or Path(path).stem
+    note = "" if truth is not None else ", no truth: a hardware log"
+    fig.suptitle(f"{what} (seed {meta.get('seed', '?')}{note})")
     fig.tight_layout()
     fig.savefig(out_png, dpi=110)
     plt.close(fig)

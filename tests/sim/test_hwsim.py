@@ -74,6 +74,13 @@ def test_hwsim_board_runs_the_realtime_loop_on_ptys(tmp_path):
     texts = [m.data["text"] for m in res.topic("/status/text")]
     assert "servos: torque off (shutdown)" in texts
     assert any(t.startswith("gyro offset") for t in texts)  # held still, calibrated
+    assert not res.topic("/sim/truth")  # a hardware-style log: nothing a rig cannot know
+    # `evaluate --plot` plots it all the same (estimates, setpoint, servos, health)
+    from skyline_gimbal.cli import main
+
+    png = tmp_path / "hw.png"
+    assert main(["evaluate", str(log), "--plot", str(png)]) == 0
+    assert png.stat().st_size > 10_000
 
 
 def test_hwsim_with_camera_runs_vision_in_its_own_process(tmp_path):
