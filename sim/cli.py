@@ -282,10 +282,14 @@ def add_commands(sub) -> None:
     e = sub.add_parser("evaluate", help="score a sim log against truth")
     e.add_argument("log")
     e.add_argument("--json", action="store_true", help="one JSON object on stdout")
-    e.add_argument("--plot", help="PNG of truth against estimates and servo commands")
+    e.add_argument(
+        "--plot",
+        help="PNG of the estimates, setpoint, servos and health (and the truth, sim logs)",
+    )
     e.add_argument(
         "--video",
-        help="MP4 overlay: frame, mask contour, fitted skyline, estimated vs true horizon",
+        help="overlay video, .webm (VP9) or .mp4 (H.264 where OpenCV has it): frame, mask "
+        "contour, fitted skyline, estimated vs true horizon",
     )
     e.set_defaults(func=cmd_evaluate)
 

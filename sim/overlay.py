@@ -1,4 +1,10 @@
-"""Camera overlay video of a flight log: `skyline-gimbal evaluate LOG --video OUT.mp4`.
+"""Camera overlay video of a flight log: `skyline-gimbal evaluate LOG --video OUT.webm`.
+
+The video is one that browsers play: VP9 in WebM (`.webm`, which the OpenCV wheels' FFmpeg
+encodes), or H.264 in MP4 (`.mp4`) where the OpenCV build has an H.264 encoder (a
+system OpenCV with GStreamer or a licensed FFmpeg; the PyPI wheels have none, and the
+error says to write `.webm`). MPEG-4 Part 2 (`mp4v`), which Chromium does not play, is
+not written.
 
 Each logged camera frame with
 - the sky mask's contour (green), recomputed by the shipped segmenter from the logged JPEG
@@ -83,6 +89,25 @@ def flow_arrows(roll, pitch, heading, height_m, v_enu, w, h, fovy, dt_s=FLOW_ARR
     return out
 
 
+# what a browser plays, by the file's extension: (fourcc, container's name)
+VIDEO_CODECS = {".webm": ("VP90", "VP9 in WebM"), ".mp4": ("avc1", "H.264 in MP4")}
+
+
+def open_video_writer(out_path: str | Path, fps: float, size: tuple[int, int]):
+    """An OpenCV VideoWriter for a browser-playable video, or OverlayError saying why not."""
+    import cv2
+
+    ext = Path(out_path).suffix.lower()
+    if ext not in VIDEO_CODECS:
+        raise OverlayError(f"{out_path}: write a .webm (VP9) or .mp4 (H.264) video")
+    fourcc, what = VIDEO_CODECS[ext]
+    writer = cv2.VideoWriter(str(out_path), cv2.VideoWriter_fourcc(*fourcc), fps, size)
+    if not writer.isOpened():
+        hint = " (this OpenCV has no H.264 encoder: write .webm)" if ext == ".mp4" else ""
+        raise OverlayError(f"cannot write {out_path} as {what}{hint}")
+    return writer
+
+
 def write_video(log_path: str | Path, out_path: str | Path, fps: float = 10.0) -> int:
     """Render the overlay video; returns the number of frames written."""
     import cv2
@@ -131,11 +156,7 @@ def write_video(log_path: str | Path, out_path: str | Path, fps: float = 10.0) -
             h, w = bgr.shape[:2]
             t = float(m.log_time_ns)
             if writer is None:
-                writer = cv2.VideoWriter(
-                    str(out_path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h)
-                )
-                if not writer.isOpened():
-                    raise OverlayError(f"cannot write {out_path} (OpenCV has no mp4v encoder?)")
+                writer = open_video_writer(out_path, fps, (w, h))
             mask = seg(np.ascontiguousarray(bgr[..., ::-1]))
             if mask.valid:
                 sky = clean_mask(mask.prob > 0.5).astype(np.uint8)

@@ -25,13 +25,16 @@ def test_overlay_video_from_a_vision_run(tmp_path):
     run_scenario(sc, log_path=log)
     res = read_log(log)
     assert res.topic("/vision/line")
-    out = tmp_path / "ov.mp4"
+    out = tmp_path / "ov.webm"
     assert main(["evaluate", str(log), "--video", str(out)]) == 0
     cap = cv2.VideoCapture(str(out))
     n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
     ok, frame = cap.read()
     assert ok and frame.shape == (120, 160, 3)
     assert n == len(res.topic("/camera/image")) >= 10
+    # read back, it is VP9 (in WebM): a codec Chromium plays
+    assert int(cap.get(cv2.CAP_PROP_FOURCC)).to_bytes(4, "little") == b"VP90"
+    assert main(["evaluate", str(log), "--video", str(tmp_path / "ov.avi")]) == 1  # mp4v/avi: no
     missing = tmp_path / "none.mcap"
     log2 = tmp_path / "nocam.mcap"
     run_scenario(sc, log_path=log2, camera=False, duration_s=1.0)
