@@ -98,7 +98,6 @@ class ImuPath:
         self.accel_cal: SixPositionCalibration | None = None  # `calibrate imu` in progress
         self._acc_ofs: np.ndarray | None = None  # INS_ACCOFFS (None: no correction)
         self._acc_scl = np.ones(3)  # INS_ACCSCAL
-        self._reinit = False  # level the filters on the next sample (restart())
         self._level_n = 0  # samples into the initial level (_initial_level)
         self._level_v = np.zeros(3)
 
@@ -116,9 +115,15 @@ class ImuPath:
         accelerometer readings, each carried into the latest sample's axes by the gyro's
         rotation since (so the base may move meanwhile). One sample of a vibrating airframe
         is degrees off (the propellers' vibration, aliased: sim/realism.py), and the
-        skyline's first reference may take this level a second later."""
+        skyline's first reference may take this level a second later. After restart() a
+        filter that has run levels on the first of them at once (at boot the filter levels
+        on its first sample by itself)."""
         if self._level_n == 0:
             self._level_v = np.array(accel, float)
+            if self.madgwick.state.initialised:
+                self.madgwick.init_from_accel(accel)
+                if self.madgwick_raw is not None:
+                    self.madgwick_raw.init_from_accel(accel)
         else:
             v = self._level_v
             self._level_v = v - dt * np.cross(gyro, v) + accel
@@ -130,10 +135,9 @@ class ImuPath:
 
     def restart(self) -> None:
         """The samples so far carry other offsets (the BNO055's profile was just written
-        back): the filters level again on the next sample, the boot gyro calibration's
+        back): the filters level again (_initial_level), the boot gyro calibration's
         window starts again."""
         self._last_t = None
-        self._reinit = True
         self._level_n = 0
         self.gyro_cal.restart()
 
@@ -160,8 +164,7 @@ class ImuPath:
             accel = self._acc_scl * (accel - self._acc_ofs)
         dt = 0.01 if self._last_t is None else (s.t_ns - self._last_t) * 1e-9
         self._last_t = s.t_ns
-        if dt <= 0.0 or dt > 0.5 or self._reinit:
-            self._reinit = False
+        if dt <= 0.0 or dt > 0.5:
             dt = 0.01
             a0 = accel if self._R_trim is None else self._R_trim @ accel
             self.madgwick.init_from_accel(a0)

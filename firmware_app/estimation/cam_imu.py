@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -204,8 +204,6 @@ class CameraImuEstimator:
 
     def apply(self, ob):
         """A cue (records.SkyObservation) at its true capture time, in the IMU's axes."""
-        from dataclasses import replace
-
         if not ob.valid:
             return replace(ob, t_ns=ob.t_ns - int(round(self.x[0] * 1e9)))
         r, p = self.correct(ob.roll_rad, ob.pitch_rad)

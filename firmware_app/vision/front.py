@@ -301,6 +301,8 @@ class VisionFrontEnd:
 
     def apply_params(self, table) -> None:
         self.backend.apply_params(table)
+        if self.cam_imu is not None:  # its thresholds apply live, as the fusion's do
+            self.cam_imu.params = table.snapshot("CAMIMU_")
 
     def close(self) -> None:
         self.backend.close()
