@@ -1,7 +1,7 @@
 """Allan deviation of the emulated BNO055 against its datasheet and a real MEMS IMU at rest
 (docs/results/calibration.md).
 
-- Emulator: sim/devices/bno055.py at rest (level, no motion), read back through its
+- Emulator: skyline_sim/devices/bno055.py at rest (level, no motion), read back through its
   registers as the driver reads them (16-bit quantised), --hours of 100 Hz samples.
 - Datasheet (BST-BNO055-DS000 table 0-1/0-2): gyro noise density 0.014 °/s/√Hz,
   accelerometer 150 µg/√Hz; it gives no bias instability.
@@ -51,7 +51,7 @@ def allan(x: np.ndarray, rate: float, taus: np.ndarray) -> tuple[np.ndarray, np.
 
 def emulator_still(hours: float, seed: int) -> dict[str, np.ndarray]:
     from firmware_app.drivers import bno055_registers as R
-    from sim.devices.bno055 import Bno055Emulator
+    from skyline_sim.devices.bno055 import Bno055Emulator
 
     chip = Bno055Emulator(np.random.default_rng(seed))
     chip.write_reg(R.OPR_MODE, R.MODE_IMU)

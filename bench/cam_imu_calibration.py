@@ -1,7 +1,7 @@
 """The online camera-IMU calibration against the simulator's injected truth, over seeds
 (docs/results/calibration.md).
 
-Runs `sim/scenarios/camimu_field.toml` (field profile, documented calibration, the camera
+Runs `skyline_sim/scenarios/camimu_field.toml` (field profile, documented calibration, the camera
 turning with the base for a minute) for each seed and prints, per seed, the injected
 stamp offset and the estimate (firmware_app/estimation/cam_imu.py) with its standard
 deviation, and the injected IMU mounting rotation against the one the firmware ends with
@@ -29,8 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 def one(seed: int, scenario: str) -> dict:
     from firmware_app.estimation.geometry import rot_z, rotmat_to_euler_zyx
     from firmware_app.estimation.level_cal import trim_rotation
-    from sim.hil import run_scenario
-    from sim.scenario import load_scenario
+    from skyline_sim.hil import run_scenario
+    from skyline_sim.scenario import load_scenario
 
     seen = {}
 

@@ -24,7 +24,7 @@ REPEATS = 2
 
 
 def campaign():
-    from sim.campaign.spec import parse_campaign
+    from skyline_sim.campaign.spec import parse_campaign
 
     return parse_campaign(
         {
@@ -44,7 +44,7 @@ def campaign():
 def timed(workers: int) -> tuple[float, float]:
     import ray
 
-    from sim.campaign.engine import run_campaign
+    from skyline_sim.campaign.engine import run_campaign
 
     t0 = time.perf_counter()
     ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)

@@ -42,17 +42,17 @@ def one_run(height: float, seed: int, duration: float, ground: str, scenario: st
     import tomllib
 
     from firmware_app.flightlog import read_log
-    from sim.hil import run_scenario
-    from sim.scenario import parse_scenario
+    from skyline_sim.hil import run_scenario
+    from skyline_sim.scenario import parse_scenario
 
-    data = tomllib.loads((ROOT / "sim" / "scenarios" / f"{scenario}.toml").read_text())
+    data = tomllib.loads((ROOT / "skyline_sim" / "scenarios" / f"{scenario}.toml").read_text())
     data["vehicle"]["altitude_m"] = height
     data["world"]["ground"] = ground
     data["scenario"]["duration_s"] = duration
     sc = parse_scenario(data, f"{scenario} at {height:g} m")
     ts, pos, yaws, frames = [], [], [], []
 
-    from sim.devices.camera import CameraEmulator
+    from skyline_sim.devices.camera import CameraEmulator
 
     worlds = []
 

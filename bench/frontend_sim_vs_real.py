@@ -4,7 +4,7 @@ The error of one frame: the angle between the skyline line fitted on the segment
 and the line fitted on the ground-truth mask of the same frame, with the same cleanup and
 the same fit (`SkylineTracker.fit`). Real: the Horizon-UAV `test` split (381 images, its
 hand-drawn sky masks; measurement only, the shipped segmenter is not chosen on it).
-Simulated: frames of the HIL simulator with the field realism profile (sim/realism.py),
+Simulated: frames of the HIL simulator with the field realism profile (skyline_sim/realism.py),
 over mountains and hills with clouds and haze, at several seeds, their ground truth the
 renderer's segmentation. Prints median and p90 of each, and the sim/real ratios (the goal:
 both within [0.67, 1.5]: a simulator as hard as the field for the front end, not easier
@@ -51,7 +51,7 @@ def real_errors(seg) -> list[float]:
     import cv2
 
     from firmware_app.estimation.geometry import PinholeCamera
-    from tools.horizon_skyline import DATA
+    from skyline_tools.horizon_skyline import DATA
 
     names = json.loads((DATA / "split.json").read_text())["test"]
     rng = np.random.default_rng(0)
@@ -74,8 +74,8 @@ def real_errors(seg) -> list[float]:
 
 def sim_errors(seg, seeds, profile: str, every_s: float, duration: float) -> list[float]:
     from firmware_app.estimation.geometry import PinholeCamera
-    from sim.hil import run_scenario
-    from sim.scenario import parse_scenario, read_scenario_file
+    from skyline_sim.hil import run_scenario
+    from skyline_sim.scenario import parse_scenario, read_scenario_file
 
     out = []
     for base in ("gentle_field", "demo"):

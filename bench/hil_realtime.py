@@ -14,8 +14,8 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from sim.hil import run_scenario  # noqa: E402
-from sim.scenario import load_scenario  # noqa: E402
+from skyline_sim.hil import run_scenario  # noqa: E402
+from skyline_sim.scenario import load_scenario  # noqa: E402
 
 
 def one(width: int | None, height: int | None, duration: float, vision: bool) -> dict:
@@ -27,7 +27,7 @@ def one(width: int | None, height: int | None, duration: float, vision: bool) ->
     cam = sc.camera if width is None else replace(sc.camera, width=width, height=height)
     sc = replace(sc, camera=cam)
     # Time the camera emulator separately by wrapping its capture.
-    from sim.devices import camera as camdev
+    from skyline_sim.devices import camera as camdev
 
     spent = {"render": 0.0}
     orig = camdev.CameraEmulator.capture

@@ -5,7 +5,7 @@ pitch error against the true camera attitude (a mean is a bias some calibration 
 reference removes, the rest is noise), the true camera attitude at the moment the skyline
 took its reference (what "level by procedure" assumed was level), the camera's level RMS,
 and the emulated IMU's injected offsets as the level tilt they make. One run is one seed:
-an explanation, not a figure; the campaign `sim/campaigns/level_field.toml` measures.
+an explanation, not a figure; the campaign `skyline_sim/campaigns/level_field.toml` measures.
 
     python bench/level_diagnosis.py gentle_field --seed 4242
     python bench/level_diagnosis.py gentle_field --seed 4242 --set realism.calibrated=true
@@ -37,9 +37,9 @@ def _value(text: str):
 
 def main() -> None:
     from firmware_app.flightlog import read_log
-    from sim.evaluate import _truth, cue_errors, evaluate_log
-    from sim.hil import run_scenario
-    from sim.scenario import parse_scenario, read_scenario_file
+    from skyline_sim.evaluate import _truth, cue_errors, evaluate_log
+    from skyline_sim.hil import run_scenario
+    from skyline_sim.scenario import parse_scenario, read_scenario_file
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("scenario")

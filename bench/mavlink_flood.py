@@ -4,7 +4,7 @@ overrun the 200 Hz tick.
 Three runs of the hover scenario (no camera, lockstep, wall-clock task timing):
   baseline   no MAVLink link at all;
   idle       the endpoint on a memory link, nobody talking (it still sends 20 Hz status);
-  flood      tools/mavfuzz frames (valid, mutated, garbage) fed faster than the default
+  flood      skyline_tools/mavfuzz frames (valid, mutated, garbage) fed faster than the default
              per-tick budget (MAV_RX_MAX 16 messages, MAV_RX_BYTES 4 KiB) can take them.
 For each: control-task overruns, tick overruns (sum of tasks > 5 ms), and the telemetry
 task's median and max run time. The peer is pymavlink's own parser: our per-message cost
@@ -24,9 +24,9 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from firmware_app.app import build_param_table  # noqa: E402
 from firmware_app.telemetry.links import MemoryTransport  # noqa: E402
-from sim.hil import run_scenario  # noqa: E402
-from sim.scenario import load_scenario  # noqa: E402
-from tools.mavfuzz import frames  # noqa: E402
+from skyline_sim.hil import run_scenario  # noqa: E402
+from skyline_sim.scenario import load_scenario  # noqa: E402
+from skyline_tools.mavfuzz import frames  # noqa: E402
 
 DURATION_S = 20.0
 FLOOD_PER_TICK = 20  # frames per 5 ms tick = 4000 frames/s, 5x the default budget

@@ -1,7 +1,7 @@
 """Servo bus transactions over a real pty: our waiting port handler against the stock
 dynamixel-sdk PortHandler (its peer).
 
-The emulated XM430 pair runs in another process behind a pty (sim/devices/dynamixel.py
+The emulated XM430 pair runs in another process behind a pty (skyline_sim/devices/dynamixel.py
 PtyBridge), as in `run --board hwsim`. Each transaction is what the servo thread does per
 control tick: a Sync Write of the goal positions and a Sync Read of present velocity and
 position. Reported per handler: the median CPU time of the calling thread per transaction
@@ -23,7 +23,7 @@ from firmware_app.records import ServoCommand
 
 
 def _server(conn) -> None:
-    from sim.devices.dynamixel import DynamixelBusEmulator, PtyBridge, Xm430
+    from skyline_sim.devices.dynamixel import DynamixelBusEmulator, PtyBridge, Xm430
 
     bridge = PtyBridge(DynamixelBusEmulator([Xm430(1), Xm430(2)]))
     conn.send(bridge.slave_name)

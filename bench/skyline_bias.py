@@ -25,9 +25,9 @@ PITCH = 4.0
 def masks(terrain: str, headings: int = 8):
     import mujoco
 
-    from sim.devices.camera import CameraEmulator
-    from sim.hil import DEFAULT_CACHE
-    from sim.terrain import WorldConfig, build_scene
+    from skyline_sim.devices.camera import CameraEmulator
+    from skyline_sim.hil import DEFAULT_CACHE
+    from skyline_sim.terrain import WorldConfig, build_scene
 
     scene, h, _ = build_scene(WorldConfig(terrain=terrain, clouds=0.0), DEFAULT_CACHE)
     m = mujoco.MjModel.from_xml_path(str(scene))

@@ -5,7 +5,7 @@ ground-truth masks and on the shipped segmenter's masks; the issue's targets (me
 from __future__ import annotations
 
 from firmware_app.estimation.segmenter import Segmenter
-from tools.horizon_skyline import DATA, roll_errors, summary
+from skyline_tools.horizon_skyline import DATA, roll_errors, summary
 
 if __name__ == "__main__":
     if not DATA.exists():

@@ -1,5 +1,5 @@
 """Soak of the real-time loop: `--board hwsim` (the hardware board's loop, drivers and wall
-clock on emulated devices behind real ptys; sim/hwsim.py) for N minutes.
+clock on emulated devices behind real ptys; skyline_sim/hwsim.py) for N minutes.
 
     python bench/soak.py --minutes 10            # vision on (the 10-minute target run)
     python bench/soak.py --minutes 0.5 --variants  # attribution: what costs the jitter
@@ -67,8 +67,8 @@ def soak(
 
     from firmware_app.app import build_param_table
     from firmware_app.runner import run_hw
-    from sim.boards import SimBoardConfig, make_hwsim_board
-    from sim.hwsim import scenario_file
+    from skyline_sim.boards import SimBoardConfig, make_hwsim_board
+    from skyline_sim.hwsim import scenario_file
 
     table = build_param_table()
     over = {"FUS_VISION": int(vision), "SEG_THREADS": seg_threads}

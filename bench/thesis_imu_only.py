@@ -26,9 +26,9 @@ THESIS_IMU = {  # rad, thesis Table "Average RMSE of roll and pitch angles"
 
 
 def run_one(name: str, out_dir: str, short: float | None) -> dict:
-    from sim.evaluate import evaluate_log
-    from sim.hil import run_scenario
-    from sim.scenario import load_scenario
+    from skyline_sim.evaluate import evaluate_log
+    from skyline_sim.hil import run_scenario
+    from skyline_sim.scenario import load_scenario
 
     sc = load_scenario(f"{name}_hold")
     log = Path(out_dir) / f"{name}_hold.mcap"

@@ -24,9 +24,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 def frames(n: int = 20) -> list[np.ndarray]:
     import mujoco
 
-    from sim.devices.camera import CameraEmulator
-    from sim.hil import DEFAULT_CACHE
-    from sim.terrain import WorldConfig, build_scene
+    from skyline_sim.devices.camera import CameraEmulator
+    from skyline_sim.hil import DEFAULT_CACHE
+    from skyline_sim.terrain import WorldConfig, build_scene
 
     scene, h, _ = build_scene(WorldConfig(), DEFAULT_CACHE)
     m = mujoco.MjModel.from_xml_path(str(scene))
@@ -58,9 +58,9 @@ def sequence(n: int = 40, width: int = 640, height: int = 480):
     import mujoco
 
     from firmware_app.estimation.geometry import quat_to_euler_zyx
-    from sim.devices.camera import CameraEmulator
-    from sim.hil import DEFAULT_CACHE
-    from sim.terrain import WorldConfig, build_scene
+    from skyline_sim.devices.camera import CameraEmulator
+    from skyline_sim.hil import DEFAULT_CACHE
+    from skyline_sim.terrain import WorldConfig, build_scene
 
     scene, h, _ = build_scene(WorldConfig(terrain="flat"), DEFAULT_CACHE)
     m = mujoco.MjModel.from_xml_path(str(scene))

@@ -1,5 +1,5 @@
 """`python -m firmware_app`: the firmware's own commands (run --board hw, replay, params).
-The simulator's boards and lab commands are in `python -m sim` and in the `skyline-gimbal`
+The simulator's boards and lab commands are in `python -m skyline_sim` and in the `skyline-gimbal`
 console script, which has both."""
 
 import sys

@@ -2,7 +2,7 @@
 
 `make_board(kind, config)` builds the firmware's own boards: the hardware (`hw`) and the
 replay of a log (`replay`). The simulator builds its boards (`sim`, `hwsim`) in
-`sim/boards.py` on the same helpers, so the firmware never imports the simulator
+`skyline_sim/boards.py` on the same helpers, so the firmware never imports the simulator
 (docs/architecture.md). `board_rngs(seed)` is the one place that derives the random
 generators, all from one seed (`numpy.random.SeedSequence` children), so a sim run is a
 pure function of (scenario, seed, params).
@@ -100,7 +100,7 @@ def make_board(kind: str, config: BoardConfig | None = None) -> Board:
     if kind == "replay":
         return _replay_board(cfg, app_rng)
     if kind in ("sim", "hwsim"):
-        raise BoardError(f"the {kind!r} board is the simulator's: sim.boards builds it")
+        raise BoardError(f"the {kind!r} board is the simulator's: skyline_sim.boards builds it")
     raise BoardError(f"unknown board kind {kind!r} (hw, replay; the simulator adds sim, hwsim)")
 
 

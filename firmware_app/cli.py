@@ -1,5 +1,5 @@
 """The firmware's command line: `run --board hw`, `replay`, `params`, and the machinery
-the simulator's commands plug into (`sim/cli.py`; the `skyline-gimbal` console script
+the simulator's commands plug into (`skyline_sim/cli.py`; the `skyline-gimbal` console script
 composes both).
 
 Errors print one line and exit non-zero (2 for bad configuration or usage); --debug
@@ -248,7 +248,7 @@ def cmd_calibrate_procedure(a: argparse.Namespace) -> int:
     a.procedure = a.what
     scenario, duration = _BENCH[a.what]
     if a.board in ("sim", "hwsim") and not getattr(a, "scenario", None):
-        a.scenario = scenario  # sim/scenarios/<scenario>.toml: the bench it needs
+        a.scenario = scenario  # skyline_sim/scenarios/<scenario>.toml: the bench it needs
         duration = None  # the bench scenario's own length
     if a.duration is None:
         a.duration = duration  # the procedures give up by themselves before this

@@ -114,7 +114,7 @@ class ImuPath:
         """The filters' first level from LEVEL_INIT_N samples, not one: the sum of the
         accelerometer readings, each carried into the latest sample's axes by the gyro's
         rotation since (so the base may move meanwhile). One sample of a vibrating airframe
-        is degrees off (the propellers' vibration, aliased: sim/realism.py), and the
+        is degrees off (the propellers' vibration, aliased: skyline_sim/realism.py), and the
         skyline's first reference may take this level a second later. After restart() a
         filter that has run levels on the first of them at once (at boot the filter levels
         on its first sample by itself)."""

@@ -1,5 +1,5 @@
 """Loop runners for the hardware board (wall clock) and for replaying a log (lockstep).
-The simulator's lockstep runner lives in sim/hil.py (it needs mujoco)."""
+The simulator's lockstep runner lives in skyline_sim/hil.py (it needs mujoco)."""
 
 from __future__ import annotations
 

@@ -8,7 +8,7 @@ import sys
 
 def main(argv: list[str] | None = None) -> int:
     try:
-        from sim.cli import main as full
+        from skyline_sim.cli import main as full
     except ImportError as e:  # the [sim] extra (mujoco) is not installed
         from firmware_app.cli import main as firmware_only
 

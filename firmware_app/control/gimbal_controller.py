@@ -1,6 +1,6 @@
 """Gimbal controller: modes, inverse kinematics, per-axis PID, slew and mechanical limits.
 
-Joint chain (sim/mujoco_gimbal.xml): R_world_cam = R_world_base · Rx(q_roll) · Ry(q_pitch).
+Joint chain (skyline_sim/mujoco_gimbal.xml): R_world_cam = R_world_base · Rx(q_roll) · Ry(q_pitch).
 In `stabilize` the base attitude is recovered from the camera estimate and the measured
 joints, the joints that put the camera at the setpoint are solved in closed form (the
 feed-forward a servo gimbal needs: ArduPilot's AP_Mount_Servo does the same from the

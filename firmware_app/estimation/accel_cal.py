@@ -3,7 +3,7 @@ INS_ACCOFFS / INS_ACCSCAL, PX4's CAL_ACC0_XOFF / XSCALE).
 
 The BNO055 compensates its accelerometer with the offsets of its own calibration (the
 chip's background calibration, or a profile the host restores at boot: drivers/bno055.py),
-but that calibration leaves a residual of tens of mg (sim/realism.py), a tilt of the level
+but that calibration leaves a residual of tens of mg (skyline_sim/realism.py), a tilt of the level
 of up to a degree and a half, which changes with the camera's orientation, so a level trim
 cannot take it out everywhere. The host's calibration removes it, as a flight controller's
 does: the IMU is held still in six positions, each with one axis along gravity (level,

@@ -180,7 +180,7 @@ class VisionFrontEnd:
     @staticmethod
     def _new_reference(why, roll, pitch, yaw, t_ns, fusion, log, frame_t_ns=None) -> None:
         """The fusion restarts its offset tracking, and the log records the hand-over
-        (tools/fusion_replay.py replays them from it): when it was taken (`t_ns`), the
+        (skyline_tools/fusion_replay.py replays them from it): when it was taken (`t_ns`), the
         capture time of the frame it was taken on, and the attitude given to it."""
         fusion.new_reference(why)
         if log is not None:

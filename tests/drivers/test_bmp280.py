@@ -4,8 +4,8 @@ import pytest
 from firmware_app import isa
 from firmware_app.clock import SimClock
 from firmware_app.drivers.bmp280 import Bmp280, Bmp280Error, compensate
-from sim.devices.bmp280 import Bmp280Emulator
-from sim.devices.i2c import SimI2cBus
+from skyline_sim.devices.bmp280 import Bmp280Emulator
+from skyline_sim.devices.i2c import SimI2cBus
 
 
 def _setup(seed=0, noise=1.3):

@@ -6,8 +6,8 @@ import pytest
 from firmware_app.clock import SimClock
 from firmware_app.drivers import bno055_registers as R
 from firmware_app.drivers.bno055 import Bno055Error, Bno055I2C, Bno055Uart
-from sim.devices.bno055 import Bno055Emulator, Bno055Noise, Bno055UartPort
-from sim.devices.i2c import SimI2cBus
+from skyline_sim.devices.bno055 import Bno055Emulator, Bno055Noise, Bno055UartPort
+from skyline_sim.devices.i2c import SimI2cBus
 
 QUIET = Bno055Noise(scale=0.0, quat_err_deg=0.0)
 

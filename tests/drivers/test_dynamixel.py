@@ -11,7 +11,7 @@ from firmware_app.drivers.dynamixel import (
     open_port,
 )
 from firmware_app.records import ServoCommand
-from sim.devices.dynamixel import (
+from skyline_sim.devices.dynamixel import (
     DynamixelBusEmulator,
     PtyBridge,
     SimPortHandler,

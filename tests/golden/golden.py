@@ -6,7 +6,7 @@ commit of its own that says why:
 
     python -m tests.golden.golden --record
 
-(sim/logdigest.py says what is hashed.)
+(skyline_sim/logdigest.py says what is hashed.)
 """
 
 from __future__ import annotations
@@ -27,9 +27,9 @@ RUNS = {
 
 
 def run_one(name: str, out_dir: Path) -> dict[str, str]:
-    from sim.hil import run_scenario
-    from sim.logdigest import digest_log
-    from sim.scenario import load_scenario
+    from skyline_sim.hil import run_scenario
+    from skyline_sim.logdigest import digest_log
+    from skyline_sim.scenario import load_scenario
 
     scenario, duration = RUNS[name]
     log = out_dir / f"{name}.mcap"

@@ -5,9 +5,9 @@ import pytest
 from firmware_app.app import build_param_table
 from firmware_app.flightlog import FlightLogError, read_log
 from firmware_app.runner import run_replay
-from sim.evaluate import evaluate_log
-from sim.hil import run_scenario
-from sim.scenario import load_scenario
+from skyline_sim.evaluate import evaluate_log
+from skyline_sim.hil import run_scenario
+from skyline_sim.scenario import load_scenario
 
 
 def test_replay_reproduces_the_imu_estimates_and_reacts_to_params(tmp_path):

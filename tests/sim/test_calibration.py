@@ -11,9 +11,9 @@ from pymavlink.dialects.v20 import common as mavlink
 from firmware_app.app import build_param_table
 from firmware_app.estimation.geometry import quat_to_rotmat, roll_pitch_from_up
 from firmware_app.flightlog import read_log
-from sim.evaluate import _truth, cue_errors
-from sim.hil import run_scenario
-from sim.scenario import load_scenario
+from skyline_sim.evaluate import _truth, cue_errors
+from skyline_sim.hil import run_scenario
+from skyline_sim.scenario import load_scenario
 from tests.telemetry.test_mavlink_protocol import Peer, run
 
 SEED = 4242  # the BNO055 emulator of this seed: accel offset -0.6, +2.4, +4.3 mg
@@ -170,14 +170,14 @@ def test_calibrate_level_command_saves_the_trim_and_says_so(tmp_path, capsys):
 
 
 # A field rig with its accelerometer errors fixed: the zero-g offset before the BNO055's own
-# calibration and what that calibration leaves (sim/realism.py), mg, chip axes.
+# calibration and what that calibration leaves (skyline_sim/realism.py), mg, chip axes.
 RAW_MG, RESIDUAL_MG = (60.0, -45.0, 70.0), (20.0, -15.0, 10.0)
 
 
 def _imu_bench(**realism):
     from dataclasses import replace
 
-    from sim.realism import RealismConfig
+    from skyline_sim.realism import RealismConfig
 
     bench = load_scenario("calibration_imu")
     fixed = dict(bench.realism.overrides)  # the bench's motors off

@@ -12,9 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from sim.campaign.engine import run_campaign
-from sim.campaign.report import write_outputs
-from sim.campaign.spec import CampaignError, parse_campaign
+from skyline_sim.campaign.engine import run_campaign
+from skyline_sim.campaign.report import write_outputs
+from skyline_sim.campaign.spec import CampaignError, parse_campaign
 
 ray = pytest.importorskip("ray")
 
@@ -48,9 +48,9 @@ def cluster():
 
 
 def test_four_tasks_on_two_cpus_cached_and_equal_to_a_run_alone(cluster, tmp_path):
-    from sim.hil import run_scenario
-    from sim.logdigest import digest_log
-    from sim.scenario import parse_scenario
+    from skyline_sim.hil import run_scenario
+    from skyline_sim.logdigest import digest_log
+    from skyline_sim.scenario import parse_scenario
 
     camp = _campaign(2.0)
     seen = []
@@ -162,7 +162,7 @@ def test_a_variants_parameter_wins_over_the_scenarios_own():
     at 22.5 (run_scenario applies the scenario's [params] last), other values kept."""
     from dataclasses import asdict
 
-    from sim.campaign.task import scenario_and_table
+    from skyline_sim.campaign.task import scenario_and_table
 
     camp = parse_campaign(
         {

@@ -11,8 +11,8 @@ import pytest
 from firmware_app.estimation.geometry import PinholeCamera
 from firmware_app.estimation.ground_plane import GroundParams, ground_observation
 from firmware_app.estimation.skyline import SkylineTracker
-from sim.hil import run_scenario
-from sim.scenario import parse_scenario
+from skyline_sim.hil import run_scenario
+from skyline_sim.scenario import parse_scenario
 
 POSES = [(0.0, 0.0), (12.0, 0.0), (-20.0, 4.0), (6.0, -5.0)]  # (roll, pitch) deg
 

@@ -12,7 +12,7 @@ import time
 import pytest
 
 from firmware_app.flightlog import read_log
-from sim.hil import cli_run_command
+from skyline_sim.hil import cli_run_command
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 

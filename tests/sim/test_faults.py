@@ -1,12 +1,12 @@
 """Issue 7: every fault injected in HIL, its documented response checked, its recovery
-measured (sim/fault_suite.py; `python -m firmware_app faults --table` prints the same)."""
+measured (skyline_sim/fault_suite.py; `python -m firmware_app faults --table` prints the same)."""
 
 from __future__ import annotations
 
 import pytest
 
-from sim.fault_suite import CASES, markdown_table, run_suite
-from sim.faults import FAULT_KINDS
+from skyline_sim.fault_suite import CASES, markdown_table, run_suite
+from skyline_sim.faults import FAULT_KINDS
 
 
 @pytest.fixture(scope="module")

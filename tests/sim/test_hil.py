@@ -6,9 +6,9 @@ import sys
 import pytest
 
 from firmware_app.flightlog import read_log
-from sim.evaluate import evaluate_log
-from sim.hil import cli_run_command, run_scenario
-from sim.scenario import ScenarioError, load_scenario, parse_scenario
+from skyline_sim.evaluate import evaluate_log
+from skyline_sim.hil import cli_run_command, run_scenario
+from skyline_sim.scenario import ScenarioError, load_scenario, parse_scenario
 
 
 def _records(path):
@@ -210,7 +210,7 @@ def test_coordinated_turn_puts_apparent_gravity_on_the_body_axis(sim_cache):
     an IMU-only level follows the bank (and why vision helps)."""
     import numpy as np
 
-    from sim.physics import GimbalSim
+    from skyline_sim.physics import GimbalSim
 
     sc = parse_scenario(
         {
@@ -255,7 +255,7 @@ def test_vision_runs_in_the_loop_and_a_missing_model_degrades_to_imu(tmp_path, m
 def test_param_change_applies_at_a_tick_boundary_and_is_logged(tmp_path):
     from firmware_app.app import GimbalApp, build_param_table
     from firmware_app.flightlog import FlightLogWriter
-    from sim.boards import SimBoardConfig, make_sim_board
+    from skyline_sim.boards import SimBoardConfig, make_sim_board
 
     sc = load_scenario("gentle")
     board = make_sim_board(SimBoardConfig(scenario=sc, camera=False))

@@ -1,5 +1,5 @@
 """`--board hwsim`: the hardware board's wall-clock loop and real drivers on emulated
-devices behind real ptys, driven by a physics process (sim/hwsim.py)."""
+devices behind real ptys, driven by a physics process (skyline_sim/hwsim.py)."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import numpy as np
 
 from firmware_app.drivers import bno055_registers as R
 from firmware_app.flightlog import read_log
-from sim.devices.bno055 import Bno055Emulator, Bno055UartStream
-from sim.hil import cli_run_command
-from sim.hwsim import FrameRing, ShmCapture
+from skyline_sim.devices.bno055 import Bno055Emulator, Bno055UartStream
+from skyline_sim.hil import cli_run_command
+from skyline_sim.hwsim import FrameRing, ShmCapture
 
 
 def test_uart_stream_frames_commands_split_anywhere():
@@ -107,8 +107,8 @@ def test_hwsim_with_camera_runs_vision_in_its_own_process(tmp_path):
 
 
 def test_hwsim_says_what_a_scenario_asks_for_that_it_does_not_emulate():
-    from sim.hwsim import not_emulated
-    from sim.scenario import load_scenario
+    from skyline_sim.hwsim import not_emulated
+    from skyline_sim.scenario import load_scenario
 
     (line,) = not_emulated(load_scenario("demo"))  # the demo flies with an autopilot
     assert "[autopilot] is not emulated" in line and "--board sim" in line

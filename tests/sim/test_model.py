@@ -8,9 +8,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from sim.terrain import WorldConfig, build_scene
+from skyline_sim.terrain import WorldConfig, build_scene
 
-SIM = Path(__file__).resolve().parents[2] / "sim"
+SIM = Path(__file__).resolve().parents[2] / "skyline_sim"
 
 
 def _no_warnings(m, d, steps=2000):

@@ -5,9 +5,9 @@ from __future__ import annotations
 import cv2
 
 from firmware_app.flightlog import read_log
-from sim.hil import run_scenario
-from sim.scenario import parse_scenario
 from skyline_gimbal.cli import main
+from skyline_sim.hil import run_scenario
+from skyline_sim.scenario import parse_scenario
 
 
 def test_overlay_video_from_a_vision_run(tmp_path):
@@ -55,7 +55,7 @@ def test_oracle_masks_feed_the_cues_ground_truth(tmp_path):
     log = tmp_path / "or.mcap"
     summ = run_scenario(sc, log_path=log, oracle_masks=True)
     assert any("ORACLE" in n for n in summ.notes)
-    from sim.evaluate import evaluate_log
+    from skyline_sim.evaluate import evaluate_log
 
     sky = evaluate_log(log)["estimation"]["skyline"]
     assert sky is not None and sky["samples"] >= 10
@@ -67,7 +67,7 @@ def test_flow_arrows_expand_from_the_direction_of_flight():
     the ground below the horizon streams down and away from the centre column."""
     import math
 
-    from sim.overlay import flow_arrows
+    from skyline_sim.overlay import flow_arrows
 
     arrows = flow_arrows(0.0, 0.2, 0.0, 100.0, (10.0, 0.0), 320, 240, math.radians(48.8))
     assert len(arrows) > 20

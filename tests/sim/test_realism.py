@@ -1,4 +1,4 @@
-"""The simulator's field realism profile (sim/realism.py): drawn per seed within the stated
+"""The simulator's field realism profile (skyline_sim/realism.py): drawn per seed within the stated
 ranges, each error where the real rig has it, and the calibrations finding what was put in."""
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from firmware_app.estimation.geometry import quat_to_rotmat, roll_pitch_from_up
-from sim.hil import run_scenario
-from sim.realism import RealismConfig, draw_field_errors, parse_realism
-from sim.scenario import ScenarioError, parse_scenario, read_scenario_file
+from skyline_sim.hil import run_scenario
+from skyline_sim.realism import RealismConfig, draw_field_errors, parse_realism
+from skyline_sim.scenario import ScenarioError, parse_scenario, read_scenario_file
 
 
 def test_field_errors_are_drawn_per_seed_within_their_ranges():
@@ -36,8 +36,8 @@ def test_propeller_vibration_reaches_the_data_through_the_dampers_and_aliases():
     from dataclasses import replace
 
     from firmware_app.drivers import bno055_registers as R
-    from sim.devices.bno055 import Bno055Emulator, Bno055Noise, _transmissibility
-    from sim.realism import FieldErrors
+    from skyline_sim.devices.bno055 import Bno055Emulator, Bno055Noise, _transmissibility
+    from skyline_sim.realism import FieldErrors
 
     chip = Bno055Emulator(np.random.default_rng(0), Bno055Noise(scale=0.0, quat_err_deg=0.0))
     e = replace(FieldErrors(), prop_hz=117.0, vib_frame_m_s2=20.0, damper_hz=20.0)
@@ -61,8 +61,8 @@ def test_rolling_shutter_remaps_each_row_to_its_own_attitude():
     has it, the top and bottom rows f·ω·15 ms·(1 + y²) away, in opposite directions."""
     from dataclasses import replace
 
-    from sim.scenario import load_scenario
-    from sim.world import SimWorld
+    from skyline_sim.scenario import load_scenario
+    from skyline_sim.world import SimWorld
 
     sc = load_scenario("gentle_field")
     sc = replace(sc, realism=RealismConfig("ideal", (("rolling_shutter_ms", 30.0),)))

@@ -13,8 +13,8 @@ def _build(cache: str, barrier, out) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     import mujoco
 
-    from sim.scenario import load_scenario
-    from sim.terrain import build_scene
+    from skyline_sim.scenario import load_scenario
+    from skyline_sim.terrain import build_scene
 
     world = load_scenario("gentle").world
     barrier.wait()

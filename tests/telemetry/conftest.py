@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from sim.hil import cli_run_command
+from skyline_sim.hil import cli_run_command
 
 REPO = Path(__file__).resolve().parents[2]
 PEERS = Path(__file__).resolve().parent / "peers"

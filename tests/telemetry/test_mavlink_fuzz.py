@@ -12,9 +12,9 @@ import numpy as np
 from firmware_app.app import build_param_table
 from firmware_app.flightlog import iter_records, read_log
 from firmware_app.telemetry.links import MemoryTransport
-from sim.hil import run_scenario
-from sim.scenario import load_scenario
-from tools.mavfuzz import frames
+from skyline_sim.hil import run_scenario
+from skyline_sim.scenario import load_scenario
+from skyline_tools.mavfuzz import frames
 
 N_FRAMES = 100_000
 DURATION_S = 14.0

@@ -21,8 +21,8 @@ from firmware_app.telemetry.mavlink_gimbal import (
     legacy_286_crc_extra,
     signing_key_from_config,
 )
-from sim.hil import run_scenario
-from sim.scenario import load_scenario
+from skyline_sim.hil import run_scenario
+from skyline_sim.scenario import load_scenario
 
 KEY = signing_key_from_config("skyline test key")
 
@@ -412,7 +412,7 @@ def test_link_urls():
 
 
 def test_faults_make_heartbeat_critical_with_failure_flags_and_statustext():
-    from sim.scenario import parse_scenario
+    from skyline_sim.scenario import parse_scenario
 
     sc = parse_scenario(
         {

@@ -12,17 +12,17 @@ from firmware_app.estimation.segmenter import (
     choose_providers,
     load_manifest,
 )
-from tools.train_seg.config import TrainConfig
-from tools.train_seg.data import SynthSpec, list_pairs, render_synthetic
-from tools.train_seg.evaluate import boundary_points, fit_line, hesse
-from tools.train_seg.export_onnx import (
+from skyline_tools.train_seg.config import TrainConfig
+from skyline_tools.train_seg.data import SynthSpec, list_pairs, render_synthetic
+from skyline_tools.train_seg.evaluate import boundary_points, fit_line, hesse
+from skyline_tools.train_seg.export_onnx import (
     export_fp16,
     fp16_initializer_fraction,
     parity,
     write_manifest,
 )
-from tools.train_seg.model import SkySegNet, count_params
-from tools.train_seg.train import train
+from skyline_tools.train_seg.model import SkySegNet, count_params
+from skyline_tools.train_seg.train import train
 
 SHARED = Path(__file__).resolve().parents[3] / "shared" / "data" / "horizon_uav"
 
@@ -85,7 +85,7 @@ def test_export_parity_manifest_round_trip_and_sha_check(tmp_path, tiny_synth, t
     onnx_path = tmp_path / "m.onnx"
     export_fp16(model, cfg.input_hw, onnx_path)
     assert fp16_initializer_fraction(onnx_path) > 0.99
-    from tools.train_seg.data import load_pair
+    from skyline_tools.train_seg.data import load_pair
 
     x = np.stack([load_pair(i, m, cfg.input_hw)[0] for i, m in list_pairs(tiny_synth)[:8]])
     par = parity(model, onnx_path, x, cfg)
@@ -105,7 +105,7 @@ def test_export_parity_manifest_round_trip_and_sha_check(tmp_path, tiny_synth, t
 def test_parity_images_top_up_a_small_validation_set(tiny_synth, tmp_path):
     """The export's parity check gets its full count: the run's 6 validation images, then
     fresh renders of a seed no run trains on."""
-    from tools.train_seg.export_onnx import parity_images
+    from skyline_tools.train_seg.export_onnx import parity_images
 
     cfg = _tiny_config(tiny_synth, tmp_path / "run")
     x = parity_images(cfg, n=8)
@@ -119,7 +119,7 @@ def test_training_can_start_from_an_exported_model(tmp_path, tiny_synth):
     """weights_from_onnx gives back the network an export folded (its batch norms as
     identities plus the folded bias), and a frozen-BN run from it trains the weights while
     the batch norms' statistics stay put; without freeze_bn the config is refused."""
-    from tools.train_seg.model import ExportError, weights_from_onnx
+    from skyline_tools.train_seg.model import ExportError, weights_from_onnx
 
     torch.manual_seed(3)
     model = SkySegNet().eval()
@@ -151,7 +151,7 @@ def test_training_can_start_from_an_exported_model(tmp_path, tiny_synth):
     assert stats and all(torch.equal(after[k], start[k]) for k in stats)
     assert not torch.equal(after["head.weight"], start["head.weight"])
     # WiSE-FT blend between the start and the run: the line through both weight sets
-    from tools.train_seg.train import blend
+    from skyline_tools.train_seg.train import blend
 
     for alpha in (0.0, 0.5, 1.0):
         blend(str(onnx_path), tmp_path / "run", alpha, tmp_path / f"b{alpha}")
@@ -203,7 +203,7 @@ def test_the_anchor_pulls_towards_the_start_and_needs_one():
     """anchor_weight: the soft BCE against the starting model has zero gradient at the
     start itself and a nonzero one once the weights moved; without a start the config is
     refused."""
-    from tools.train_seg.train import anchor_loss
+    from skyline_tools.train_seg.train import anchor_loss
 
     with pytest.raises(ValueError, match="anchors to the starting model"):
         TrainConfig(anchor_weight=1.0)
@@ -229,7 +229,7 @@ def test_roll_augmentation_rolls_the_horizon_and_invents_no_border():
     """A level horizon rolled by 20°: the mask's boundary slope is tan 20° (the mask follows
     the image), and the zoom leaves no pixel from outside the frame (a sky/ground image
     keeps exactly its two colours once the interpolated edge is excluded)."""
-    from tools.train_seg.data import augment, rotate_zoom
+    from skyline_tools.train_seg.data import augment, rotate_zoom
 
     h, w = 96, 128
     img = np.zeros((h, w, 3), np.float32)
@@ -254,7 +254,7 @@ def test_roll_augmentation_rolls_the_horizon_and_invents_no_border():
 
 
 def test_the_manifest_lists_every_synthetic_set(tmp_path):
-    from tools.train_seg.export_onnx import synthetic_sets
+    from skyline_tools.train_seg.export_onnx import synthetic_sets
 
     main, extra = tmp_path / "a", tmp_path / "b"
     for d, spec in (
@@ -306,7 +306,7 @@ def test_config_refuses_the_test_split():
 
 
 def test_a_bad_split_file_is_named_not_a_key_error(tmp_path):
-    from tools.train_seg.data import split_names
+    from skyline_tools.train_seg.data import split_names
 
     with pytest.raises(FileNotFoundError, match="no split file"):
         split_names(tmp_path, "finetune")
@@ -326,7 +326,7 @@ def held_out(tmp_path_factory):
     """300 rendered images from a seed never used for training, scored by the shipped model."""
     if not DEFAULT_MODEL.exists():
         pytest.skip("no shipped model yet")
-    from tools.train_seg.evaluate import evaluate
+    from skyline_tools.train_seg.evaluate import evaluate
 
     d = tmp_path_factory.mktemp("held_out")
     render_synthetic(d, SynthSpec(n_images=300, views_per_world=50, seed=999_001), progress=False)
@@ -468,7 +468,7 @@ def test_a_spec_written_before_p_snow_reads_as_the_default():
 
 
 def test_cross_validation_scores_every_video_with_a_model_that_never_saw_it(tiny_synth, tmp_path):
-    from tools.train_seg.cv import cross_validate
+    from skyline_tools.train_seg.cv import cross_validate
 
     root, names = _fake_real(tiny_synth, tmp_path / "real")
     cfg = _fine_tune_cfg(tiny_synth, root, tmp_path / "cv", init_weights=str(tmp_path / "w.pt"))

@@ -2,7 +2,8 @@
 
 Every import counts, a function-local one too: a cycle that only resolves at run time is
 still a cycle for the reader. Subpackage `__init__` modules are nodes; top-level package
-`__init__`s are not (importing `sim.x` runs `sim/__init__.py`, which imports nothing).
+`__init__`s are not (importing `skyline_sim.x` runs `skyline_sim/__init__.py`, which imports
+nothing).
 """
 
 from __future__ import annotations
@@ -14,17 +15,23 @@ PACKAGES = (
     "skyline_gimbal",
     "skyline_common",
     "firmware_app",
-    "sim",
-    "tools",
+    "skyline_sim",
+    "skyline_tools",
     "offline_geometry",
     "bench",
 )
 # (importer's top package, imported top packages it must never reach)
 LAYER_RULES = (
     ("skyline_common", PACKAGES),
-    ("firmware_app", ("sim", "tools", "offline_geometry", "bench", "skyline_gimbal")),
-    ("offline_geometry", ("firmware_app", "sim", "tools", "bench", "skyline_gimbal")),
-    ("sim", ("tools", "offline_geometry", "bench", "skyline_gimbal")),
+    (
+        "firmware_app",
+        ("skyline_sim", "skyline_tools", "offline_geometry", "bench", "skyline_gimbal"),
+    ),
+    (
+        "offline_geometry",
+        ("firmware_app", "skyline_sim", "skyline_tools", "bench", "skyline_gimbal"),
+    ),
+    ("skyline_sim", ("skyline_tools", "offline_geometry", "bench", "skyline_gimbal")),
 )
 
 

@@ -42,7 +42,7 @@ def test_algorithms_import_no_io(pkg):
         "firmware_app.telemetry",
         "pymavlink",
         "mujoco",
-        "sim",
+        "skyline_sim",
         "serial",
         "smbus2",
         "dynamixel_sdk",
@@ -111,15 +111,15 @@ def test_the_project_has_no_import_cycle():
 def test_the_rules_catch_an_added_import_and_a_cycle(tmp_path):
     """The guards are live: a firmware module that imports the simulator, and two modules
     that import each other, are both reported."""
-    for pkg in ("firmware_app", "sim", "offline_geometry"):
+    for pkg in ("firmware_app", "skyline_sim", "offline_geometry"):
         (tmp_path / pkg).mkdir()
         (tmp_path / pkg / "__init__.py").write_text("")
-    (tmp_path / "firmware_app" / "board.py").write_text("from sim.world import SimWorld\n")
-    (tmp_path / "sim" / "world.py").write_text("import numpy\n")
+    (tmp_path / "firmware_app" / "board.py").write_text("from skyline_sim.world import SimWorld\n")
+    (tmp_path / "skyline_sim" / "world.py").write_text("import numpy\n")
     (tmp_path / "offline_geometry" / "a.py").write_text("from offline_geometry import b\n")
     (tmp_path / "offline_geometry" / "b.py").write_text(
         "def f():\n    from offline_geometry.a import g\n"
     )
-    g = build_graph(tmp_path, ("firmware_app", "sim", "offline_geometry"))
-    assert layer_violations(g) == ["firmware_app.board -> sim.world"]
+    g = build_graph(tmp_path, ("firmware_app", "skyline_sim", "offline_geometry"))
+    assert layer_violations(g) == ["firmware_app.board -> skyline_sim.world"]
     assert cycles(g) == [["offline_geometry.a", "offline_geometry.b"]]

@@ -8,9 +8,9 @@ import pytest
     [
         ("skyline_gimbal.cli", "skyline-gimbal"),
         ("firmware_app.cli", "skyline-gimbal"),
-        ("sim.cli", "skyline-gimbal"),
+        ("skyline_sim.cli", "skyline-gimbal"),
         ("offline_geometry.cli", "skyline-geometry"),
-        ("tools.train_seg.__main__", "skyline-train-seg"),
+        ("skyline_tools.train_seg.__main__", "skyline-train-seg"),
     ],
 )
 def test_version(main, prog, capsys):

@@ -110,7 +110,7 @@ def test_real_horizon_uav_skyline_roll_on_gt_and_segmenter_masks():
     """Skyline roll on the real test split against atan(slope): median ≤ 0.3° on the
     ground-truth masks (geometry), ≤ 1.0° on the shipped segmenter's masks."""
     from firmware_app.estimation.segmenter import Segmenter
-    from tools.horizon_skyline import roll_errors, summary
+    from skyline_tools.horizon_skyline import roll_errors, summary
 
     gt = summary(roll_errors(SHARED))
     assert gt["n"] == 381 and gt["median_deg"] <= 0.3, gt

@@ -126,8 +126,8 @@ def test_turning_with_the_virtual_autopilot_aids_the_imu_level(tmp_path):
     MAVLink, the level is velocity-aided, and its error stays small where the plain
     Madgwick (still logged as the IMU-only column) takes the bank for the vertical."""
     from firmware_app.flightlog import iter_records, read_log
-    from sim.hil import run_scenario
-    from sim.scenario import load_scenario
+    from skyline_sim.hil import run_scenario
+    from skyline_sim.scenario import load_scenario
 
     log = tmp_path / "t.mcap"
     summ = run_scenario(load_scenario("turning"), None, log, duration_s=12.0, camera=False)
@@ -197,7 +197,7 @@ def test_autopilot_velocity_fields(tmp_path):
 
 
 def test_autopilot_section_is_validated():
-    from sim.scenario import ScenarioError, parse_scenario
+    from skyline_sim.scenario import ScenarioError, parse_scenario
 
     with pytest.raises(ScenarioError, match="rate_hz must divide 200"):
         parse_scenario({"autopilot": {"enabled": True, "rate_hz": 30}})
@@ -209,8 +209,8 @@ def test_losing_the_autopilot_falls_back_and_says_so(tmp_path):
     """The link to the autopilot goes silent for 2 s mid-turn (the `mavlink_loss` fault):
     the level stops being aided after AHRS_VEL_TO, says so, and is aided again once 286
     arrives; the run goes on."""
-    from sim.hil import run_scenario
-    from sim.scenario import Fault, load_scenario
+    from skyline_sim.hil import run_scenario
+    from skyline_sim.scenario import Fault, load_scenario
 
     sc = load_scenario("turning").with_overrides(faults=(Fault(6.0, "mavlink_loss", 2.0),))
     summ = run_scenario(sc, None, tmp_path / "t.mcap", duration_s=10.0, camera=False)
