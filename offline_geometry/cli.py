@@ -4,7 +4,12 @@
 SRC and TGT are point clouds (PLY, PCD, NPY) or RGB-D frame prefixes (7-Scenes layout:
 PREFIX.color.jpg, PREFIX.depth.png, camera-intrinsics.txt beside them). `T` maps source
 points into the target frame (p_tgt = T·p_src, as Open3D), in the units of the inputs.
-Bad input (empty, a single point, NaN, collinear, unreadable) exits 2 with the reason.
+Bad input (empty, a single point, NaN, collinear, unreadable) exits 2 with the reason. A
+registration that did not converge (too little overlap, a loose fit, ICP that did not
+settle, no candidate through the free-space check) prints its JSON with
+`"converged": false` and the `reason`, and exits 3 (registration/clouds.py). Any scale and
+units: the voxel is 1/50 of the clouds' extent unless `--voxel` is given, and every radius
+is a multiple of it; the learned model sees cloud files brought to 2 m across.
 
 python -m offline_geometry focal-depth STACK_DIR --focus-distances FILE
 [--method former|classical] --out D.png [--aif aif.png] [--align] [--weights W] --json
@@ -82,86 +87,69 @@ def _load_surfels(arg: str, n: int, voxel: float):
 
 def cmd_register(a: argparse.Namespace) -> int:
     from offline_geometry.common.io import GeometryInputError
-    from offline_geometry.common.points import voxel_down
     from offline_geometry.common.timing import perf_ns
-    from offline_geometry.registration.icp import estimate_normals, icp_point_to_plane
+    from offline_geometry.registration.clouds import EXIT_NOT_CONVERGED, extent, register_clouds
 
     learned = a.method != "icp"
     try:
         if learned and a.init:
             raise GeometryInputError("--init applies to --method icp only")
+        if a.voxel is not None and not a.voxel > 0:
+            raise GeometryInputError(f"--voxel must be positive, got {a.voxel}")
         src, tgt = _load_points(a.src), _load_points(a.tgt)
         init = np.eye(4)
         if a.init:
             init = np.loadtxt(a.init)
             if init.shape != (4, 4) or not np.isfinite(init).all():
                 raise GeometryInputError(f"{a.init}: --init must hold a finite 4×4 matrix")
+        reg = None
         if learned:
-            from offline_geometry.registration.register import SHIPPED, TOP_K, LearnedRegistration
+            from offline_geometry.registration.register import SHIPPED, LearnedRegistration
 
             reg = LearnedRegistration(a.weights or SHIPPED)
+        ext_s, ext_t = extent(src), extent(tgt)
+        if not min(ext_s, ext_t) > 0:
+            raise GeometryInputError("a cloud has no extent (its points coincide)")
+        if max(ext_s, ext_t) > 50 * min(ext_s, ext_t):
+            raise GeometryInputError(
+                f"the clouds' extents differ {max(ext_s, ext_t) / min(ext_s, ext_t):.0f}× "
+                "(mismatched units? scale one of them first)"
+            )
     except (GeometryInputError, OSError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_INPUT
-    ext_s, ext_t = np.ptp(src, axis=0).max(), np.ptp(tgt, axis=0).max()
-    if max(ext_s, ext_t) > 50 * min(ext_s, ext_t):
-        print(
-            f"error: the clouds' extents differ {max(ext_s, ext_t) / min(ext_s, ext_t):.0f}× "
-            "(mismatched units? scale one of them first)",
-            file=sys.stderr,
-        )
-        return EXIT_INPUT
     t0 = perf_ns()
-    voxel = a.voxel or float(max(ext_s, ext_t)) / 100.0
-    s, t = voxel_down(src, voxel), voxel_down(tgt, voxel)
-    out = {"method": a.method}
-    if learned:
-        try:
-            n = reg.n_surfels
-            ss, st = _load_surfels(a.src, n, voxel), _load_surfels(a.tgt, n, voxel)
-        except GeometryInputError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return EXIT_INPUT
-        # an RGB-D frame's points are in its camera frame: the sensor sat at the origin
-        vps = [
-            None if Path(x).suffix.lower() in CLOUD_SUFFIXES else np.zeros(3)
-            for x in (a.src, a.tgt)
-        ]
-        r = reg.register(
-            ss,
-            st,
-            s,
-            t,
-            voxel=voxel,
-            refine=a.method == "surfel+icp",
-            top_k=a.hypotheses or TOP_K,
-            src_viewpoint=vps[0],
-            tgt_viewpoint=vps[1],
-        )
-        T, fitness, rmse = r.T, r.fitness, r.inlier_rmse
-        if a.method == "surfel":  # scored like ICP's result, on the same clouds
-            from scipy.spatial import cKDTree
+    rgbd = [Path(x).suffix.lower() not in CLOUD_SUFFIXES for x in (a.src, a.tgt)]
+    surfels = None
+    if learned and any(rgbd):
+        # SLIC surfels of an RGB-D frame (its colour image), cloud surfels of a cloud file
 
-            from offline_geometry.registration.icp import evaluate
+        def surfels(n, voxel):
+            return _load_surfels(a.src, n, voxel), _load_surfels(a.tgt, n, voxel)
 
-            fitness, rmse = evaluate(s, cKDTree(t), T, a.max_dist or 2.0 * voxel)
-        out.update(hypothesis=r.hypothesis, group_scores=r.scores)
-        if r.consistent is not None:
-            out.update(free_space_violation=r.violation, free_space_consistent=r.consistent)
-    else:
-        res = icp_point_to_plane(
-            s, t, estimate_normals(t), init, max_dist=a.max_dist or 2.0 * voxel, max_iter=60
+    try:
+        r = register_clouds(
+            src,
+            tgt,
+            a.method,
+            voxel=a.voxel,
+            max_dist=a.max_dist,
+            init=init,
+            model=reg,
+            top_k=a.hypotheses,
+            surfels=surfels,
+            metric=any(rgbd),
+            # an RGB-D frame's points are in its camera frame: the sensor sat at the origin
+            viewpoints=tuple(np.zeros(3) if x else None for x in rgbd),
         )
-        T, fitness, rmse = res.T, res.fitness, res.inlier_rmse
-        out["iterations"] = res.iterations
-    out = {
-        "T": T.tolist(),
-        "time_s": (perf_ns() - t0) * 1e-9,
-        "fitness": fitness,
-        "inlier_rmse": rmse,
-        **out,
-    }
+    except GeometryInputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_INPUT
+    out = {"time_s": (perf_ns() - t0) * 1e-9, **r.as_json()}
     print(json.dumps(out) if a.json else json.dumps(out, indent=1))
+    if not r.converged:
+        print(f"error: registration did not converge: {r.reason}", file=sys.stderr)
+        return EXIT_NOT_CONVERGED
     return 0
 
 
@@ -324,7 +312,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("tgt")
     r.add_argument("--method", choices=("surfel", "surfel+icp", "icp"), default="icp")
     r.add_argument("--init", help="a 4×4 initial transform (text)")
-    r.add_argument("--voxel", type=float, help="downsampling voxel (default: extent/100)")
+    r.add_argument(
+        "--voxel", type=float, help="downsampling voxel (default: extent/50; RGB-D frames 5 cm)"
+    )
     r.add_argument("--max-dist", type=float, help="ICP correspondence distance (2 voxels)")
     r.add_argument("--weights", help="surfel model weights (default: the shipped ones)")
     r.add_argument("--hypotheses", type=int, help="surfel+icp: group hypotheses checked (8)")

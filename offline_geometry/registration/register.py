@@ -44,6 +44,8 @@ from offline_geometry.registration.surfels import Surfels
 
 SHIPPED = SURFEL_REG
 TOP_K = 8  # hypotheses checked by ICP (bench-registration measures the choice)
+# ICP stops when its step is below this many voxels (1e-6 at the 5 cm grid of the rooms)
+TOL_PER_VOXEL = 2e-5
 MAX_VIOLATION = 0.08  # free-space check: largest share of points in front (calibrate.py)
 
 
@@ -110,6 +112,7 @@ class LearnedRegistration:
         tgt_normals: np.ndarray | None = None,
         src_viewpoint: np.ndarray | None = None,
         tgt_viewpoint: np.ndarray | None = None,
+        accept=None,
     ) -> Registration:
         """`refine=False`: the best hypothesis (the model alone). Otherwise src_pts /
         tgt_pts (the dense clouds, on a `voxel` grid) are needed for the ICP check;
@@ -120,9 +123,15 @@ class LearnedRegistration:
         kept only when few points of either cloud land in front of what the other sensor
         saw (`free_space_violation` ≤ MAX_VIOLATION). When none of the top_k is kept,
         the next top_k hypotheses by group score are checked, up to all 60; if none
-        passes, the best fitness is returned with `consistent=False`."""
+        passes, the best fitness is returned with `consistent=False`.
+
+        Without viewpoints, `accept(fitness, inlier_rmse)` (clouds.verdict) plays the same
+        part: the best of each top_k is refined on the full clouds, and the next top_k are
+        checked while the refined pose is not accepted; the first accepted pose is kept,
+        or the best fitness of those refined."""
         check = refine and src_viewpoint is not None and tgt_viewpoint is not None
-        hyp = self.hypotheses(src, tgt, (60 if check else top_k) if refine else 1, scale)
+        deep = check or accept is not None
+        hyp = self.hypotheses(src, tgt, (60 if deep else top_k) if refine else 1, scale)
         if not refine:
             return Registration(hyp[0][0], float("nan"), float("nan"), 0, [hyp[0][1]])
         if src_pts is None or tgt_pts is None:
@@ -131,24 +140,42 @@ class LearnedRegistration:
 
         cs, ct = voxel_down(src_pts, 2 * voxel), voxel_down(tgt_pts, 2 * voxel)
         nct, tree = estimate_normals(ct), cKDTree(ct)
-        fits, poses, viol = [], [], []
+        if tgt_normals is None:
+            tgt_normals = estimate_normals(tgt_pts)
+        tol = TOL_PER_VOXEL * voxel
+        fits, poses, viol, refined = [], [], [], []
         for lo in range(0, len(hyp), top_k):
             T = converge(cs, ct, nct, tree, np.stack([T for T, _ in hyp[lo : lo + top_k]]), voxel)
             poses += list(T)
             fits += [evaluate(cs, tree, Tk, 2 * voxel)[0] for Tk in T]
-            if not check:
+            if check:
+                viol += [
+                    pose_violation(Tk, cs, ct, src_viewpoint, tgt_viewpoint, voxel) for Tk in T
+                ]
+                if min(viol) <= MAX_VIOLATION:
+                    break
+            elif accept is not None:
+                b = lo + int(np.argmax(fits[lo:]))
+                r = icp_point_to_plane(
+                    src_pts, tgt_pts, tgt_normals, poses[b], max_dist=2 * voxel, tol=tol
+                )
+                refined.append((b, r))
+                if accept(r.fitness, r.inlier_rmse):
+                    break
+            else:
                 break
-            viol += [pose_violation(Tk, cs, ct, src_viewpoint, tgt_viewpoint, voxel) for Tk in T]
-            if min(viol) <= MAX_VIOLATION:
-                break
+        scores = [s for _, s in hyp[: len(fits)]]
+        if refined:
+            good = [(b, r) for b, r in refined if accept(r.fitness, r.inlier_rmse)]
+            b, r = good[0] if good else max(refined, key=lambda br: br[1].fitness)
+            return Registration(r.T, r.fitness, r.inlier_rmse, b, scores)
         fits = np.array(fits)
         ok = np.array(viol) <= MAX_VIOLATION if check else np.ones(len(fits), bool)
         consistent = bool(ok.any())
         best = int(np.argmax(np.where(ok, fits, -1.0) if consistent else fits))
-        if tgt_normals is None:
-            tgt_normals = estimate_normals(tgt_pts)
-        r = icp_point_to_plane(src_pts, tgt_pts, tgt_normals, poses[best], max_dist=2 * voxel)
-        scores = [s for _, s in hyp[: len(fits)]]
+        r = icp_point_to_plane(
+            src_pts, tgt_pts, tgt_normals, poses[best], max_dist=2 * voxel, tol=tol
+        )
         return Registration(
             r.T,
             r.fitness,
@@ -175,7 +202,7 @@ def converge(cs, ct, nct, tree, inits: np.ndarray, voxel: float) -> np.ndarray:
     15 steps each) from K initial poses: K×4×4."""
     T = inits
     for md in (8 * voxel, 4 * voxel):
-        T = icp_point_to_plane_batch(cs, ct, nct, T, md, 15, tree=tree).T
+        T = icp_point_to_plane_batch(cs, ct, nct, T, md, 15, TOL_PER_VOXEL * voxel, tree=tree).T
     return T
 
 

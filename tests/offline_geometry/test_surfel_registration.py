@@ -111,3 +111,59 @@ def test_register_cli_with_the_learned_model_on_rgbd_prefixes():
 def test_weights_that_do_not_match_their_manifest_are_refused(tampered_copy):
     with pytest.raises(GeometryInputError, match="sha256 does not match"):
         LearnedRegistration(tampered_copy(SHIPPED))
+
+
+BUNNY = REPO.parent / "shared" / "data" / "registration" / "bunny"
+
+
+def _register(*args: str) -> tuple[int, dict, str]:
+    p = subprocess.run(
+        [sys.executable, "-m", "offline_geometry", "register", *args, "--json"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO,
+    )
+    return p.returncode, (json.loads(p.stdout) if p.stdout.strip() else {}), p.stderr
+
+
+def test_register_cli_at_object_scale_in_any_units_and_says_when_it_failed(tmp_path):
+    """The bunny (0.15 m across) with the CLI's defaults, in metres and in millimetres;
+    then two unrelated clouds: `"converged": false` and exit 3, never a quiet pose."""
+    from offline_geometry.common.io import read_bun_conf, read_cloud
+    from offline_geometry.registration.clouds import EXIT_NOT_CONVERGED, extent
+
+    conf = read_bun_conf(BUNNY / "bun.conf")
+    T_gt = np.linalg.inv(conf["bun000.ply"]) @ conf["bun045.ply"]
+    rc, out, err = _register(
+        str(BUNNY / "bun045.ply"), str(BUNNY / "bun000.ply"), "--method", "surfel+icp"
+    )
+    assert rc == 0 and out["converged"] and out["reason"] is None, err
+    T = np.array(out["T"])
+    assert se3.rotation_error_deg(T_gt[:3, :3], T[:3, :3]) < 5.0
+    assert se3.translation_error(T_gt[:3, 3], T[:3, 3]) < 0.005
+    src, tgt = read_cloud(BUNNY / "bun045.ply").points, read_cloud(BUNNY / "bun000.ply").points
+    np.save(tmp_path / "s_mm.npy", src * 1000.0)
+    np.save(tmp_path / "t_mm.npy", tgt * 1000.0)
+    rc, mm, err = _register(str(tmp_path / "s_mm.npy"), str(tmp_path / "t_mm.npy"))
+    assert rc == 0 and mm["converged"], err  # --method icp: 34° from identity on this pair
+    T_mm = np.array(mm["T"])
+    assert se3.rotation_error_deg(T[:3, :3], T_mm[:3, :3]) < 0.5
+    assert np.abs(T_mm[:3, 3] / 1000.0 - T[:3, 3]).max() < 0.002
+    assert mm["voxel"] == pytest.approx(1000.0 * out["voxel"], rel=1e-6)
+    # unrelated: a box corner of the bunny's size
+    rng = np.random.default_rng(4)
+    a = rng.uniform(0, 1, (4000, 2))
+    f = rng.integers(0, 3, 4000)
+    box = np.zeros((4000, 3))
+    for k in range(3):
+        m = f == k
+        i, j = [x for x in range(3) if x != k]
+        box[m, i], box[m, j] = a[m, 0], a[m, 1]
+    np.save(tmp_path / "box.npy", box * extent(tgt))
+    for method in ("icp", "surfel", "surfel+icp"):
+        rc, bad, err = _register(
+            str(tmp_path / "box.npy"), str(BUNNY / "bun000.ply"), "--method", method
+        )
+        assert rc == EXIT_NOT_CONVERGED and bad["converged"] is False, (method, bad, err)
+        assert bad["reason"] and "did not converge" in err and "Traceback" not in err

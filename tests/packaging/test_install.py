@@ -129,12 +129,14 @@ def test_fresh_venv_with_cpu_then_geometry_extras(wheel, tmp_path):
             "src.npy",
             "tgt.npy",
             "--method",
-            "icp",
+            "surfel+icp",  # the learned model: torch from the extra
             "--json",
         ],
         work,
         300,
     )
     assert r.returncode == 0, r.stdout + r.stderr
-    T = np.array(json.loads(r.stdout)["T"])
+    out = json.loads(r.stdout)
+    assert out["converged"], out
+    T = np.array(out["T"])
     assert np.abs(T[:3, :3] - R).max() < 0.02 and np.abs(T[:3, 3] - t).max() < 0.01, T
