@@ -3,6 +3,8 @@ clock on emulated devices behind real ptys; skyline_sim/hwsim.py) for N minutes.
 
     python bench/soak.py --minutes 10            # vision on (the 10-minute target run)
     python bench/soak.py --minutes 0.5 --variants  # attribution: what costs the jitter
+    python bench/soak.py --minutes 2 --foxglove    # a flight log, then the same with the
+                                                   # live view and a client on every channel
 
 Prints, for the 200 Hz tick: jitter p50 / p99 / max, overruns per task, the firmware
 process's RSS at the start and the end, and the ratio of each figure to its target
@@ -10,7 +12,10 @@ process's RSS at the start and the end, and the ratio of each figure to its targ
 the canary's figures (bench/canary.py: the control law alone in a process one SCHED_FIFO
 level above the loop, the machine's floor for a 200 Hz job). `--variants` runs short soaks
 with the camera off, with the camera on but vision off, and with both on, so the note can
-say where the time goes.
+say where the time goes. `--foxglove` runs two soaks that both write a flight log, the
+second with `--foxglove`'s live view and a WebSocket client subscribed to every channel
+(skyline_tools/foxglove_client.py, in this process), and prints the second's jitter
+against the first's.
 """
 
 from __future__ import annotations
@@ -62,6 +67,8 @@ def soak(
     spin_us: int | None = None,
     rt_io: int | None = None,
     canary: bool = True,
+    log_path: str | None = None,
+    foxglove: bool = False,
 ) -> dict:
     from canary import Canary
 
@@ -94,20 +101,29 @@ def soak(
         seen["vision_errors"] = getattr(app.vision.backend, "errors", 0) if app.vision else 0
         seen["control_source"] = app.status.control_source
 
+    live = client = None
+    if foxglove:
+        live, client = attach_foxglove()
     steal0 = cpu_steal_s()
     # one level above the loop: the priority a control process of its own would get
     can = Canary(rt + 1 if rt else 0) if canary else None
-    res = run_hw(
-        table,
-        cfg,
-        None,
-        minutes * 60.0,
-        kind="hwsim",
-        board_factory=make_hwsim_board,
-        cpu=cpu,
-        rt_priority=rt or None,
-        on_stats=on_stats,
-    )
+    try:
+        res = run_hw(
+            table,
+            cfg,
+            log_path,
+            minutes * 60.0,
+            kind="hwsim",
+            board_factory=make_hwsim_board,
+            cpu=cpu,
+            rt_priority=rt or None,
+            on_stats=on_stats,
+            live=live,
+        )
+    finally:
+        if live is not None:
+            live.close()  # the server closes the viewer's connection: it reports and exits
+        viewer = client.stop() if client is not None else None
     steal = cpu_steal_s() - steal0
     can_res = can.stop() if can is not None else None
     st = res["stats"]
@@ -148,9 +164,50 @@ def soak(
         "control_source": seen.get("control_source"),
         "gc_us": res.get("gc_us"),
         "gc_collected": res.get("gc_collected"),
+        "log": log_path,
+        "foxglove": (
+            None
+            if live is None
+            else {
+                "sent": live.sent,
+                "decimated": live.decimated,
+                "dropped": live.dropped,
+                "errors": live.errors,
+                **viewer,
+            }
+        ),
         "messages": res["messages"][-8:],
         "notes": [m for m in res["messages"] if "SCHED_FIFO" in m or "vision" in m][:4],
     }
+
+
+class _Viewer:
+    """A Foxglove client in a process of its own (as a ground station is: not in the
+    loop's process), subscribed to every advertised channel until the server closes."""
+
+    def __init__(self, url: str) -> None:
+        import subprocess
+
+        cmd = [sys.executable, "-m", "skyline_tools.foxglove_client", url, "--seconds", "0"]
+        self.proc = subprocess.Popen(
+            cmd + ["--json"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+
+    def stop(self) -> dict:
+        try:
+            out, err = self.proc.communicate(timeout=20)
+            d = json.loads(out.strip().splitlines()[-1])
+        except Exception as e:  # the viewer died or said nothing: say so, keep the soak
+            self.proc.kill()
+            return {"received": None, "topics": None, "viewer_error": str(e)}
+        return {"received": sum(d["counts"].values()), "topics": len(d["counts"])}
+
+
+def attach_foxglove():
+    from firmware_app.telemetry.foxglove_live import LiveView
+
+    live = LiveView(port=0)
+    return live, _Viewer(live.url)
 
 
 def report(r: dict) -> None:
@@ -194,6 +251,13 @@ def report(r: dict) -> None:
     print(f"  hypervisor steal during the run: {r['steal_s']:.2f} s (both CPUs)")
     if r.get("canary"):
         print(canary_report(r["canary"]))
+    fx = r.get("foxglove")
+    if fx:
+        print(
+            f"  foxglove live view: {fx['sent']} sent, {fx['decimated']} decimated, "
+            f"{fx['dropped']} dropped (queue full), "
+            f"{fx['errors']} errors; the client received {fx['received']} on {fx['topics']} topics"
+        )
     for m in r.get("notes", []):
         print(f"  note: {m}")
     g = r["rss_growth"]
@@ -228,13 +292,23 @@ def main() -> int:
         action="store_true",
         help="without the canary process (bench/canary.py: the machine's floor)",
     )
+    ap.add_argument(
+        "--foxglove",
+        action="store_true",
+        help="a soak with a flight log, then one with the log, the live view and a client",
+    )
     ap.add_argument("--json", help="write the results here")
     a = ap.parse_args()
     runs = []
-    plan = [(True, True)]
+    plan = [(True, True, False)]
     if a.variants:
-        plan = [(False, False), (True, False), (True, True)]
-    for cam, vis in plan:
+        plan = [(False, False, False), (True, False, False), (True, True, False)]
+    if a.foxglove:
+        plan = [(True, True, False), (True, True, True)]
+    import tempfile
+
+    tmp = tempfile.TemporaryDirectory()
+    for k, (cam, vis, fx) in enumerate(plan):
         r = soak(
             a.minutes,
             cam,
@@ -247,9 +321,19 @@ def main() -> int:
             a.spin_us,
             a.rt_io,
             not a.no_canary,
+            log_path=str(Path(tmp.name) / f"soak{k}.mcap") if a.foxglove else None,
+            foxglove=fx,
         )
         report(r)
         runs.append(r)
+    if a.foxglove:
+        p0, p1 = runs[0]["jitter_us"]["p99"], runs[1]["jitter_us"]["p99"]
+        m0, m1 = runs[0]["jitter_us"]["max"], runs[1]["jitter_us"]["max"]
+        print(
+            f"with the live view and a client / without: tick jitter p99 {p1:.0f} / {p0:.0f} us "
+            f"= {p1 / p0:.2f}x, max {m1:.0f} / {m0:.0f} us = {m1 / m0:.2f}x"
+        )
+    tmp.cleanup()
     if a.json:
         Path(a.json).write_text(json.dumps(runs, indent=1))
     return 0

@@ -21,7 +21,8 @@ from firmware_app.camera_input import CameraInput
 from firmware_app.control.gimbal_controller import MODES, ControllerParams, GimbalController
 from firmware_app.estimation import fusion as fusion_mod
 from firmware_app.events import EventLog, Severity, StatusEvent, log_event
-from firmware_app.flightlog import FlightLogWriter
+from firmware_app.flightlog import LogSink
+from firmware_app.foxglove import LOG, LOG_TOPIC, SCHEMAS, TransformPublisher, log_message
 from firmware_app.health import HealthMonitor, health_change_text
 from firmware_app.imu_path import ImuPath
 from firmware_app.param_table import SRV_PARAMS, SYS_PARAMS, build_param_table, param_groups
@@ -87,7 +88,7 @@ class GimbalApp:
         self,
         board: Board,
         params: ParamTable,
-        log: FlightLogWriter | None = None,
+        log: LogSink | None = None,
         mode: str | None = None,
         setpoint_rad: tuple[float, float] = (0.0, 0.0),
         timer=None,
@@ -110,6 +111,7 @@ class GimbalApp:
         self.procedures = Procedures(self)  # calibration procedures (calibration.py)
         self.stop_requested = False  # the runners end the run at the next tick
         self._last_gyro = (0.0, 0.0, 0.0)
+        self._tf = TransformPublisher()  # /tf for Foxglove's 3D panel (foxglove.py)
         self._param_version = -1
         self._refresh_params()
         mode = mode if mode is not None else MODES[self.params.get("CTL_MODE")]
@@ -148,6 +150,8 @@ class GimbalApp:
             rec = {"t_ns": self._tick_t_ns, "text": text, "severity": severity.name.lower()}
             rec["kind"] = kind
             self.log.write_json("/status/text", "StatusText", rec, self._tick_t_ns)
+            fx = log_message(self._tick_t_ns, severity, text, kind)
+            self.log.write_json(LOG_TOPIC, LOG, fx, self._tick_t_ns, SCHEMAS[LOG])
 
     def note(self, text: str, severity: Severity = Severity.INFO, kind: str = "system") -> None:
         self.emit(kind, severity, text)
@@ -323,6 +327,7 @@ class GimbalApp:
             self._last_gyro, jr, jp, sp[0], sp[1],
         )  # fmt: skip
         st.command = cmd
+        self._tf.maybe(self.log, self._tick_t_ns, est if valid else None, jr, jp)
         if servos is not None:
             servos.write(cmd)
             if self._tick % 20 == 0:

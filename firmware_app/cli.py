@@ -9,6 +9,7 @@ shows the traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -111,6 +112,30 @@ def run_hw_board(a: argparse.Namespace, table, url, key) -> int:
     return run_realtime(a, table, cfg, link_url, key)
 
 
+DEFAULT_FOXGLOVE_PORT = 8765
+
+
+@contextlib.contextmanager
+def live_view(a):
+    """The `--foxglove` server for one run (None without the option): started before the
+    loop, its summary on stderr and the server stopped after it."""
+    if getattr(a, "foxglove", None) is None:
+        yield None
+        return
+    from firmware_app.telemetry.foxglove_live import FoxgloveUnavailable, LiveView
+
+    try:
+        lv = LiveView(a.foxglove, a.foxglove_host)
+    except FoxgloveUnavailable as e:
+        raise CliError(str(e), EXIT_CONFIG) from None
+    print(f"foxglove: live view on {lv.url}", file=sys.stderr)
+    try:
+        yield lv
+    finally:
+        lv.close()
+        print(lv.summary(), file=sys.stderr)
+
+
 def run_realtime(a, table, cfg, url, key, board_factory=None) -> int:
     """The wall-clock loop (hw, or the simulator's hwsim board) and its one-line summary.
     Status events go to stderr as they happen (the journal, under systemd)."""
@@ -121,20 +146,22 @@ def run_realtime(a, table, cfg, url, key, board_factory=None) -> int:
         stderr_logging()
     cfg.set_servo_mapping(table.snapshot("SRV_"))
     log = log_path(a, a.board)
-    res = run_hw(
-        table,
-        cfg,
-        log,
-        a.duration,
-        mavlink=open_mavlink(url),
-        signing_key=key,
-        config_path=a.params,
-        kind=a.board,
-        cpu=a.cpu,
-        rt_priority=a.rt_priority,
-        board_factory=board_factory,
-        procedure=getattr(a, "procedure", None),
-    )
+    with live_view(a) as live:
+        res = run_hw(
+            table,
+            cfg,
+            log,
+            a.duration,
+            mavlink=open_mavlink(url),
+            signing_key=key,
+            config_path=a.params,
+            kind=a.board,
+            cpu=a.cpu,
+            rt_priority=a.rt_priority,
+            board_factory=board_factory,
+            procedure=getattr(a, "procedure", None),
+            live=live,
+        )
     a.procedure_results = res["procedures"]
     st = res["stats"]
     loop = next((t for t in st.tasks if t.name == "control"), None)
@@ -297,6 +324,21 @@ def _add_run_options(r, all_boards, extend_run) -> None:
         help="MAVLink link: udpout:HOST:PORT (default udpout:127.0.0.1:14550, where QGC "
         "listens), udpin:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT, /dev/NAME:BAUD "
         "(or /dev/NAME,BAUD), or none. Sim: off unless given; hw: on by default",
+    )
+    r.add_argument(
+        "--foxglove",
+        nargs="?",
+        const=DEFAULT_FOXGLOVE_PORT,
+        type=int,
+        metavar="PORT",
+        help="a live Foxglove WebSocket view of the log's channels on PORT (default "
+        f"{DEFAULT_FOXGLOVE_PORT}); open ws://HOST:PORT in Foxglove (docs/foxglove.md)",
+    )
+    r.add_argument(
+        "--foxglove-host",
+        default="127.0.0.1",
+        help="address the live view listens on (0.0.0.0: every interface, for a ground "
+        "station on the network; default 127.0.0.1)",
     )
     r.add_argument(
         "--mavlink-key",

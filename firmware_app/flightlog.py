@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import base64
 import dataclasses
+import functools
 import io
 import json
 import os
 import struct
+from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -66,10 +68,108 @@ def _json_type(annotation: str) -> dict[str, Any]:
     return {}
 
 
+@functools.cache
 def record_schema(cls: type) -> dict[str, Any]:
     """JSON Schema of a record dataclass (for Foxglove's message browser)."""
     props = {f.name: _json_type(f.type) for f in dataclasses.fields(cls) if f.name != "image"}
     return {"title": cls.__name__, "type": "object", "properties": props}
+
+
+def frame_payload(frame: Frame, jpeg_quality: int = 80) -> dict[str, Any] | None:
+    """A camera frame as foxglove.CompressedImage (JPEG, base64 in JSON); None when the
+    encoder refuses the image."""
+    import cv2
+
+    img = np.ascontiguousarray(frame.image[..., ::-1])  # RGB → BGR for OpenCV
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+    if not ok:
+        return None
+    return {
+        "timestamp": {"sec": frame.t_ns // 1_000_000_000, "nsec": frame.t_ns % 1_000_000_000},
+        "frame_id": "camera",
+        "data": base64.b64encode(buf.tobytes()).decode("ascii"),
+        "format": "jpeg",
+    }
+
+
+class LogSink:
+    """The write API every log target shares (the MCAP file, the live view): records,
+    JSON payloads, parameter events and frames, each as (topic, schema, payload, time) to
+    `_emit`. `mirror` (a telemetry.foxglove_live.LiveView, or None) gets a copy of each
+    message without blocking. `frame_stamps`: the capture times of the last frames
+    written, so annotations are written for those frames only."""
+
+    mirror = None
+
+    def _emit(self, topic: str, schema_name: str, schema: Any, payload: dict, t_ns: int) -> None:
+        raise NotImplementedError
+
+    def write(self, topic: str, record: Any, log_time_ns: int | None = None) -> None:
+        """Log a record dataclass as JSON on `topic` (log time defaults to record.t_ns)."""
+        cls = type(record)
+        t = int(record.t_ns if log_time_ns is None else log_time_ns)
+        self._emit(topic, cls.__name__, record_schema(cls), to_dict(record), t)
+
+    def write_json(
+        self,
+        topic: str,
+        schema_name: str,
+        payload: dict[str, Any],
+        t_ns: int,
+        schema: dict[str, Any] | None = None,
+    ) -> None:
+        """A payload under `schema_name`; `schema` its JSON Schema (Foxglove's schemas,
+        foxglove.py), by default an untyped object."""
+        body = schema if schema is not None else {"title": schema_name, "type": "object"}
+        self._emit(topic, schema_name, body, payload, int(t_ns))
+
+    def write_param_event(self, ev: ParamEvent) -> None:
+        self.write("/params/events", ev)
+
+    def write_frame(self, topic: str, frame: Frame, jpeg_quality: int = 80) -> None:
+        """A camera frame as foxglove.CompressedImage (JPEG, base64 in JSON)."""
+        payload = frame_payload(frame, jpeg_quality)
+        if payload is None:
+            return
+        self._emit(topic, "foxglove.CompressedImage", _COMPRESSED_IMAGE_SCHEMA, payload, frame.t_ns)
+        self.frame_stamps.append(frame.t_ns)
+
+    @functools.cached_property
+    def frame_stamps(self) -> deque:
+        return deque(maxlen=32)
+
+
+class LiveOnlyLog(LogSink):
+    """`--foxglove` without `--log`: the same messages to the live view only."""
+
+    def __init__(self, mirror) -> None:
+        self.mirror = mirror
+        self.messages = 0
+        self.error: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return True
+
+    def _emit(self, topic: str, schema_name: str, schema: Any, payload: dict, t_ns: int) -> None:
+        self.messages += 1
+        self.mirror.offer(topic, schema_name, schema, payload, t_ns)
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def open_log(path: str | Path | None, metadata: dict[str, str] | None = None, live=None):
+    """The run's log: the MCAP file at `path` (mirrored to `live`, a LiveView, when given),
+    the live view alone when there is no file, or None."""
+    if path:
+        w = FlightLogWriter(path, metadata=metadata)
+        w.mirror = live
+        return w
+    return LiveOnlyLog(live) if live is not None else None
 
 
 class LogFile:
@@ -100,7 +200,7 @@ class LogFile:
         self._f.close()
 
 
-class FlightLogWriter:
+class FlightLogWriter(LogSink):
     """Append-only MCAP writer. Not thread-safe: call it from the loop thread only.
 
     When a write fails (disk full, I/O error) logging stops and `error` says why; the loop
@@ -214,38 +314,13 @@ class FlightLogWriter:
         except OSError as e:  # disk full, I/O error: degrade to no logging, never crash
             self._fail("write", e, log_time_ns)
 
-    def write(self, topic: str, record: Any, log_time_ns: int | None = None) -> None:
-        """Log a record dataclass as JSON on `topic` (log time defaults to record.t_ns)."""
-        cls = type(record)
+    def _emit(self, topic: str, schema_name: str, schema: Any, payload: dict, t_ns: int) -> None:
         ch = self._channels.get(topic)
         if ch is None:
-            ch = self._channel(topic, cls.__name__, lambda: record_schema(cls))
-        t = int(record.t_ns if log_time_ns is None else log_time_ns)
-        self._add(ch, t, to_dict(record))
-
-    def write_json(self, topic: str, schema_name: str, payload: dict[str, Any], t_ns: int) -> None:
-        ch = self._channel(topic, schema_name, {"title": schema_name, "type": "object"})
-        self._add(ch, int(t_ns), payload)
-
-    def write_param_event(self, ev: ParamEvent) -> None:
-        self.write("/params/events", ev)
-
-    def write_frame(self, topic: str, frame: Frame, jpeg_quality: int = 80) -> None:
-        """A camera frame as foxglove.CompressedImage (JPEG, base64 in JSON)."""
-        import cv2
-
-        img = np.ascontiguousarray(frame.image[..., ::-1])  # RGB → BGR for OpenCV
-        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
-        if not ok:
-            return
-        ch = self._channel(topic, "foxglove.CompressedImage", _COMPRESSED_IMAGE_SCHEMA)
-        payload = {
-            "timestamp": {"sec": frame.t_ns // 1_000_000_000, "nsec": frame.t_ns % 1_000_000_000},
-            "frame_id": "camera",
-            "data": base64.b64encode(buf.tobytes()).decode("ascii"),
-            "format": "jpeg",
-        }
-        self._add(ch, frame.t_ns, payload)
+            ch = self._channel(topic, schema_name, schema)
+        self._add(ch, t_ns, payload)
+        if self.mirror is not None:
+            self.mirror.offer(topic, schema_name, schema, payload, t_ns)
 
     def flush(self) -> None:
         if self.ok:
@@ -298,7 +373,14 @@ class LogReadResult:
         return self.total_bytes - self.read_bytes
 
     def topic(self, name: str) -> list[LogMessage]:
-        return [m for m in self.messages if m.topic == name]
+        """The messages of one topic, in file order (grouped once, on the first call)."""
+        by = self.__dict__.get("_by_topic")
+        if by is None or by[0] != len(self.messages):
+            groups: dict[str, list[LogMessage]] = {}
+            for m in self.messages:
+                groups.setdefault(m.topic, []).append(m)
+            by = self.__dict__["_by_topic"] = (len(self.messages), groups)
+        return list(by[1].get(name, ()))
 
     def summary(self) -> str:
         if self.complete:
@@ -327,8 +409,18 @@ def _complete_prefix(buf: bytes) -> tuple[int, bool, str | None]:
     return off, False, "file ends between records" if off < n else "no footer"
 
 
-def read_log(path: str | Path) -> LogReadResult:
-    """Read every complete record; a damaged tail is dropped and reported, not raised."""
+def read_log(path: str | Path, topics=None) -> LogReadResult:
+    """Read every complete record; a damaged tail is dropped and reported, not raised.
+
+    `topics`: keep only the messages of these. A complete file is then read through its
+    summary and chunk index, one chunk at a time (never the whole file; chunks without
+    those topics are not read): what `evaluate` does. A damaged file (no footer, no
+    summary, a bad CRC) falls back to the recovery scan below, which reads it whole."""
+    if topics is not None:
+        res = _read_indexed(Path(path), set(topics))
+        if res is not None:
+            return res
+    keep = None if topics is None else set(topics)
     buf = Path(path).read_bytes()
     res = LogReadResult(total_bytes=len(buf))
     good, complete, problem = _complete_prefix(buf)
@@ -347,6 +439,9 @@ def read_log(path: str | Path) -> LogReadResult:
                 channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ""))
             elif name == "Message":
                 topic, schema = channels.get(rec.channel_id, ("?", "?"))
+                if keep is not None and topic not in keep:
+                    consumed = stream.tell()
+                    continue
                 res.messages.append(
                     LogMessage(topic, schema, rec.log_time, json.loads(rec.data.decode()))
                 )
@@ -364,6 +459,30 @@ def read_log(path: str | Path) -> LogReadResult:
         return res
     res.read_bytes = len(buf) if complete else good
     return res
+
+
+def _read_indexed(path: Path, topics: set[str]) -> LogReadResult | None:
+    """The messages of `topics` through the MCAP summary and chunk index; None when the
+    file has no usable index (damaged, truncated) or anything in it fails a check."""
+    from mcap.reader import make_reader
+
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            r = make_reader(f, validate_crcs=True)
+            summary = r.get_summary()
+            if summary is None or not summary.chunk_indexes:
+                return None
+            res = LogReadResult(total_bytes=size, read_bytes=size, complete=True)
+            for m in r.iter_metadata():
+                res.metadata[m.name] = dict(m.metadata)
+            msgs = r.iter_messages(topics=sorted(topics), log_time_order=False)
+            for schema, ch, msg in msgs:
+                name = schema.name if schema is not None else ""
+                res.messages.append(LogMessage(ch.topic, name, msg.log_time, json.loads(msg.data)))
+            return res
+    except Exception:  # a bad CRC, a torn chunk, bad JSON: the recovery scan decides
+        return None
 
 
 def iter_records(result: LogReadResult, topic: str) -> Iterator[dict[str, Any]]:

@@ -14,7 +14,7 @@ from firmware_app.app import GimbalApp
 from firmware_app.board import BoardConfig, make_board
 from firmware_app.calibration import start_procedure
 from firmware_app.clock import perf_ns, thread_cpu_ns
-from firmware_app.flightlog import FlightLogWriter
+from firmware_app.flightlog import FlightLogWriter, open_log
 from firmware_app.params import ParamTable
 from firmware_app.scheduler import BASE_RATE_HZ, TICK_NS
 from firmware_app.sdnotify import SystemdNotifier
@@ -96,6 +96,7 @@ def run_hw(
     board_factory=None,
     notifier: SystemdNotifier | None = None,
     procedure: str | None = None,
+    live=None,
 ) -> dict:
     """Real-time loop on MonotonicClock (`kind` hw, or hwsim: the same loop on emulated
     devices in wall-clock time). SIGTERM/SIGINT end it cleanly: the log is finalised and
@@ -105,13 +106,14 @@ def run_hw(
     default `make_board(kind, cfg)`. Under systemd (`Type=notify`) the loop says READY
     once the board and the app are up and pings the watchdog from the tick (sdnotify.py);
     `notifier` replaces the one read from the environment. `procedure`: a calibration to
-    run from the start ("level", calibration.py); the run ends with it."""
+    run from the start ("level", calibration.py); the run ends with it. `live`: a
+    telemetry.foxglove_live.LiveView that gets every logged message (`--foxglove`)."""
     notifier = notifier if notifier is not None else SystemdNotifier()
     board = board_factory(cfg) if board_factory is not None else make_board(kind, cfg)
     meta = {"board": kind}
     if getattr(cfg, "scenario_path", None):
         meta["scenario"] = cfg.scenario_path
-    log = FlightLogWriter(log_path, metadata=meta) if log_path else None
+    log = open_log(log_path, meta, live)
     app = GimbalApp(board, params, log, timer=perf_ns)
     app.scheduler.cpu_timer = thread_cpu_ns
     app.config_path = config_path

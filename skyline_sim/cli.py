@@ -16,7 +16,14 @@ import os
 import sys
 from pathlib import Path
 
-from firmware_app.cli import EXIT_CONFIG, CliError, build_parser, open_mavlink, run_realtime
+from firmware_app.cli import (
+    EXIT_CONFIG,
+    CliError,
+    build_parser,
+    live_view,
+    open_mavlink,
+    run_realtime,
+)
 from firmware_app.cli import main as firmware_main
 from skyline_sim.headless import headless_gl
 
@@ -51,7 +58,7 @@ def run_sim_board(a: argparse.Namespace, table, url, key) -> int:
             sys.stderr.write(f"\r{sc.name}: {100 * i / max(n, 1):5.1f} %")
 
     # SIGTERM and Ctrl-C end the run cleanly: log finalised, torque off, exit 0.
-    with stop_on_signals() as stop:
+    with stop_on_signals() as stop, live_view(a) as live:
         summ = run_scenario(
             sc,
             table,
@@ -69,6 +76,7 @@ def run_sim_board(a: argparse.Namespace, table, url, key) -> int:
             should_stop=lambda: stop["flag"],
             oracle_masks=a.oracle_masks,
             procedure=getattr(a, "procedure", None),
+            live=live,
         )
     a.procedure_results = summ.procedures
     if stop["flag"]:

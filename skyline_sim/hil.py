@@ -115,6 +115,7 @@ def run_scenario(
     should_stop=None,
     oracle_masks: bool = False,
     procedure: str | None = None,
+    live=None,
 ) -> RunSummary:
     """Run one scenario in lockstep and write its flight log. Deterministic given
     (scenario, seed, params) and no MAVLink peer: only the /loop/stats channel holds
@@ -126,13 +127,14 @@ def run_scenario(
     `on_tick(tick, app, world)` runs after each tick (tests drive peers with it);
     `should_stop()` true ends the run early, cleanly (the CLI wires SIGTERM to it).
     `procedure`: a calibration to run from the start ("level", "imu"); the run ends with
-    it."""
+    it. `live`: a telemetry.foxglove_live.LiveView that gets every logged message
+    (`--foxglove`), with or without a log file."""
     from dataclasses import replace
 
     from firmware_app.app import GimbalApp, build_param_table
     from firmware_app.calibration import start_procedure
     from firmware_app.clock import perf_ns
-    from firmware_app.flightlog import FlightLogWriter
+    from firmware_app.flightlog import open_log
     from skyline_sim.boards import SimBoardConfig, make_sim_board
 
     if seed is not None:
@@ -171,7 +173,7 @@ def run_scenario(
     if scenario.realism.calibrated and world.camera is not None:
         board.camera_calibration = world.camera.lens  # None: the lens is the pinhole
     faults = FaultInjector(world, scenario.faults)
-    log = None
+    log = open_log(None, None, live)  # the live view alone, or None
     if log_path is not None:
         meta = {
             "scenario": scenario.name,
@@ -181,7 +183,7 @@ def run_scenario(
             "board": "sim",
             "mode": scenario.control.mode,
         }
-        log = FlightLogWriter(log_path, metadata=meta)
+        log = open_log(log_path, meta, live)
         for name, value in table.values().items():
             log.write_json("/params/initial", "Param", {"name": name, "value": value}, 0)
     sp = (math.radians(scenario.control.roll_deg), math.radians(scenario.control.pitch_deg))

@@ -25,6 +25,12 @@ from firmware_app.estimation import segmenter as seg_mod
 from firmware_app.estimation import skyline as sky_mod
 from firmware_app.estimation.cam_imu import CameraImuEstimator
 from firmware_app.events import Emit, Severity
+from firmware_app.foxglove import (
+    ANNOTATIONS_TOPIC,
+    IMAGE_ANNOTATIONS,
+    SCHEMAS,
+    image_annotations,
+)
 from firmware_app.records import AttitudeEstimate
 
 
@@ -237,6 +243,8 @@ class VisionFrontEnd:
                 },
                 now_ns,
             )
+            if res.t_ns in log.frame_stamps and res.camera is not None:
+                self._annotate(res, fusion, log, now_ns)
             for ob in cues:
                 if ob.valid:
                     est = AttitudeEstimate(
@@ -246,6 +254,19 @@ class VisionFrontEnd:
         if self.cam_imu is not None:
             self._update_cam_imu(fusion, now_ns, log)
         return fused_any
+
+    @staticmethod
+    def _annotate(res, fusion, log, now_ns: int) -> None:
+        """foxglove.ImageAnnotations for a frame that was logged (foxglove.py): its
+        boundary and line, and the horizon of the fused attitude (at release: about a
+        frame after the capture)."""
+        fy, cx, cy, width = res.camera
+        fused = fusion.estimate()
+        att = (fused.roll_rad, fused.pitch_rad) if fused.valid else None
+        ann = image_annotations(res.t_ns, width, res.fit, (fy, cx, cy), att)
+        log.write_json(
+            ANNOTATIONS_TOPIC, IMAGE_ANNOTATIONS, ann, now_ns, SCHEMAS[IMAGE_ANNOTATIONS]
+        )
 
     def _update_cam_imu(self, fusion, now_ns: int, log) -> None:
         """The online camera-IMU estimate (cam_imu.py): said once it converges, logged on

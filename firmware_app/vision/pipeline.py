@@ -70,6 +70,7 @@ class VisionResult:
     ground: SkyObservation | None = None
     mask: np.ndarray | None = None  # the sky probability map (kept for the overlay video)
     flow: FlowResult | None = None  # at the end of a flow keyframe interval
+    camera: tuple[float, float, float, int] | None = None  # (f_y, c_x, c_y, width) in px
 
 
 class VisionPipeline:
@@ -154,6 +155,7 @@ class VisionPipeline:
             ground=gnd,
             mask=mask.prob if self.keep_mask else None,
             flow=flow,
+            camera=(trk.cam.fy, trk.cam.cx, trk.cam.cy, trk.cam.width),
         )
 
 
