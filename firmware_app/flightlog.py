@@ -367,6 +367,7 @@ class LogReadResult:
     read_bytes: int = 0  # bytes up to the end of the last complete record
     complete: bool = False  # footer and closing magic present
     problem: str | None = None
+    count: int = 0  # messages read (kept in `messages`, or handed to `on_message`)
 
     @property
     def dropped_bytes(self) -> int:
@@ -384,9 +385,9 @@ class LogReadResult:
 
     def summary(self) -> str:
         if self.complete:
-            return f"{len(self.messages)} messages, complete"
+            return f"{self.count} messages, complete"
         return (
-            f"{len(self.messages)} messages recovered; dropped {self.dropped_bytes} of "
+            f"{self.count} messages recovered; dropped {self.dropped_bytes} of "
             f"{self.total_bytes} bytes at the tail ({self.problem or 'truncated'})"
         )
 
@@ -409,20 +410,26 @@ def _complete_prefix(buf: bytes) -> tuple[int, bool, str | None]:
     return off, False, "file ends between records" if off < n else "no footer"
 
 
-def read_log(path: str | Path, topics=None) -> LogReadResult:
+def read_log(path: str | Path, topics=None, on_message=None) -> LogReadResult:
     """Read every complete record; a damaged tail is dropped and reported, not raised.
 
     `topics`: keep only the messages of these. A complete file is then read through its
     summary and chunk index, one chunk at a time (never the whole file; chunks without
-    those topics are not read): what `evaluate` does. A damaged file (no footer, no
-    summary, a bad CRC) falls back to the recovery scan below, which reads it whole."""
+    those topics are not read), in log-time order: what `evaluate` does. A damaged file
+    (no footer, no summary, a bad CRC) falls back to the recovery scan below, which reads
+    it whole, in file order.
+    `on_message(LogMessage)`: each message goes there instead of into `messages` (a
+    reader that keeps columns, not dicts: evaluate on an hour-long log). If the index
+    fails a check part-way, `on_message(None)` says to forget what it got: the recovery
+    scan then delivers the file from its start."""
     if topics is not None:
-        res = _read_indexed(Path(path), set(topics))
+        res = _read_indexed(Path(path), set(topics), on_message)
         if res is not None:
             return res
     keep = None if topics is None else set(topics)
     buf = Path(path).read_bytes()
     res = LogReadResult(total_bytes=len(buf))
+    add = res.messages.append if on_message is None else on_message
     good, complete, problem = _complete_prefix(buf)
     res.complete, res.problem = complete, problem
     # Feed the complete records only; then the stream reader cannot hit a torn chunk.
@@ -442,9 +449,8 @@ def read_log(path: str | Path, topics=None) -> LogReadResult:
                 if keep is not None and topic not in keep:
                     consumed = stream.tell()
                     continue
-                res.messages.append(
-                    LogMessage(topic, schema, rec.log_time, json.loads(rec.data.decode()))
-                )
+                add(LogMessage(topic, schema, rec.log_time, json.loads(rec.data.decode())))
+                res.count += 1
             elif name == "Metadata":
                 res.metadata[rec.name] = dict(rec.metadata)
             elif name == "Footer":
@@ -461,7 +467,7 @@ def read_log(path: str | Path, topics=None) -> LogReadResult:
     return res
 
 
-def _read_indexed(path: Path, topics: set[str]) -> LogReadResult | None:
+def _read_indexed(path: Path, topics: set[str], on_message=None) -> LogReadResult | None:
     """The messages of `topics` through the MCAP summary and chunk index; None when the
     file has no usable index (damaged, truncated) or anything in it fails a check."""
     from mcap.reader import make_reader
@@ -474,14 +480,20 @@ def _read_indexed(path: Path, topics: set[str]) -> LogReadResult | None:
             if summary is None or not summary.chunk_indexes:
                 return None
             res = LogReadResult(total_bytes=size, read_bytes=size, complete=True)
+            add = res.messages.append if on_message is None else on_message
             for m in r.iter_metadata():
                 res.metadata[m.name] = dict(m.metadata)
-            msgs = r.iter_messages(topics=sorted(topics), log_time_order=False)
+            # in log-time order: the reader then holds about one chunk at a time (in file
+            # order it reads every chunk before it yields the first message)
+            msgs = r.iter_messages(topics=sorted(topics), log_time_order=True)
             for schema, ch, msg in msgs:
                 name = schema.name if schema is not None else ""
-                res.messages.append(LogMessage(ch.topic, name, msg.log_time, json.loads(msg.data)))
+                add(LogMessage(ch.topic, name, msg.log_time, json.loads(msg.data)))
+                res.count += 1
             return res
     except Exception:  # a bad CRC, a torn chunk, bad JSON: the recovery scan decides
+        if on_message is not None:
+            on_message(None)
         return None
 
 

@@ -4,12 +4,17 @@ Per cue and axis: RMSE of the estimated camera roll/pitch against the true camer
 in the world frame (rad), with the thesis's failure rule (frame error above 0.3 rad for
 more than half of the run). Stabilisation: RMS of the true camera attitude against its
 setpoint. Truth is interpolated at each estimate's capture time.
+
+The log is read through its index, topic by topic, into columns of floats (`LogColumns`),
+never as one dict per message: an hour-long log (2.9 M messages) is scored in a few
+hundred MB (bench/evaluate_memory.py). A damaged log is read by the recovery scan.
 """
 
 from __future__ import annotations
 
 import json
 import math
+from array import array
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +24,86 @@ from firmware_app.flightlog import LogReadResult, read_log
 
 CUES = ("imu", "imu_vel", "skyline", "ground", "fusion")
 FAIL_RAD = 0.3  # thesis, Table "Average RMSE": frame error > 0.3 rad over half the run
+TRUTH_KEYS = (
+    "t_ns",
+    "cam_roll_rad",
+    "cam_pitch_rad",
+    "base_roll_rad",
+    "base_pitch_rad",
+    "joint_roll_rad",
+    "joint_pitch_rad",
+)
+EST_KEYS = ("t_ns", "roll_rad", "pitch_rad", "valid")
+LOOP_KEYS = (
+    "t_ns",
+    "setpoint_roll_rad",
+    "setpoint_pitch_rad",
+    "command.roll_rad",
+    "command.pitch_rad",
+    "servo.roll_rad",
+    "servo.pitch_rad",
+    "health",
+)
+# what the report and the plot read (flightlog.read_log, through the log's index)
+COLUMNS = {
+    "/sim/truth": TRUTH_KEYS,
+    "/loop": LOOP_KEYS,
+    **{f"/estimate/{c}": EST_KEYS for c in CUES},
+}
+LAST = ("/loop/stats",)  # only the last message is kept
+TOPICS = (*COLUMNS, *LAST)
+
+
+def _num(d: dict, key: str) -> float:
+    """A field as a float (`a.b`: nested); missing or null → NaN, a bool → 0/1."""
+    v: Any = d
+    for k in key.split("."):
+        v = v.get(k) if isinstance(v, dict) else None
+        if v is None:
+            return math.nan
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+class LogColumns:
+    """The report's fields of a log as float columns, read message by message."""
+
+    def __init__(self, path: str | Path, columns=COLUMNS, last=LAST) -> None:
+        self._spec = dict(columns)
+        self._last_topics = set(last)
+        self._reset()
+        self.result: LogReadResult = read_log(path, (*self._spec, *last), self._add)
+
+    def _reset(self) -> None:
+        self._cols = {t: {k: array("d") for k in keys} for t, keys in self._spec.items()}
+        self.last: dict[str, dict] = {}
+
+    def _add(self, m) -> None:
+        if m is None:  # the index failed part-way: the recovery scan starts again
+            self._reset()
+            return
+        if m.topic in self._last_topics:
+            self.last[m.topic] = m.data
+            return
+        for k, col in self._cols[m.topic].items():
+            col.append(_num(m.data, k))
+
+    def get(self, topic: str) -> dict[str, np.ndarray]:
+        return {k: np.frombuffer(c, dtype=float) for k, c in self._cols.get(topic, {}).items()}
+
+    def count(self, topic: str) -> int:
+        c = self._cols.get(topic)
+        return len(next(iter(c.values()))) if c else int(topic in self.last)
+
+
+def _columns(src, topic: str) -> dict[str, np.ndarray]:
+    """`topic`'s columns from LogColumns, or from a LogReadResult read whole."""
+    if isinstance(src, LogColumns):
+        return src.get(topic)
+    msgs = src.topic(topic)
+    return {k: np.array([_num(m.data, k) for m in msgs], float) for k in COLUMNS[topic]}
 
 
 class EvaluateError(RuntimeError):
@@ -29,43 +114,39 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def _truth(res: LogReadResult) -> dict[str, np.ndarray]:
-    tr = res.topic("/sim/truth")
-    if not tr:
+def _truth(src) -> dict[str, np.ndarray]:
+    tr = _columns(src, "/sim/truth")
+    if not len(tr["t_ns"]):
         raise EvaluateError("the log has no /sim/truth channel (only sim runs can be scored)")
-    keys = (
-        "t_ns",
-        "cam_roll_rad",
-        "cam_pitch_rad",
-        "base_roll_rad",
-        "base_pitch_rad",
-        "joint_roll_rad",
-        "joint_pitch_rad",
-    )
-    return {k: np.array([m.data[k] for m in tr], dtype=float) for k in keys}
+    return tr
 
 
-def cue_errors(res: LogReadResult, cue: str, truth: dict[str, np.ndarray]):
-    msgs = [m.data for m in res.topic(f"/estimate/{cue}") if m.data.get("valid", True)]
-    if not msgs:
+def cue_errors(src, cue: str, truth: dict[str, np.ndarray]):
+    """(t, roll error, pitch error) of the cue's valid estimates within the truth's span;
+    `src` is LogColumns or a LogReadResult."""
+    c = _columns(src, f"/estimate/{cue}")
+    ok = ~(c["valid"] == 0.0)  # a missing `valid` counts as valid
+    if not ok.any():
         return None
-    t = np.array([m["t_ns"] for m in msgs], dtype=float)
+    t = c["t_ns"][ok]
     keep = (t >= truth["t_ns"][0]) & (t <= truth["t_ns"][-1])
     t = t[keep]
-    est_r = np.array([m["roll_rad"] for m in msgs])[keep]
-    est_p = np.array([m["pitch_rad"] for m in msgs])[keep]
+    est_r = c["roll_rad"][ok][keep]
+    est_p = c["pitch_rad"][ok][keep]
     tr_r = np.interp(t, truth["t_ns"], np.unwrap(truth["cam_roll_rad"]))
     tr_p = np.interp(t, truth["t_ns"], truth["cam_pitch_rad"])
     return t, _wrap(est_r - tr_r), _wrap(est_p - tr_p)
 
 
 def evaluate_log(path: str | Path) -> dict[str, Any]:
-    res = read_log(path)
-    if not res.messages:
+    cols = LogColumns(path)
+    res = cols.result
+    if not res.count:
         raise EvaluateError(f"{path}: no readable messages ({res.summary()})")
-    truth = _truth(res)
+    truth = _truth(cols)
     meta = res.metadata.get("run", {})
-    loops = res.topic("/loop")
+    loops = cols.get("/loop")
+    n_loops = len(loops["t_ns"])
     duration = (truth["t_ns"][-1] - truth["t_ns"][0]) * 1e-9
     out: dict[str, Any] = {
         "scenario": meta.get("scenario", Path(path).stem),
@@ -74,9 +155,8 @@ def evaluate_log(path: str | Path) -> dict[str, Any]:
         "stabilization": {},
         "loop": {},
     }
-    n_truth = len(truth["t_ns"])
     for cue in CUES:
-        e = cue_errors(res, cue, truth)
+        e = cue_errors(cols, cue, truth)
         if e is None:
             out["estimation"][cue] = None
             continue
@@ -94,9 +174,9 @@ def evaluate_log(path: str | Path) -> dict[str, Any]:
             "failed": bool(frames_bad > 0.5 * max(len(t), 1)),
             "samples": len(t),
         }
-    sp_r = np.array([m.data["setpoint_roll_rad"] for m in loops]) if loops else np.zeros(1)
-    sp_p = np.array([m.data["setpoint_pitch_rad"] for m in loops]) if loops else np.zeros(1)
-    lt = np.array([m.data["t_ns"] for m in loops], dtype=float) if loops else truth["t_ns"][:1]
+    sp_r = loops["setpoint_roll_rad"] if n_loops else np.zeros(1)
+    sp_p = loops["setpoint_pitch_rad"] if n_loops else np.zeros(1)
+    lt = loops["t_ns"] if n_loops else truth["t_ns"][:1]
     spr = np.interp(truth["t_ns"], lt, sp_r)
     spp = np.interp(truth["t_ns"], lt, sp_p)
     settle = truth["t_ns"] >= truth["t_ns"][0] + 1e9  # skip the first second (start-up)
@@ -105,10 +185,10 @@ def evaluate_log(path: str | Path) -> dict[str, Any]:
     sr = float(np.sqrt(np.mean(_wrap(truth["cam_roll_rad"] - spr)[settle] ** 2)))
     sp = float(np.sqrt(np.mean((truth["cam_pitch_rad"] - spp)[settle] ** 2)))
     out["stabilization"] = {"roll_rms_rad": sr, "pitch_rms_rad": sp, "max_rms_rad": max(sr, sp)}
-    stats = res.topic("/loop/stats")
+    stats = cols.last.get("/loop/stats")
     out["loop"] = {
-        "ticks": int(stats[-1].data["ticks"]) if stats else len(loops),
-        "overruns": int(stats[-1].data["overruns"]) if stats else 0,
+        "ticks": int(stats["ticks"]) if stats else n_loops,
+        "overruns": int(stats["overruns"]) if stats else 0,
     }
     if stats:
         out["loop"]["tasks"] = {
@@ -118,11 +198,10 @@ def evaluate_log(path: str | Path) -> dict[str, Any]:
                 "run_us_median": round(t["run_us_median"], 1),
                 "run_us_max": round(t["run_us_max"], 1),
             }
-            for t in stats[-1].data["tasks"]
+            for t in stats["tasks"]
         }
     if not res.complete:
         out["log_problem"] = res.summary()
-    _ = n_truth
     return out
 
 
@@ -141,14 +220,15 @@ def plot_log(path: str | Path, out_png: str | Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    res = read_log(path)
-    truth = _truth(res) if res.topic("/sim/truth") else None
-    loops = [m.data for m in res.topic("/loop")]
-    if truth is None and not loops:
+    cols = LogColumns(path)
+    res = cols.result
+    truth = _truth(cols) if cols.count("/sim/truth") else None
+    lp = cols.get("/loop")
+    if truth is None and not len(lp["t_ns"]):
         raise EvaluateError(f"{path}: neither /sim/truth nor /loop: nothing to plot")
-    t0 = truth["t_ns"][0] if truth is not None else loops[0]["t_ns"]
+    t0 = truth["t_ns"][0] if truth is not None else lp["t_ns"][0]
     ts = (truth["t_ns"] - t0) * 1e-9 if truth is not None else None
-    tl = (np.array([m["t_ns"] for m in loops], float) - t0) * 1e-9
+    tl = (lp["t_ns"] - t0) * 1e-9
     fig, axes = plt.subplots(4, 1, figsize=(11, 10), sharex=True,
                              gridspec_kw={"height_ratios": [3, 3, 3, 1]})  # fmt: skip
     for ax, key in ((axes[0], "roll"), (axes[1], "pitch")):
@@ -162,30 +242,26 @@ def plot_log(path: str | Path, out_png: str | Path) -> None:
             ("ground", "tab:brown"),
             ("fusion", "tab:red"),
         ):
-            msgs = res.topic(f"/estimate/{cue}")
-            if msgs:
-                t = (np.array([m.data["t_ns"] for m in msgs]) - t0) * 1e-9
-                ax.plot(t, np.degrees([m.data[f"{key}_rad"] for m in msgs]), color=color,
+            c = cols.get(f"/estimate/{cue}")
+            if len(c["t_ns"]):
+                ax.plot((c["t_ns"] - t0) * 1e-9, np.degrees(c[f"{key}_rad"]), color=color,
                         lw=0.8, label=f"estimate: {cue}")  # fmt: skip
-        if loops:
-            sp = [m.get(f"setpoint_{key}_rad") for m in loops]
-            sp = np.array([np.nan if v is None else v for v in sp], float)
+        if len(tl):
+            sp = lp[f"setpoint_{key}_rad"]
             ax.plot(tl, np.degrees(sp), ":", color="tab:purple", lw=1, label="setpoint")
         ax.set_ylabel(f"{key} (deg)")
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=7, ncol=3)
-    cmd = [(t, m["command"]) for t, m in zip(tl, loops) if m.get("command")]
-    if cmd:
-        t = np.array([c[0] for c in cmd])
+    for what, style, label in (
+        ("command", "-", "servo command"),
+        ("servo", "--", "servo position"),
+    ):
         for key in ("roll", "pitch"):
-            axes[2].plot(t, np.degrees([c[1][f"{key}_rad"] for c in cmd]), lw=0.9,
-                         label=f"{key} servo command")  # fmt: skip
-    srv = [(t, m["servo"]) for t, m in zip(tl, loops) if m.get("servo")]
-    if srv:
-        t = np.array([c[0] for c in srv])
-        for key in ("roll", "pitch"):
-            axes[2].plot(t, np.degrees([c[1][f"{key}_rad"] for c in srv]), "--", lw=0.8,
-                         label=f"{key} servo position")  # fmt: skip
+            v = lp[f"{what}.{key}_rad"]
+            have = np.isfinite(v)
+            if have.any():
+                axes[2].plot(tl[have], np.degrees(v[have]), style, lw=0.9 if what == "command"
+                             else 0.8, label=f"{key} {label}")  # fmt: skip
     if truth is not None:
         for key in ("roll", "pitch"):
             axes[2].plot(ts, np.degrees(truth[f"joint_{key}_rad"]), ":", lw=0.8,
@@ -193,8 +269,8 @@ def plot_log(path: str | Path, out_png: str | Path) -> None:
     axes[2].set_ylabel("servo (deg)")
     axes[2].grid(alpha=0.3)
     axes[2].legend(loc="upper right", fontsize=7, ncol=3)
-    if loops:
-        axes[3].step(tl, [int(m.get("health") or 0) for m in loops], where="post", lw=0.9)
+    if len(tl):
+        axes[3].step(tl, np.nan_to_num(lp["health"]).astype(int), where="post", lw=0.9)
     axes[3].set_ylabel("health flags")
     axes[3].set_xlabel("time (s)")
     axes[3].grid(alpha=0.3)
