@@ -13,6 +13,9 @@ Cases (ground truth from bun.conf and gt.log, ../shared/data/registration):
 - two unrelated clouds of one size (bun000 against the redkitchen fragment scaled to the
   bunny's extent): every method must say `converged: false`.
 
+`check-only` is surfel+icp's search and verdict with no model (the 60 group rotations in
+a fixed order): what surfel+icp does better than it is what the model adds.
+
 Prints one row per case and method (RE, TE, success, converged, fitness, RMSE in voxels,
 time) and the score, ours against Open3D's. `--json FILE` writes the rows.
 """
@@ -107,7 +110,7 @@ def cases() -> list[dict]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json")
-    ap.add_argument("--methods", default="icp,surfel,surfel+icp,open3d")
+    ap.add_argument("--methods", default="icp,surfel,surfel+icp,check-only,open3d")
     a = ap.parse_args(argv)
     methods = a.methods.split(",")
     try:
@@ -169,6 +172,10 @@ def main(argv=None) -> int:
             f"{m:11s} {sum(r['success'] for r in mine)}/{len(mine)} cases; "
             f"wrong poses reported converged: {wrong_but_converged}; median time {t:.2f} s"
         )
+    if "check-only" in methods and "surfel+icp" in methods:
+        t_c = np.median([r["time_s"] for r in rows if r["method"] == "check-only" and r["counted"]])
+        t_s = np.median([r["time_s"] for r in rows if r["method"] == "surfel+icp" and r["counted"]])
+        print(f"surfel+icp / check-only median time: {t_s / t_c:.2f}x")
     if "open3d" in methods and "surfel+icp" in methods:
         t_o = np.median([r["time_s"] for r in rows if r["method"] == "open3d" and r["counted"]])
         t_s = np.median([r["time_s"] for r in rows if r["method"] == "surfel+icp" and r["counted"]])

@@ -56,6 +56,8 @@ from pathlib import Path
 
 import numpy as np
 
+from offline_geometry.common.device import DeviceError, cpu_only
+
 EXIT_INPUT = 2
 CLOUD_SUFFIXES = (".ply", ".pcd", ".npy")
 
@@ -106,7 +108,7 @@ def cmd_register(a: argparse.Namespace) -> int:
         if learned:
             from offline_geometry.registration.register import SHIPPED, LearnedRegistration
 
-            reg = LearnedRegistration(a.weights or SHIPPED)
+            reg = LearnedRegistration(a.weights or SHIPPED, a.device)
         ext_s, ext_t = extent(src), extent(tgt)
         if not min(ext_s, ext_t) > 0:
             raise GeometryInputError("a cloud has no extent (its points coincide)")
@@ -161,10 +163,13 @@ def cmd_focal_depth(a: argparse.Namespace) -> int:
     try:
         model = None
         if a.method == "former" and a.weights:
+            from offline_geometry.common.training import pick_device
             from offline_geometry.focal_depth.config import load_model
 
-            model = load_model(a.weights)
-        r = stack_depth(a.stack_dir, a.focus_distances, a.method, model, a.work_px, a.align)
+            model = load_model(a.weights).to(pick_device(a.device))
+        r = stack_depth(
+            a.stack_dir, a.focus_distances, a.method, model, a.work_px, a.align, a.device
+        )
         stack, depth = r["stack"], r["depth"]
         paths = write_depth(a.out, depth)
         if a.aif:
@@ -206,6 +211,8 @@ def cmd_reconstruct(a: argparse.Namespace) -> int:
 
     t0 = perf_ns()
     try:
+        if a.method != "tsdf":
+            cpu_only(a.device, "the SDF fit")
         mesh_format(a.out)
         from offline_geometry.pipeline import PipelineConfig, list_frames, read_frames
 
@@ -238,7 +245,7 @@ def cmd_reconstruct(a: argparse.Namespace) -> int:
                 sdf_loss_overrides(a.sdf_loss),
             )
         path = write_mesh(mesh, a.out)
-    except (GeometryInputError, ReconstructionError, OSError) as e:
+    except (GeometryInputError, ReconstructionError, OSError, DeviceError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_INPUT
     out = {
@@ -261,9 +268,10 @@ def cmd_reconstruct_points(a: argparse.Namespace) -> int:
 
     cfg = PointsSDFConfig(iters=a.iters, resolution=a.resolution, seed=a.seed)
     try:
+        cpu_only(a.device, "the SDF fit")
         mesh_format(a.out)
         out = reconstruct_points(a.points, a.out, cfg, progress=not a.json)
-    except (GeometryInputError, ReconstructionError, OSError) as e:
+    except (GeometryInputError, ReconstructionError, OSError, DeviceError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_INPUT
     out.pop("config")
@@ -301,6 +309,7 @@ def cmd_pipeline(a: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from offline_geometry.common.device import add_device_argument
     from offline_geometry.reconstruction.sdf_frames import add_sdf_loss_argument
     from skyline_common.version import add_version_argument
 
@@ -319,6 +328,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--weights", help="surfel model weights (default: the shipped ones)")
     r.add_argument("--hypotheses", type=int, help="surfel+icp: group hypotheses checked (8)")
     r.add_argument("--json", action="store_true", help="one JSON line")
+    add_device_argument(r)
     r.set_defaults(func=cmd_register)
     f = sub.add_parser("focal-depth", help="depth from a focal stack")
     f.add_argument("stack_dir")
@@ -330,6 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--weights", help="FocDepthFormer weights (default: the shipped ones)")
     f.add_argument("--work-px", type=int, default=256, help="working size, long side")
     f.add_argument("--json", action="store_true", help="one JSON line")
+    add_device_argument(f)
     f.set_defaults(func=cmd_focal_depth)
     rc = sub.add_parser("reconstruct", help="a mesh from posed RGB-D frames")
     rc.add_argument("views_dir")
@@ -341,6 +352,7 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--scale", type=int, default=1, help="SDF fits the frames at 1/SCALE")
     add_sdf_loss_argument(rc)
     rc.add_argument("--json", action="store_true", help="one JSON line")
+    add_device_argument(rc)
     rc.set_defaults(func=cmd_reconstruct)
     rp = sub.add_parser("reconstruct-points", help="a mesh from an oriented point cloud")
     rp.add_argument("points", help="PLY/PCD/NPY cloud, or a Stanford .conf of range scans")
@@ -349,6 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--resolution", type=int, default=128, help="marching-cubes cells")
     rp.add_argument("--seed", type=int, default=0)
     rp.add_argument("--json", action="store_true", help="one JSON line")
+    add_device_argument(rp)
     rp.set_defaults(func=cmd_reconstruct_points)
     pl = sub.add_parser("pipeline", help="RGB-D frames → poses → fused mesh, trajectory, report")
     pl.add_argument(

@@ -1,5 +1,6 @@
-"""What the offline_geometry training loops share: the device choice and resumable
-checkpoints (model, optimiser, step, loss history, numpy and torch RNG states, config)."""
+"""What the offline_geometry training loops share: the device choice (`--device`, also
+for inference and the SDF fits) and resumable checkpoints (model, optimiser, step, loss
+history, numpy and torch RNG states, config)."""
 
 from __future__ import annotations
 
@@ -8,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-
-def pick_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+from offline_geometry.common.device import (  # noqa: F401 (pick_device re-exported)
+    DeviceError,
+    add_device_argument,
+    pick_device,
+)
 
 
 def save_checkpoint(
@@ -61,9 +62,13 @@ def training_main(argv, prog: str, load_config, train) -> int:
     ap.add_argument("--minutes", type=float)
     ap.add_argument("--steps", type=int)
     ap.add_argument("--no-resume", action="store_true")
+    add_device_argument(ap)
     a = ap.parse_args(argv)
     try:
         cfg = load_config(a.config)
+        if a.device != "auto" or not getattr(cfg, "device", ""):
+            cfg.device = a.device
+        pick_device(cfg.device)  # refused here, before any data is loaded
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -135,10 +135,11 @@ def predict_former(model, stack, focus, work_px: int = 192, threads: int = 0) ->
     small = _resize_stack(stack, hw) if (h, w) != hw else stack
     if threads:
         torch.set_num_threads(threads)
-    x = torch.from_numpy(np.ascontiguousarray(small)).permute(0, 3, 1, 2)[None]
-    f = torch.from_numpy(focus.astype(np.float32))[None]
+    dev = next(model.parameters()).device  # the model's device (--device)
+    x = torch.from_numpy(np.ascontiguousarray(small)).permute(0, 3, 1, 2)[None].to(dev)
+    f = torch.from_numpy(focus.astype(np.float32))[None].to(dev)
     with torch.no_grad():
-        d = model(x, f)[0, 0].numpy()
+        d = model(x, f)[0, 0].cpu().numpy()
     if (h, w) != hw:
         d = cv2.resize(d, (w, h), interpolation=cv2.INTER_LINEAR)
     return d.astype(np.float32)
@@ -219,6 +220,7 @@ def stack_depth(
     model=None,
     work_px: int = 256,
     align: bool = False,
+    device: str = "cpu",
 ) -> dict:
     """Depth from the focal stack in `stack_dir` (image files in focus order) with the focus
     distances of `focus_file`: the one reader and predictor behind the `focal-depth` CLI
@@ -242,10 +244,11 @@ def stack_depth(
         raise ValueError(f"method must be former or classical, not {method!r}")
     composite = None
     if method == "former" and model is None:
+        from offline_geometry.common.training import pick_device
         from offline_geometry.focal_depth.config import load_model
         from offline_geometry.focal_depth.model import SHIPPED
 
-        model = load_model(SHIPPED)
+        model = load_model(SHIPPED).to(pick_device(device))
     t0 = perf_ns()
     if method == "classical":
         depth, composite, _ = predict_classical(stack, focus, work_px)

@@ -19,7 +19,10 @@ Measures, in one run, on the same pairs:
 
 `ours` is the learned model alone (the best group hypothesis with its residual);
 `ours+icp` checks its 8 best hypotheses by coarse ICP and refines the best
-(registration/register.py).
+(registration/register.py); `check-only`, the ablation, runs that check with no model:
+the 60 group rotations in their fixed order (centroids aligned), 8 at a time, with the
+same free-space check and the same search past the first 8. What ours+icp gains over it
+is what the model adds.
 
 Each method sees the same clouds: the learned model the frame's surfels, the others the
 frame's depth points on a 5 cm voxel grid (7-Scenes) or the scans on a grid of 1/50 of
@@ -36,52 +39,24 @@ from pathlib import Path
 import numpy as np
 
 from offline_geometry.common import se3
-from offline_geometry.common.io import backproject, read_cloud, read_rgbd
+from offline_geometry.common.io import backproject, read_rgbd
 from offline_geometry.common.points import voxel_down
 from offline_geometry.common.timing import perf_ns
+from offline_geometry.registration.bench_metrics import (  # noqa: F401 (re-exported)
+    F1_TAU_M,
+    SHARED,
+    _score,
+    inlier_f1,
+    open3d_pipeline,
+)
+from offline_geometry.registration.bench_real import bench_3dmatch, bench_bunny
 from offline_geometry.registration.icp import estimate_normals, icp_point_to_plane
-from offline_geometry.registration.register import SHIPPED, TOP_K, LearnedRegistration
-
-SHARED = Path(__file__).resolve().parents[3] / "shared" / "data"
-F1_TAU_M = 0.10  # inlier distance of the correspondence F1 (3DMatch's 10 cm)
-
-
-def open3d_pipeline(src: np.ndarray, tgt: np.ndarray, voxel: float, seed: int = 0):
-    """Open3D's global-registration tutorial: FPFH + RANSAC + point-to-plane ICP."""
-    import open3d as o3d
-
-    reg = o3d.pipelines.registration
-    o3d.utility.random.seed(seed)
-
-    def prep(p):
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
-        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
-        f = reg.compute_fpfh_feature(
-            pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100)
-        )
-        return pc, f
-
-    (ps, fs), (pt, ft) = prep(src), prep(tgt)
-    dist = 1.5 * voxel
-    ransac = reg.registration_ransac_based_on_feature_matching(
-        ps,
-        pt,
-        fs,
-        ft,
-        True,
-        dist,
-        reg.TransformationEstimationPointToPoint(False),
-        3,
-        [
-            reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-            reg.CorrespondenceCheckerBasedOnDistance(dist),
-        ],
-        reg.RANSACConvergenceCriteria(100000, 0.999),
-    )
-    icp = reg.registration_icp(
-        ps, pt, 0.4 * voxel, ransac.transformation, reg.TransformationEstimationPointToPlane()
-    )
-    return np.asarray(icp.transformation)
+from offline_geometry.registration.register import (
+    SHIPPED,
+    TOP_K,
+    LearnedRegistration,
+    check_only,
+)
 
 
 def dense_frame_cloud(root: Path, index: int, voxel: float) -> np.ndarray:
@@ -89,32 +64,6 @@ def dense_frame_cloud(root: Path, index: int, voxel: float) -> np.ndarray:
     f = read_rgbd(root / f"frame-{index:06d}")
     p = backproject(f.depth_m, f.K).reshape(-1, 3)
     return voxel_down(p[np.isfinite(p).all(1)], voxel)
-
-
-def inlier_f1(src: np.ndarray, tgt: np.ndarray, T: np.ndarray, T_gt: np.ndarray, tau: float):
-    """F1 of inlier correspondences, with the standard precision and recall (not the
-    thesis code's √recall). The estimate's correspondences are each source point's
-    nearest target point under T, kept when within tau; one is right when the ground
-    truth puts the pair within tau too. The ground-truth set is the same construction
-    under T_gt. Precision: right / kept; recall: right / ground-truth set."""
-    from scipy.spatial import cKDTree
-
-    tree = cKDTree(tgt)
-    d, j = tree.query(se3.transform(T, src), distance_upper_bound=tau)
-    kept = np.isfinite(d)
-    err = np.linalg.norm(se3.transform(T_gt, src[kept]) - tgt[j[kept]], axis=1)
-    n_right = int(np.count_nonzero(err < tau))
-    d_gt = tree.query(se3.transform(T_gt, src), distance_upper_bound=tau)[0]
-    n_gt = int(np.isfinite(d_gt).sum())
-    p = n_right / max(int(kept.sum()), 1)
-    r = n_right / max(n_gt, 1)
-    return 0.0 if p + r == 0 else 2 * p * r / (p + r)
-
-
-def _score(T_gt: np.ndarray, T: np.ndarray) -> tuple[bool, float, float]:
-    re = se3.rotation_error_deg(T_gt[:3, :3], T[:3, :3])
-    te = se3.translation_error(T_gt[:3, 3], T[:3, 3])
-    return (re < 15.0 and te < 0.30), re, te
 
 
 def _row(T_gt, T, t0: int, src, tgt) -> tuple:
@@ -175,8 +124,9 @@ def bench_7scenes(
             dense[i] = dense_frame_cloud(root, frames[i].index, 0.05)
         return dense[i]
 
-    res = {m: [] for m in ("ours", "ours+icp", "open3d", "icp")}
+    res = {m: [] for m in ("ours", "ours+icp", "check-only", "open3d", "icp")}
     fs = {"past_top_k": 0, "no_consistent_pose": 0}
+    fs_check = {"past_top_k": 0, "no_consistent_pose": 0}
     for n, k in enumerate(pick):
         a, b, _ = pairs[k]
         s = D.make_sample(
@@ -208,6 +158,19 @@ def bench_7scenes(
             fs["past_top_k"] += len(r1.scores) > TOP_K
             fs["no_consistent_pose"] += not r1.consistent
             res["ours+icp"].append(_row(T_gt, T1, t1, src_dense, tgt_dense))
+        if baselines:  # the ablation: the same check, the 60 hypotheses in a fixed order
+            t1 = perf_ns()
+            r2 = check_only(
+                src_dense,
+                tgt_dense,
+                voxel=0.05,
+                tgt_normals=nt,
+                src_viewpoint=P[:3, 3],
+                tgt_viewpoint=np.zeros(3),
+            )
+            fs_check["past_top_k"] += len(r2.scores) > TOP_K
+            fs_check["no_consistent_pose"] += not r2.consistent
+            res["check-only"].append(_row(T_gt, r2.T, t1, src_dense, tgt_dense))
         if baselines and have_o3d:
             t0 = perf_ns()
             T2 = open3d_pipeline(src_dense, tgt_dense, 0.05, seed=int(k))
@@ -221,6 +184,8 @@ def bench_7scenes(
     out = {m: _summarise(r) for m, r in res.items() if r}
     if ours is not None and "ours+icp" in out:
         out["ours+icp"]["free_space_check"] = fs
+    if "check-only" in out:
+        out["check-only"]["free_space_check"] = fs_check
     peer = out.get("open3d")
     if peer and peer.get("time_s_per_pair_median"):  # ratios to the peer, same run
         for m, r in out.items():
@@ -311,7 +276,7 @@ def bench_robustness(n_pairs: int, ours, have_o3d: bool, progress=None) -> dict:
             progress=progress,
         )
         out[f"{deg}deg_{int(round(m * 100))}cm"] = {
-            k: r[k] for k in ("ours", "ours+icp", "open3d", "icp") if k in r
+            k: r[k] for k in ("ours", "ours+icp", "check-only", "open3d", "icp") if k in r
         }
     return out
 
@@ -329,106 +294,6 @@ def bench_sparse(n_pairs: int, ours, counts=(256, 512, 1024, 2048), progress=Non
         }
         for n in counts
     }
-
-
-def bench_3dmatch(have_o3d: bool, ours: LearnedRegistration | None = None) -> dict:
-    from offline_geometry.common.io import read_3dmatch_info, read_3dmatch_log
-
-    d = SHARED / "registration" / "3dmatch_redkitchen"
-    if not d.exists():
-        return {"unavailable": f"{d} missing"}
-    src = read_cloud(d / "cloud_bin_4.ply").points  # gt.log `0 4`: maps 4 into 0's frame
-    tgt = read_cloud(d / "cloud_bin_0.ply").points
-    T_gt = read_3dmatch_log(d / "gt.log")[(0, 4)]
-    info = read_3dmatch_info(d / "gt.info")[(0, 4)]
-    s, t = voxel_down(src, 0.05), voxel_down(tgt, 0.05)
-    out = {}
-    methods = {"icp": lambda: icp_point_to_plane(s, t, estimate_normals(t), np.eye(4), 0.1).T}
-    if have_o3d:
-        methods["open3d"] = lambda: open3d_pipeline(s, t, 0.05)
-    if ours is not None:
-        from offline_geometry.registration.register import cloud_surfels
-
-        n = ours.n_surfels
-
-        def learned(refine: bool):
-            ss, st = cloud_surfels(src, n, 0.05), cloud_surfels(tgt, n, 0.05)
-            return ours.register(ss, st, s, t, voxel=0.05, refine=refine).T
-
-        methods["ours"] = lambda: learned(False)
-        methods["ours+icp"] = lambda: learned(True)
-    for name, f in methods.items():
-        t0 = perf_ns()
-        T = f()
-        dt = (perf_ns() - t0) * 1e-9
-        ok, re, te = _score(T_gt, T)
-        rmse = se3.rmse_under_info(T_gt, T, info)
-        out[name] = {
-            "F1": inlier_f1(s, t, T, T_gt, F1_TAU_M),
-            "success_3dmatch_style": ok,
-            "success_official": rmse < 0.2,
-            "RE_deg": re,
-            "TE_m": te,
-            "rmse_m": rmse,
-            "time_s": dt,
-        }
-    return out
-
-
-def _methods(src_full, src, tgt_full, t, nt, vox, ext, have_o3d, ours) -> dict:
-    """The bunny's methods for one scan, as callables returning T."""
-    methods = {"icp": lambda: icp_point_to_plane(src, t, nt, np.eye(4), 2 * vox).T}
-    if have_o3d:
-        methods["open3d"] = lambda: open3d_pipeline(src, t, vox)
-    if ours is not None:
-        from offline_geometry.registration.register import cloud_surfels
-
-        def learned(refine: bool):
-            n = ours.n_surfels
-            ss, st = cloud_surfels(src_full, n, vox), cloud_surfels(tgt_full, n, vox)
-            return ours.register(ss, st, src, t, vox, refine, scale=2.0 / ext, tgt_normals=nt).T
-
-        methods["ours"] = lambda: learned(False)
-        methods["ours+icp"] = lambda: learned(True)
-    return methods
-
-
-def bench_bunny(have_o3d: bool, ours: LearnedRegistration | None = None) -> dict:
-    """Each real scan → bun000 (ground truth from bun.conf). The learned model sees the
-    scans scaled to 2 m (it was trained on rooms), the ICP stages work in the scans' units.
-    Success: RE < 15° and TE < 10 % of the bunny's extent."""
-    from offline_geometry.common.io import read_bun_conf
-
-    d = SHARED / "registration" / "bunny"
-    if not d.exists():
-        return {"unavailable": f"{d} missing"}
-    conf = read_bun_conf(d / "bun.conf")
-    tgt_full = read_cloud(d / "bun000.ply").points
-    ext = float(np.ptp(tgt_full, axis=0).max())
-    vox = ext / 50.0
-    t = voxel_down(tgt_full, vox)
-    nt = estimate_normals(t)
-    out = {}
-    for name in ("bun045.ply", "bun090.ply", "bun180.ply", "bun270.ply", "bun315.ply"):
-        src_full = read_cloud(d / name).points
-        src = voxel_down(src_full, vox)
-        T_gt = np.linalg.inv(conf["bun000.ply"]) @ conf[name]
-        methods = _methods(src_full, src, tgt_full, t, nt, vox, ext, have_o3d, ours)
-        row = {}
-        for m, f in methods.items():
-            t0 = perf_ns()
-            T = f()
-            dt = (perf_ns() - t0) * 1e-9
-            re, te = _score(T_gt, T)[1:]
-            row[m] = {
-                "RE_deg": re,
-                "TE_m": te,
-                "success": re < 15 and te < 0.1 * ext,
-                "F1": inlier_f1(src, t, T, T_gt, 2 * vox),
-                "time_s": dt,
-            }
-        out[name + "->bun000.ply"] = row
-    return out
 
 
 def run(

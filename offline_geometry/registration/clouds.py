@@ -99,7 +99,8 @@ def register_clouds(
     viewpoints: tuple = (None, None),
 ) -> CloudRegistration:
     """Register `src` onto `tgt` (N×3, same units). `model` is a LearnedRegistration
-    (needed unless method is icp); `surfels(pts, n, voxel)` → (src, tgt) Surfels overrides
+    (needed for surfel and surfel+icp; `check-only` is their check without it, the
+    benchmark's ablation); `surfels(pts, n, voxel)` → (src, tgt) Surfels overrides
     the cloud surfels (RGB-D frames: SLIC on the colour image). `metric`: the inputs are
     in metres at room scale (RGB-D), the model sees them as they are."""
     from offline_geometry.registration.icp import estimate_normals, evaluate, icp_point_to_plane
@@ -126,6 +127,22 @@ def register_clouds(
         if not res.converged:
             extra = f"ICP did not settle in {res.iterations} iterations"
         scale = 1.0
+    elif method == "check-only":  # the ablation: the same search and verdict, no model
+        from offline_geometry.registration.register import TOP_K, check_only
+
+        r = check_only(
+            s,
+            t,
+            voxel,
+            top_k or TOP_K,
+            src_viewpoint=viewpoints[0],
+            tgt_viewpoint=viewpoints[1],
+            accept=lambda f, e: verdict(f, e, voxel)[0],
+        )
+        T, fitness, rmse, scale = r.T, r.fitness, r.inlier_rmse, 1.0
+        details["hypothesis"] = r.hypothesis
+        if r.consistent is False:
+            extra = "no candidate passed the free-space check"
     else:
         from offline_geometry.registration.register import TOP_K, cloud_surfels
 

@@ -46,6 +46,7 @@ class RegTrainConfig:
     mesh_corr_radius_m: float = 0.08  # their surfels are ~8 cm apart on a 2 m object
     init_weights: str = ""  # start from these weights (a .pt state dict)
     device: str = "auto"
+    train_frames: int = 0  # the first N of frames 0-139 (0: all; a small N for a dry run)
     extra: dict = field(default_factory=dict)
 
 

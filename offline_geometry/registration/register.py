@@ -61,11 +61,14 @@ class Registration:
 
 
 class LearnedRegistration:
-    def __init__(self, weights: str | Path = SHIPPED) -> None:
+    def __init__(self, weights: str | Path = SHIPPED, device: str = "cpu") -> None:
+        """`device`: cpu, cuda[:N] or auto (common/training.pick_device); the ICP check
+        runs on the CPU either way."""
         import torch
 
         from offline_geometry.common.io import GeometryInputError
         from offline_geometry.common.manifest import ManifestError, read_manifest
+        from offline_geometry.common.training import pick_device
         from offline_geometry.registration.config import RegTrainConfig, build_model
 
         weights = Path(weights)
@@ -79,8 +82,9 @@ class LearnedRegistration:
         self.cfg = RegTrainConfig(**{k: v for k, v in man["config"].items() if k in fields})
         self.manifest = man
         self.model = build_model(self.cfg)
+        self.device = pick_device(device)
         self.model.load_state_dict(torch.load(weights, map_location="cpu"))
-        self.model.eval()
+        self.model.to(self.device).eval()
 
     @property
     def n_surfels(self) -> int:
@@ -94,9 +98,10 @@ class LearnedRegistration:
 
         with torch.no_grad():
             R, t, score = self.model.hypotheses(
-                surfel_tensors(src, scale), surfel_tensors(tgt, scale), k
+                surfel_tensors(src, scale, self.device), surfel_tensors(tgt, scale, self.device), k
             )
-        R, t = R.numpy().astype(np.float64), t.numpy().astype(np.float64) / scale
+        R, t = R.cpu().numpy().astype(np.float64), t.cpu().numpy().astype(np.float64) / scale
+        score = score.cpu()
         return [(se3.make_T(R[i], t[i]), float(v)) for i, v in enumerate(score)]
 
     def register(
@@ -134,65 +139,103 @@ class LearnedRegistration:
         hyp = self.hypotheses(src, tgt, (60 if deep else top_k) if refine else 1, scale)
         if not refine:
             return Registration(hyp[0][0], float("nan"), float("nan"), 0, [hyp[0][1]])
-        if src_pts is None or tgt_pts is None:
-            raise ValueError("refine=True needs the dense source and target points")
-        from scipy.spatial import cKDTree
+        return check_hypotheses(
+            hyp, src_pts, tgt_pts, voxel, top_k, tgt_normals, src_viewpoint, tgt_viewpoint, accept
+        )
 
-        cs, ct = voxel_down(src_pts, 2 * voxel), voxel_down(tgt_pts, 2 * voxel)
-        nct, tree = estimate_normals(ct), cKDTree(ct)
-        if tgt_normals is None:
-            tgt_normals = estimate_normals(tgt_pts)
-        tol = TOL_PER_VOXEL * voxel
-        fits, poses, viol, refined = [], [], [], []
-        for lo in range(0, len(hyp), top_k):
-            T = converge(cs, ct, nct, tree, np.stack([T for T, _ in hyp[lo : lo + top_k]]), voxel)
-            poses += list(T)
-            fits += [evaluate(cs, tree, Tk, 2 * voxel)[0] for Tk in T]
-            if check:
-                viol += [
-                    pose_violation(Tk, cs, ct, src_viewpoint, tgt_viewpoint, voxel) for Tk in T
-                ]
-                if min(viol) <= MAX_VIOLATION:
-                    break
-            elif accept is not None:
-                b = lo + int(np.argmax(fits[lo:]))
-                r = icp_point_to_plane(
-                    src_pts, tgt_pts, tgt_normals, poses[b], max_dist=2 * voxel, tol=tol
-                )
-                refined.append((b, r))
-                if accept(r.fitness, r.inlier_rmse):
-                    break
-            else:
+
+def group_hypotheses(src_pts: np.ndarray, tgt_pts: np.ndarray) -> list[tuple[np.ndarray, float]]:
+    """The 60 icosahedral rotations in their fixed order (identity first), each with the
+    translation that lays the source's centroid on the target's: what the check sees
+    without a model (`check-only`, the ablation of bench-registration). Scores are NaN."""
+    from offline_geometry.registration.icosahedral import ROTATIONS
+
+    cs, ct = src_pts.mean(0), tgt_pts.mean(0)
+    return [(se3.make_T(R, ct - R @ cs), float("nan")) for R in ROTATIONS]
+
+
+def check_only(
+    src_pts: np.ndarray,
+    tgt_pts: np.ndarray,
+    voxel: float = 0.05,
+    top_k: int = TOP_K,
+    tgt_normals: np.ndarray | None = None,
+    src_viewpoint: np.ndarray | None = None,
+    tgt_viewpoint: np.ndarray | None = None,
+    accept=None,
+) -> Registration:
+    """`surfel+icp`'s check with no model: the same converge, free-space check (or
+    `accept`) and refinement over the 60 group hypotheses in a fixed order, top_k at a
+    time. Without viewpoints or `accept` only the first top_k are converged, as in
+    `register`."""
+    hyp = group_hypotheses(src_pts, tgt_pts)
+    return check_hypotheses(
+        hyp, src_pts, tgt_pts, voxel, top_k, tgt_normals, src_viewpoint, tgt_viewpoint, accept
+    )
+
+
+def check_hypotheses(
+    hyp, src_pts, tgt_pts, voxel, top_k, tgt_normals, src_viewpoint, tgt_viewpoint, accept
+) -> Registration:
+    """Converge the hypotheses [(T, score)] top_k at a time and keep the first batch with
+    a pose that passes the free-space check (both viewpoints given) or `accept`; then
+    refine it on the full clouds (LearnedRegistration.register documents the rules)."""
+    check = src_viewpoint is not None and tgt_viewpoint is not None
+    if src_pts is None or tgt_pts is None:
+        raise ValueError("refine=True needs the dense source and target points")
+    from scipy.spatial import cKDTree
+
+    cs, ct = voxel_down(src_pts, 2 * voxel), voxel_down(tgt_pts, 2 * voxel)
+    nct, tree = estimate_normals(ct), cKDTree(ct)
+    if tgt_normals is None:
+        tgt_normals = estimate_normals(tgt_pts)
+    tol = TOL_PER_VOXEL * voxel
+    fits, poses, viol, refined = [], [], [], []
+    for lo in range(0, len(hyp), top_k):
+        T = converge(cs, ct, nct, tree, np.stack([T for T, _ in hyp[lo : lo + top_k]]), voxel)
+        poses += list(T)
+        fits += [evaluate(cs, tree, Tk, 2 * voxel)[0] for Tk in T]
+        if check:
+            viol += [pose_violation(Tk, cs, ct, src_viewpoint, tgt_viewpoint, voxel) for Tk in T]
+            if min(viol) <= MAX_VIOLATION:
                 break
-        scores = [s for _, s in hyp[: len(fits)]]
-        if refined:
-            good = [(b, r) for b, r in refined if accept(r.fitness, r.inlier_rmse)]
-            b, r = good[0] if good else max(refined, key=lambda br: br[1].fitness)
-            return Registration(r.T, r.fitness, r.inlier_rmse, b, scores)
-        fits = np.array(fits)
-        ok = np.array(viol) <= MAX_VIOLATION if check else np.ones(len(fits), bool)
-        consistent = bool(ok.any())
-        best = int(np.argmax(np.where(ok, fits, -1.0) if consistent else fits))
-        r = icp_point_to_plane(
-            src_pts, tgt_pts, tgt_normals, poses[best], max_dist=2 * voxel, tol=tol
-        )
-        return Registration(
-            r.T,
-            r.fitness,
-            r.inlier_rmse,
-            best,
-            scores,
-            float(viol[best]) if check else None,
-            consistent if check else None,
-        )
+        elif accept is not None:
+            b = lo + int(np.argmax(fits[lo:]))
+            r = icp_point_to_plane(
+                src_pts, tgt_pts, tgt_normals, poses[b], max_dist=2 * voxel, tol=tol
+            )
+            refined.append((b, r))
+            if accept(r.fitness, r.inlier_rmse):
+                break
+        else:
+            break
+    scores = [s for _, s in hyp[: len(fits)]]
+    if refined:
+        good = [(b, r) for b, r in refined if accept(r.fitness, r.inlier_rmse)]
+        b, r = good[0] if good else max(refined, key=lambda br: br[1].fitness)
+        return Registration(r.T, r.fitness, r.inlier_rmse, b, scores)
+    fits = np.array(fits)
+    ok = np.array(viol) <= MAX_VIOLATION if check else np.ones(len(fits), bool)
+    consistent = bool(ok.any())
+    best = int(np.argmax(np.where(ok, fits, -1.0) if consistent else fits))
+    r = icp_point_to_plane(src_pts, tgt_pts, tgt_normals, poses[best], max_dist=2 * voxel, tol=tol)
+    return Registration(
+        r.T,
+        r.fitness,
+        r.inlier_rmse,
+        best,
+        scores,
+        float(viol[best]) if check else None,
+        consistent if check else None,
+    )
 
 
-def surfel_tensors(s: Surfels, scale: float = 1.0) -> dict:
+def surfel_tensors(s: Surfels, scale: float = 1.0, device=None) -> dict:
     """The model's input for one cloud (batch 1): positions (times `scale`), normals, ε."""
     import torch
 
     return {
-        n: torch.tensor(v[None], dtype=torch.float32)
+        n: torch.tensor(v[None], dtype=torch.float32, device=device)
         for n, v in (("pos", s.pos * scale), ("normal", s.normal), ("eps", s.eps))
     }
 

@@ -101,7 +101,8 @@ def train(cfg: RegTrainConfig, out: Path, resume: bool = True, progress: bool = 
     dev = pick_device(cfg.device)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    frames = load_frames(cfg, D.TRAIN_FRAMES, progress)
+    indices = D.TRAIN_FRAMES[: cfg.train_frames] if cfg.train_frames else D.TRAIN_FRAMES
+    frames = load_frames(cfg, indices, progress)
     pairs = D.pairs_in_overlap(frames, *cfg.overlap, radius=cfg.corr_radius_m)
     if not pairs:
         raise RuntimeError("no training pair in the overlap range")

@@ -320,3 +320,21 @@ def test_the_encoder_flops_floor_counts_the_model_shapes():
     assert f["gflop_per_pair"] == pytest.approx(2 * 2 * macs / 1e9)
     assert f["dense_gflops_measured"] > 0
     assert f["pair_s"] == pytest.approx(f["gflop_per_pair"] / f["dense_gflops_measured"])
+
+
+def test_check_only_registers_a_large_turn_without_a_model():
+    """The ablation's search (registration/register.py): the 60 group rotations in a fixed
+    order, converged 8 at a time while the verdict refuses the refined pose."""
+    from offline_geometry.registration.clouds import verdict
+    from offline_geometry.registration.register import check_only, group_hypotheses
+
+    rng = np.random.default_rng(7)
+    tgt = _box(rng, 4000) * np.array([1.0, 0.6, 0.3])  # three faces of unequal size
+    T_gt = se3.make_T(se3.axis_angle_to_rotmat([1, -2, 0.5], math.radians(130)), [0.3, 0, 0.1])
+    src = se3.transform(np.linalg.inv(T_gt), tgt)
+    hyp = group_hypotheses(src, tgt)
+    assert len(hyp) == 60 and np.allclose(hyp[0][0][:3, :3], np.eye(3))
+    vox = 0.02
+    r = check_only(src, tgt, vox, accept=lambda f, e: verdict(f, e, vox)[0])
+    assert se3.rotation_error_deg(T_gt[:3, :3], r.T[:3, :3]) < 1.0
+    assert verdict(r.fitness, r.inlier_rmse, vox)[0]

@@ -10,6 +10,7 @@ Dependencies come from pip's usual sources (its cache after `make test`'s instal
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import venv
@@ -48,6 +49,7 @@ SCRIPTS = {
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("wheel")
+    had_build = (ROOT / "build").exists()
     r = subprocess.run(
         [
             sys.executable,
@@ -64,6 +66,8 @@ def wheel(tmp_path_factory) -> Path:
         capture_output=True,
         text=True,
     )
+    if not had_build:  # setuptools builds in the checkout: leave it as it was
+        shutil.rmtree(ROOT / "build", ignore_errors=True)
     assert r.returncode == 0, r.stderr[-3000:]
     (whl,) = out.glob("skyline_gimbal-*.whl")
     return whl

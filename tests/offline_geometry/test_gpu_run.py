@@ -1,0 +1,58 @@
+"""bench/gpu_run.sh, dry-run on the CPU with tiny settings (issue 37): every stage runs
+(surfels, registration training, FocDepthFormer training), the SDF stage says it did not
+run, and the results land in one folder."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+DATA = ROOT.parent / "shared" / "data"
+
+
+@pytest.mark.slow
+def test_gpu_run_dry_run_on_the_cpu(tmp_path):
+    env = dict(os.environ, TINY="1", DEVICE="cpu", PY=sys.executable, DATA=str(DATA))
+    r = subprocess.run(
+        ["bash", str(ROOT / "bench" / "gpu_run.sh"), str(tmp_path / "out")],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    log = (
+        (tmp_path / "out" / "run.log").read_text()
+        if (tmp_path / "out" / "run.log").exists()
+        else ""
+    )
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:] + log[-3000:]
+    res = json.loads((tmp_path / "out" / "results.json").read_text())
+    for stage in ("registration", "focal_depth"):
+        assert res[stage].get("steps", 0) >= 1, (stage, res[stage], log[-3000:])
+        assert res[stage].get("device") == "cpu", res[stage]
+    assert res["sdf_fits"].startswith("not run")
+    assert "failed" not in log
+
+
+def test_gpu_run_refuses_a_device_the_machine_lacks(tmp_path):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("a GPU is visible")
+    env = dict(os.environ, DEVICE="cuda", PY=sys.executable, DATA=str(DATA))
+    r = subprocess.run(
+        ["bash", str(ROOT / "bench" / "gpu_run.sh"), str(tmp_path / "out")],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 2 and "--device cuda" in r.stderr
