@@ -18,9 +18,12 @@ BENCHES = [
     "servo_port.py",
     "focal_depth.py",
     "registration.py",
+    "register_cases.py",
     "sdf_step_time.py",
     "campaign_scaling.py",
     f"soak.py --minutes {os.environ.get('SOAK_MINUTES') or 1}",
+    "soak.py --minutes 1 --foxglove",
+    "evaluate_memory.py",
 ]
 
 if __name__ == "__main__":

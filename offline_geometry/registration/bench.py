@@ -96,11 +96,14 @@ def bench_7scenes(
     exact: bool = False,
     n_surfels: int | None = None,
     baselines: bool = True,
+    surfels: str = "slic",
 ) -> dict:
     """`exact`: every source perturbed by exactly max_angle_deg and max_shift_m (the
     robustness table); `n_surfels`: the model's input size (default: as trained);
     `baselines=False` runs ours only. ours+icp gets the two cameras' positions (the
-    source's moved by the perturbation) for its free-space check."""
+    source's moved by the perturbation) for its free-space check. `surfels="grid"`: the
+    model sees the block surfels (surfels.py, milliseconds a frame) instead of SLIC's; the
+    pairs are the same (chosen on the SLIC surfels)."""
     from offline_geometry.registration import data as D
     from offline_geometry.registration.surfels import downsample, surfels_from_rgbd
     from offline_geometry.registration.train import RegTrainConfig
@@ -114,6 +117,10 @@ def bench_7scenes(
     model_frames = frames
     if n_surf != cfg.n_surfels:
         model_frames = [D.frame_surfels(root, i, n_surf, Path(cfg.cache_dir)) for i in frame_ids]
+    if surfels == "grid":
+        model_frames = [
+            D.Frame(f.index, _grid_surfels(root, f.index, n_surf), f.pose) for f in frames
+        ]
     pairs = D.pairs_in_overlap(frames, *cfg.overlap, radius=cfg.corr_radius_m)
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(pairs), min(n_pairs, len(pairs)), replace=False)
@@ -198,12 +205,18 @@ def bench_7scenes(
         out["open3d"] = {"unavailable": "open3d not installed (pip install open3d-cpu==0.19.0)"}
     if ours is not None and not exact and n_surfels is None:
         # the surfels are cached above; what making them costs (SLIC on the colour image,
-        # uncached), per frame, for the time comparison that includes it
+        # or the blocks, uncached, reading the frame included), per frame, for the time
+        # comparison that includes it
         ts = []
         for i in list(D.HELD_OUT_FRAMES)[:3]:
             t0 = perf_ns()
             f = read_rgbd(root / f"frame-{i:06d}")
-            downsample(surfels_from_rgbd(f, n_segments=max(2 * n_surf, 1500), seed=i), n_surf)
+            downsample(
+                surfels_from_rgbd(
+                    f, n_segments=max(2 * n_surf, 1500), seed=i, segmentation=surfels
+                ),
+                n_surf,
+            )
             ts.append((perf_ns() - t0) * 1e-9)
         sf = float(np.median(ts))
         out["surfels_s_per_frame_median"] = sf
@@ -220,7 +233,17 @@ def bench_7scenes(
         out["encoder_flops_floor"] = floor
     out.update(max_angle_deg=max_angle_deg, max_shift_m=max_shift_m, exact=exact)
     out["n_surfels"] = n_surf
+    out["surfels"] = surfels
     return out
+
+
+def _grid_surfels(root: Path, i: int, n: int):
+    from offline_geometry.registration.surfels import downsample, surfels_from_rgbd
+
+    f = read_rgbd(root / f"frame-{i:06d}")
+    return downsample(
+        surfels_from_rgbd(f, n_segments=max(2 * n, 1500), seed=i, segmentation="grid"), n, seed=i
+    )
 
 
 def encoder_flops_floor(encoder, n_surfels: int, runs: int = 15) -> dict:
@@ -302,6 +325,7 @@ def run(
     progress=None,
     robust_pairs: int = 50,
     sparse_pairs: int = 50,
+    surfels: str = "slic",
 ) -> dict:
     try:
         import open3d  # noqa: F401
@@ -313,7 +337,9 @@ def run(
     ours = LearnedRegistration(w) if w.exists() else None
     out = {
         "weights": str(w) if ours else None,
-        "7scenes_held_out": bench_7scenes(n_pairs, ours, have_o3d=have_o3d, progress=progress),
+        "7scenes_held_out": bench_7scenes(
+            n_pairs, ours, have_o3d=have_o3d, progress=progress, surfels=surfels
+        ),
         "3dmatch_redkitchen_0_4": bench_3dmatch(have_o3d, ours),
         "bunny": bench_bunny(have_o3d, ours),
     }
@@ -336,6 +362,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--robust-pairs", type=int, default=50, help="per level; 0 skips")
     ap.add_argument("--sparse-pairs", type=int, default=50, help="per surfel count; 0 skips")
     ap.add_argument("--weights", help="model weights (.pt with its .json manifest)")
+    ap.add_argument(
+        "--surfels",
+        choices=("slic", "grid"),
+        default="slic",
+        help="the model's surfels on the held-out pairs: SLIC (as trained) or image blocks",
+    )
     ap.add_argument("--json", help="write the results here")
     a = ap.parse_args(argv)
     res = run(
@@ -344,6 +376,7 @@ def main(argv: list[str] | None = None) -> int:
         progress=progress_line,
         robust_pairs=a.robust_pairs,
         sparse_pairs=a.sparse_pairs,
+        surfels=a.surfels,
     )
     return print_result(res, a.json)
 

@@ -11,6 +11,11 @@ eq. at line 1101). Normals come from Sobel gradients of the back-projected point
 thesis leaves C as "the normalisation factor"; we take C = e^(ρ_min), so ε ∈ (0, 1] and
 the encoder's weight (1 − ε) stays in [0, 1). Near, central surfels are the most certain.
 
+`segmentation="grid"` replaces SLIC (4 s a 640×480 frame on this CPU) by square blocks of
+the image, as many as SLIC's segments, for a frame in milliseconds: the same means, normals
+and ε per block; what it costs the registration is measured by `bench-registration
+--surfels grid` (docs/results/registration.md).
+
 From a raw point cloud or LiDAR scan (no image): normals from the k nearest neighbours
 (icp.estimate_normals) and ε from the local density: the mean distance to the k
 neighbours over its 95th percentile, clipped to (0, 1].
@@ -82,11 +87,19 @@ def surfels_from_rgbd(
     depth_range_m: tuple[float, float] = (0.2, 8.0),
     world: bool = False,
     seed: int = 0,
+    segmentation: str = "slic",
 ) -> Surfels:
-    """One surfel per SLIC superpixel with valid depth and normals (camera frame, or world
-    with `world=True` and a frame pose)."""
-    from skimage.segmentation import slic
-
+    """One surfel per SLIC superpixel (or square block: `segmentation="grid"`) with valid
+    depth and normals (camera frame, or world with `world=True` and a frame pose)."""
+    if segmentation not in ("slic", "grid"):
+        raise ValueError(f"segmentation must be slic or grid, not {segmentation!r}")
+    if segmentation == "grid" and min(frame.depth_m.shape) >= 240:
+        # the blocks are ~14 px: every second pixel of them carries the same surfel
+        K = frame.K.copy()
+        K[:2] /= 2.0
+        frame = RgbdFrame(
+            frame.color[::2, ::2], frame.depth_m[::2, ::2], K, frame.pose, frame.source
+        )
     z0, z1 = depth_range_m
     d = np.where((frame.depth_m >= z0) & (frame.depth_m <= z1), frame.depth_m, 0.0)
     pts = backproject(d, frame.K)
@@ -94,14 +107,22 @@ def surfels_from_rgbd(
     ok = np.isfinite(pts).all(-1) & np.isfinite(nrm).all(-1)
     if ok.sum() < 100:
         raise GeometryInputError(f"{frame.source}: fewer than 100 pixels with valid depth")
-    labels = slic(
-        frame.color,
-        n_segments=n_segments,
-        compactness=compactness,
-        mask=ok,
-        start_label=1,
-        channel_axis=-1,
-    )
+    if segmentation == "grid":
+        h, w = ok.shape
+        b = max(2, int(round(np.sqrt(h * w / max(n_segments, 1)))))
+        vv, uu = np.mgrid[0:h, 0:w]
+        labels = 1 + (vv // b) * ((w + b - 1) // b) + (uu // b)
+    else:
+        from skimage.segmentation import slic
+
+        labels = slic(
+            frame.color,
+            n_segments=n_segments,
+            compactness=compactness,
+            mask=ok,
+            start_label=1,
+            channel_axis=-1,
+        )
     lab = labels[ok]
     eps = uncertainty_radius(pts, 1.0 / z1, 1.0 / z0)
     n_lab = int(lab.max()) + 1

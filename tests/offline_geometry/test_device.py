@@ -49,16 +49,9 @@ def test_cuda_is_refused_with_the_reason_where_there_is_none(tmp_path, capsys):
 
 def test_register_and_focal_depth_run_on_the_cpu_when_asked(tmp_path, capsys):
     from offline_geometry.cli import main
+    from tests.offline_geometry.test_registration_basics import _box
 
-    rng = np.random.default_rng(1)
-    a = rng.uniform(0, 1, (3000, 2))
-    f = rng.integers(0, 3, 3000)
-    box = np.zeros((3000, 3))
-    for k in range(3):
-        m = f == k
-        i, j = [x for x in range(3) if x != k]
-        box[m, i], box[m, j] = a[m, 0], a[m, 1]
-    box *= np.array([1.0, 0.6, 0.3])
+    box = _box(np.random.default_rng(1)) * np.array([1.0, 0.6, 0.3])  # unequal faces
     T = se3.make_T(se3.axis_angle_to_rotmat([0, 0, 1], math.radians(10)), [0.05, 0, 0])
     np.save(tmp_path / "t.npy", box)
     np.save(tmp_path / "s.npy", se3.transform(np.linalg.inv(T), box))

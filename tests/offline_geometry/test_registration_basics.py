@@ -202,6 +202,14 @@ def test_surfels_from_a_real_rgbd_frame():
     assert np.all(s.pos[:, 2] > 0.2) and np.all((s.eps > 0) & (s.eps <= 1))
     facing = np.einsum("ni,ni->n", s.normal, s.pos) < 0  # normals face the camera
     assert facing.mean() > 0.95
+    # the block surfels (milliseconds a frame): the same kind of surfels, as many
+    g = surfels_from_rgbd(f, n_segments=600, segmentation="grid")
+    assert 300 < len(g) <= 700
+    assert np.all(g.pos[:, 2] > 0.2) and np.all((g.eps > 0) & (g.eps <= 1))
+    assert (np.einsum("ni,ni->n", g.normal, g.pos) < 0).mean() > 0.95
+    assert np.abs(np.median(g.pos, 0) - np.median(s.pos, 0)).max() < 0.2
+    with pytest.raises(ValueError, match="slic or grid"):
+        surfels_from_rgbd(f, segmentation="watershed")
 
 
 @pytest.mark.skipif(not (SHARED / "registration").exists(), reason="no ../shared/data")

@@ -152,15 +152,9 @@ def test_register_cli_at_object_scale_in_any_units_and_says_when_it_failed(tmp_p
     assert np.abs(T_mm[:3, 3] / 1000.0 - T[:3, 3]).max() < 0.002
     assert mm["voxel"] == pytest.approx(1000.0 * out["voxel"], rel=1e-6)
     # unrelated: a box corner of the bunny's size
-    rng = np.random.default_rng(4)
-    a = rng.uniform(0, 1, (4000, 2))
-    f = rng.integers(0, 3, 4000)
-    box = np.zeros((4000, 3))
-    for k in range(3):
-        m = f == k
-        i, j = [x for x in range(3) if x != k]
-        box[m, i], box[m, j] = a[m, 0], a[m, 1]
-    np.save(tmp_path / "box.npy", box * extent(tgt))
+    from tests.offline_geometry.test_registration_basics import _box
+
+    np.save(tmp_path / "box.npy", _box(np.random.default_rng(4), 4000) * extent(tgt))
     for method in ("icp", "surfel", "surfel+icp"):
         rc, bad, err = _register(
             str(tmp_path / "box.npy"), str(BUNNY / "bun000.ply"), "--method", method
