@@ -74,9 +74,9 @@ def _load_points(arg: str) -> np.ndarray:
     return check_cloud(Cloud(pts, source=str(p))).points
 
 
-def _load_surfels(arg: str, n: int, voxel: float):
-    """The model's input: SLIC surfels of an RGB-D prefix, or surfels of a cloud file
-    (register.cloud_surfels)."""
+def _load_surfels(arg: str, n: int, voxel: float, segmentation: str = "slic"):
+    """The model's input: SLIC (or block: `segmentation="grid"`) surfels of an RGB-D
+    prefix, or surfels of a cloud file (register.cloud_surfels)."""
     from offline_geometry.common.io import read_rgbd
     from offline_geometry.registration.register import cloud_surfels
     from offline_geometry.registration.surfels import downsample, surfels_from_rgbd
@@ -84,7 +84,8 @@ def _load_surfels(arg: str, n: int, voxel: float):
     p = Path(arg)
     if p.suffix.lower() in CLOUD_SUFFIXES:
         return cloud_surfels(_load_points(arg), n, voxel)
-    return downsample(surfels_from_rgbd(read_rgbd(p), n_segments=max(2 * n, 1500)), n)
+    f = read_rgbd(p)
+    return downsample(surfels_from_rgbd(f, max(2 * n, 1500), segmentation=segmentation), n)
 
 
 def cmd_register(a: argparse.Namespace) -> int:
@@ -127,7 +128,10 @@ def cmd_register(a: argparse.Namespace) -> int:
         # SLIC surfels of an RGB-D frame (its colour image), cloud surfels of a cloud file
 
         def surfels(n, voxel):
-            return _load_surfels(a.src, n, voxel), _load_surfels(a.tgt, n, voxel)
+            return (
+                _load_surfels(a.src, n, voxel, a.surfels),
+                _load_surfels(a.tgt, n, voxel, a.surfels),
+            )
 
     try:
         r = register_clouds(
@@ -328,6 +332,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--weights", help="surfel model weights (default: the shipped ones)")
     r.add_argument("--hypotheses", type=int, help="surfel+icp: group hypotheses checked (8)")
     r.add_argument("--json", action="store_true", help="one JSON line")
+    r.add_argument(
+        "--surfels",
+        choices=("slic", "grid"),
+        default="slic",
+        help="RGB-D inputs: SLIC superpixels (as the model was trained; ~4 s a frame) or "
+        "image blocks (~70 ms a frame, the same RR on the held-out pairs measured)",
+    )
     add_device_argument(r)
     r.set_defaults(func=cmd_register)
     f = sub.add_parser("focal-depth", help="depth from a focal stack")

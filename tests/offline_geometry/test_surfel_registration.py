@@ -106,6 +106,17 @@ def test_register_cli_with_the_learned_model_on_rgbd_prefixes():
     assert se3.translation_error(T_gt[:3, 3], T[:3, 3]) < 0.10
     assert out["method"] == "surfel+icp" and len(out["group_scores"]) == 8
     assert out["free_space_consistent"] and out["free_space_violation"] <= MAX_VIOLATION
+    g = subprocess.run(
+        [sys.executable, "-m", "offline_geometry", "register", str(a), str(b)]
+        + ["--method", "surfel+icp", "--surfels", "grid", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO,
+    )
+    assert g.returncode == 0, g.stderr
+    Tg = np.array(json.loads(g.stdout)["T"])
+    assert se3.rotation_error_deg(T_gt[:3, :3], Tg[:3, :3]) < 5.0
 
 
 def test_weights_that_do_not_match_their_manifest_are_refused(tampered_copy):
