@@ -95,6 +95,10 @@ def cross_validate(
         "images": int(n.sum()),
         "pass_rate": pooled("pass_rate"),
         "angle_err_deg_mean": pooled("angle_err_deg_mean"),
+        # the weak post-processing rule and the cloud error (evaluate.py)
+        "pass_rate_weak": pooled("pass_rate_weak"),
+        "angle_err_deg_mean_weak": pooled("angle_err_deg_mean_weak"),
+        "cloud_error_mean": pooled("cloud_error_mean"),
         "iou_mean": pooled("iou_mean"),
         "synth_val_iou_mean": float(np.mean([f["synth_val_iou"] for f in folds.values()])),
     }

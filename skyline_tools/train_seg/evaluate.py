@@ -4,6 +4,17 @@ Per image: mask IoU (sky) at the label resolution, and the horizon line in Hesse
 (θ, ρ): a least-squares fit to the predicted mask's sky/ground boundary against the
 `label.csv` line y = slope·x + offset·H. A frame passes when |Δθ| < 5° and |Δρ|/H < 5%
 (the Horizon-UAV evaluation convention). ρ is measured from the image centre.
+
+Two post-processing rules are scored (issue 35), so no figure depends on the firmware's
+`clean_mask` alone:
+- `clean` (`clean_mask`, the firmware's): the largest sky region touching the top edge,
+  the largest ground region, every other ground blob turned into sky;
+- `weak` (`weak_mask`): the largest sky region touching the top edge, and the ground holes
+  it encloses filled, nothing more: a ground blob that touches an edge of the frame stays.
+The line fit, the pass rule and the angle errors are reported for both (keys `*_weak` for
+the weak rule). The cloud error of an image: the share of its true sky pixels predicted
+as ground in regions not connected to the true ground (error blobs with no true-ground
+pixel within 1 px): bright clouds read as ground.
 """
 
 from __future__ import annotations
@@ -17,6 +28,42 @@ import numpy as np
 
 from firmware_app.estimation.skyline import clean_mask
 from skyline_tools.train_seg.data import list_pairs, split_names
+
+
+def weak_mask(sky: np.ndarray) -> np.ndarray:
+    """The largest sky region touching the top edge, with the ground holes it encloses
+    filled (ground regions that touch no edge of the frame), nothing more."""
+    import cv2
+
+    sky = np.asarray(sky, bool)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(sky.astype(np.uint8), connectivity=4)
+    top = set(np.unique(lab[0][sky[0]]))
+    if not top:
+        return np.zeros_like(sky)
+    s = lab == max(top, key=lambda i: stats[i, cv2.CC_STAT_AREA])
+    n, lab = cv2.connectedComponents((~s).astype(np.uint8), connectivity=4)
+    edge = set(np.unique(np.r_[lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
+    holes = np.isin(lab, [i for i in range(1, n) if i not in edge])
+    return s | holes
+
+
+def cloud_error(pred_sky: np.ndarray, gt_sky: np.ndarray) -> float:
+    """The share of the true sky predicted as ground in blobs with no true-ground pixel
+    within 1 px (not a boundary error: a cloud read as ground); 0 without true sky."""
+    import cv2
+
+    gt_sky = np.asarray(gt_sky, bool)
+    n_sky = int(gt_sky.sum())
+    if n_sky == 0:
+        return 0.0
+    err = gt_sky & ~np.asarray(pred_sky, bool)
+    if not err.any():
+        return 0.0
+    near_ground = cv2.dilate((~gt_sky).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    n, lab = cv2.connectedComponents(err.astype(np.uint8), connectivity=4)
+    touching = set(np.unique(lab[err & near_ground]))
+    floating = np.isin(lab, [i for i in range(1, n) if i not in touching])
+    return float(floating.sum() / n_sky)
 
 
 def boundary_points(sky: np.ndarray) -> np.ndarray:
@@ -63,7 +110,9 @@ def score_pairs(logits_of, pairs, labels: dict[str, tuple[float, float]]) -> dic
     training's real hold-out (torch weights), so both report the same metrics."""
     import cv2
 
-    ious, dtheta, drho, passes = [], [], [], []
+    ious, clouds = [], []
+    rules = {"clean": clean_mask, "weak": weak_mask}
+    err = {r: {"dtheta": [], "drho": [], "passes": []} for r in rules}
     inter_sum = union_sum = 0
     per = []
     for img_p, mask_p in pairs:
@@ -79,36 +128,55 @@ def score_pairs(logits_of, pairs, labels: dict[str, tuple[float, float]]) -> dic
         union_sum += u
         iou = 1.0 if u == 0 else inter / u
         ious.append(iou)
-        rec = {"file": img_p.name, "iou": iou, "inter": inter, "union": u}
+        ce = cloud_error(pred, gt)
+        clouds.append(ce)
+        rec = {"file": img_p.name, "iou": iou, "inter": inter, "union": u, "cloud_error": ce}
         if img_p.name in labels:
             s_gt, off = labels[img_p.name]
             th_gt, rho_gt = hesse(s_gt, off * h, w, h)
-            fit = fit_line(boundary_points(clean_mask(pred)))
-            if fit is None:
-                dt, dr = 90.0, 1.0
-            else:
-                th, rho = hesse(fit[0], fit[1], w, h)
-                dt = abs(math.degrees(th - th_gt))
-                dt = min(dt, 180 - dt)
-                dr = abs(rho - rho_gt) / h
-            dtheta.append(dt)
-            drho.append(dr)
-            ok = dt < 5.0 and dr < 0.05
-            passes.append(ok)
-            rec.update(dtheta_deg=dt, drho_norm=dr, passed=ok)
+            for rule, clean in rules.items():
+                dt, dr = _line_error(clean(pred), th_gt, rho_gt, w, h)
+                ok = dt < 5.0 and dr < 0.05
+                e = err[rule]
+                e["dtheta"].append(dt)
+                e["drho"].append(dr)
+                e["passes"].append(ok)
+                sfx = "" if rule == "clean" else "_weak"
+                rec.update({f"dtheta_deg{sfx}": dt, f"drho_norm{sfx}": dr, f"passed{sfx}": ok})
         per.append(rec)
-    dth = np.array(dtheta) if dtheta else np.array([np.nan])
-    return {
+    out = {
         "n": len(pairs),
         "iou_mean": float(np.mean(ious)),
         "iou_dataset": inter_sum / max(union_sum, 1),  # Σ∩ / Σ∪ over the set (PASCAL VOC style)
-        "pass_rate": float(np.mean(passes)) if passes else float("nan"),
-        "angle_err_deg_mean": float(np.mean(dth)),
-        "angle_err_deg_median": float(np.median(dth)),
-        "angle_err_deg_p90": float(np.percentile(dth, 90)),
-        "rho_err_norm_mean": float(np.mean(drho)) if drho else float("nan"),
-        "per_image": per,
+        "cloud_error_mean": float(np.mean(clouds)) if clouds else float("nan"),
+        "cloud_error_p90": float(np.percentile(clouds, 90)) if clouds else float("nan"),
+        "cloud_error_max": float(np.max(clouds)) if clouds else float("nan"),
     }
+    for rule, e in err.items():
+        sfx = "" if rule == "clean" else "_weak"
+        dth = np.array(e["dtheta"]) if e["dtheta"] else np.array([np.nan])
+        out.update(
+            {
+                f"pass_rate{sfx}": float(np.mean(e["passes"])) if e["passes"] else float("nan"),
+                f"angle_err_deg_mean{sfx}": float(np.mean(dth)),
+                f"angle_err_deg_median{sfx}": float(np.median(dth)),
+                f"angle_err_deg_p90{sfx}": float(np.percentile(dth, 90)),
+                f"rho_err_norm_mean{sfx}": float(np.mean(e["drho"])) if e["drho"] else float("nan"),
+            }
+        )
+    out["per_image"] = per
+    return out
+
+
+def _line_error(sky: np.ndarray, th_gt: float, rho_gt: float, w: int, h: int):
+    """(|Δθ| deg, |Δρ| / H) of the line fitted to a post-processed mask's boundary; (90, 1)
+    when no line can be fitted."""
+    fit = fit_line(boundary_points(sky))
+    if fit is None:
+        return 90.0, 1.0
+    th, rho = hesse(fit[0], fit[1], w, h)
+    dt = abs(math.degrees(th - th_gt))
+    return min(dt, 180 - dt), abs(rho - rho_gt) / h
 
 
 def evaluate(

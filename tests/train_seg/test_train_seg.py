@@ -505,3 +505,29 @@ def test_an_anchored_run_trains_and_lists_the_real_images_it_anchored_on(tiny_sy
     assert sorted(summ["real_images"]) == sorted(names)
     after = torch.load(tmp_path / "run" / "final.pt")
     assert not torch.equal(after["head.weight"], torch.load(tmp_path / "w.pt")["head.weight"])
+
+
+def test_the_weak_rule_keeps_edge_blobs_and_the_cloud_error_counts_them():
+    """issue 35: the weak post-processing rule fills only enclosed ground holes; the cloud
+    error counts true sky read as ground away from the true ground."""
+    from skyline_tools.train_seg.evaluate import boundary_points, cloud_error, fit_line, weak_mask
+
+    h, w = 60, 80
+    gt = np.zeros((h, w), bool)
+    gt[:30] = True  # sky above a level horizon at row 30
+    pred = gt.copy()
+    pred[5:12, 0:20] = False  # a cloud read as ground, cut by the left edge
+    pred[8:12, 50:55] = False  # a cloud read as ground, enclosed by sky
+    from firmware_app.estimation.skyline import clean_mask
+
+    weak, clean = weak_mask(pred), clean_mask(pred)
+    assert not weak[8, 5] and weak[10, 52]  # the edge blob stays, the enclosed one is filled
+    assert clean[8, 5] and clean[10, 52]  # clean_mask turns both into sky
+    a_weak = fit_line(boundary_points(weak))[0]
+    a_clean = fit_line(boundary_points(clean))[0]
+    assert abs(a_clean) < 1e-9 and abs(a_weak) > 0.05  # the edge blob tilts the weak line
+    assert cloud_error(pred, gt) == pytest.approx((7 * 20 + 4 * 5) / gt.sum())
+    near = gt.copy()
+    near[27:30, :] = False  # a boundary error touching the true ground: not a cloud
+    assert cloud_error(near, gt) == 0.0
+    assert cloud_error(gt, gt) == 0.0 and cloud_error(pred, np.zeros_like(gt)) == 0.0
