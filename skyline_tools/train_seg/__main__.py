@@ -21,6 +21,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--p-water", type=float, default=0.3, help="fraction of worlds with a lake")
     r.add_argument("--p-no-horizon", type=float, default=0.04, help="views with no horizon")
     r.add_argument("--p-snow", type=float, default=0.1, help="fraction of snow worlds")
+    r.add_argument(
+        "--clouds-min", type=float, default=0.0, help="least cloud cover (0.7: cloud-heavy)"
+    )
     t = sub.add_parser("train", help="train (resumes from the run's checkpoint)")
     t.add_argument("--config", help="TOML config")
     t.add_argument("--out", help="override out_dir")
@@ -58,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
                 p_water=a.p_water,
                 p_no_horizon=a.p_no_horizon,
                 p_snow=a.p_snow,
+                clouds_min=a.clouds_min,
             )
             render_synthetic(a.out, spec)
         elif a.cmd == "train":

@@ -34,6 +34,9 @@ class SynthSpec:
     p_water: float = 0.3
     p_no_horizon: float = 0.04
     p_snow: float = 0.1  # share of snow worlds; the rest stay grass : desert = 7 : 2
+    # cloud cover drawn in [clouds_min, max(0.9, clouds_min)]: 0.7 makes the cloud-heavy
+    # validation set of issue 35 (0 reproduces every set rendered before the key existed)
+    clouds_min: float = 0.0
 
     @classmethod
     def from_json(cls, text: str) -> SynthSpec:
@@ -44,14 +47,20 @@ class SynthSpec:
         return cls(**d)
 
 
-def _world(rng: np.random.Generator, idx: int, p_water: float = 0.3, p_snow: float = 0.1):
+def _world(
+    rng: np.random.Generator,
+    idx: int,
+    p_water: float = 0.3,
+    p_snow: float = 0.1,
+    clouds_min: float = 0.0,
+):
     from skyline_sim.terrain import WorldConfig
 
     sun_el = float(rng.choice([rng.uniform(-5, 12), rng.uniform(12, 70)], p=[0.2, 0.8]))
     return WorldConfig(
         terrain=str(rng.choice(["mountains", "hills", "flat"], p=[0.5, 0.35, 0.15])),
         terrain_seed=int(rng.integers(0, 1_000_000)),
-        clouds=float(rng.uniform(0.0, 0.9)),
+        clouds=float(rng.uniform(clouds_min, max(0.9, clouds_min))),
         haze=float(rng.uniform(0.0, 0.6)),
         sun_elevation_deg=sun_el,
         sun_azimuth_deg=float(rng.uniform(0, 360)),
@@ -92,7 +101,7 @@ def render_synthetic(
         bar = tqdm(total=spec.n_images, desc="render", unit="img")
     i = 0
     for w in range(n_worlds):
-        wc = _world(rng, w, spec.p_water, spec.p_snow)
+        wc = _world(rng, w, spec.p_water, spec.p_snow, spec.clouds_min)
         scene, heights, elev = build_scene(wc, cache)
         m = mujoco.MjModel.from_xml_path(str(scene))
         m.hfield_data[:] = heights.ravel().astype(np.float32)
