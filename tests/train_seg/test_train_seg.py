@@ -531,3 +531,17 @@ def test_the_weak_rule_keeps_edge_blobs_and_the_cloud_error_counts_them():
     near[27:30, :] = False  # a boundary error touching the true ground: not a cloud
     assert cloud_error(near, gt) == 0.0
     assert cloud_error(gt, gt) == 0.0 and cloud_error(pred, np.zeros_like(gt)) == 0.0
+
+
+def test_clouds_min_draws_cloud_heavy_worlds_and_old_specs_read_back():
+    import json
+
+    from skyline_tools.train_seg.data import SynthSpec, _world
+
+    rng = np.random.default_rng(0)
+    assert all(_world(rng, i, clouds_min=0.7).clouds >= 0.7 for i in range(20))
+    old = json.dumps({"n_images": 10, "views_per_world": 5, "seed": 1, "render_hw": [24, 32]})
+    assert SynthSpec.from_json(old).clouds_min == 0.0  # sets rendered before the key
+    a = _world(np.random.default_rng(3), 0)
+    b = _world(np.random.default_rng(3), 0, clouds_min=0.0)
+    assert a == b  # the default reproduces the earlier draws
