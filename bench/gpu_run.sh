@@ -13,8 +13,9 @@
 #   3. FocDepthFormer training, the shipped recipe (configs/default.toml) at 10x today's
 #      steps (1 070 -> 10 700), capped at FOC_MIN minutes;
 #   4. the thesis-scale photometric SDF fits (wavelet-sdf, sdf, 6-view bunny): NOT run.
-#      The SDF fit runs on the CPU only in this version (reconstruct refuses --device
-#      cuda); the stage writes that down instead of a figure.
+#      The view-based SDF fit runs on the CPU only in this version (reconstruct refuses
+#      --device cuda; reconstruct-points has been ported); the stage writes that down
+#      instead of a figure.
 # Each training stage writes its summary (steps reached, loss at the start and the end,
 # time, device) into OUT_DIR/<stage>/train.json; OUT_DIR/results.json gathers them,
 # OUT_DIR/device.txt says what ran it, OUT_DIR/run.log what happened when.
@@ -87,7 +88,7 @@ timeout "$CAP" "$PY" -m offline_geometry.focal_depth.train --out "$OUT/focal_dep
   > "$OUT/focal_depth/train.json" 2>> "$LOG" || log "FocDepthFormer training failed or hit its cap (rc $?)"
 
 # 4. the photometric SDF fits: not on a GPU in this version
-echo "not run: the SDF fit (reconstruct --method sdf|wavelet-sdf) runs on the CPU only in this version; it refuses --device cuda" \
+echo "not run: the view-based SDF fit (reconstruct --method sdf|wavelet-sdf) runs on the CPU only in this version; it refuses --device cuda" \
   > "$OUT/sdf_fits.txt"
 log "SDF fits: not run (CPU only in this version)"
 

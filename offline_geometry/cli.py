@@ -272,9 +272,11 @@ def cmd_reconstruct_points(a: argparse.Namespace) -> int:
 
     cfg = PointsSDFConfig(iters=a.iters, resolution=a.resolution, seed=a.seed)
     try:
-        cpu_only(a.device, "the SDF fit")
+        from offline_geometry.common.device import pick_device
+
+        pick_device(a.device)  # refused before the points are read
         mesh_format(a.out)
-        out = reconstruct_points(a.points, a.out, cfg, progress=not a.json)
+        out = reconstruct_points(a.points, a.out, cfg, progress=not a.json, device=a.device)
     except (GeometryInputError, ReconstructionError, OSError, DeviceError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_INPUT

@@ -42,7 +42,7 @@ def add_device_argument(ap) -> None:
 
 
 def cpu_only(name: str | None, what: str) -> str:
-    """For the parts that run on the CPU only (the SDF fits, for now): `cpu` and `auto`
+    """For the parts that run on the CPU only (the view-based SDF fit, for now): `cpu` and `auto`
     give "cpu"; asking for CUDA is refused, never silently run on the CPU."""
     name = (name or "auto").strip().lower()
     if name in ("auto", "cpu"):

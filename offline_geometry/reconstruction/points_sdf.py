@@ -86,6 +86,7 @@ class FittedSDF:
     hi: np.ndarray
     history: list[dict]
     time_s: float
+    device: str = "cpu"  # where the network lives (--device)
 
     def __call__(self, x: np.ndarray, chunk: int = 65536) -> np.ndarray:
         """Signed distance at x (N×3, input units), in input units."""
@@ -96,8 +97,8 @@ class FittedSDF:
             for i in range(0, len(x), chunk):
                 q = torch.from_numpy(
                     ((x[i : i + chunk] - self.centre) / self.scale).astype(np.float32)
-                )
-                out.append(self.net(q).numpy())
+                ).to(self.device)
+                out.append(self.net(q).cpu().numpy())
         return np.concatenate(out).astype(np.float64) * self.scale
 
 
@@ -119,13 +120,19 @@ def igr_terms(fn, surface, normals, space):
 
 
 def fit_points_sdf(
-    cloud: Cloud, cfg: PointsSDFConfig | None = None, progress: bool = False
+    cloud: Cloud, cfg: PointsSDFConfig | None = None, progress: bool = False, device="cpu"
 ) -> FittedSDF:
-    """Fit an SDF to an oriented point cloud (normals required: see `oriented_cloud`)."""
+    """Fit an SDF to an oriented point cloud (normals required: see `oriented_cloud`).
+    `device` (cpu, cuda, auto: common/device.py): where the network and the points live;
+    the random draws stay on the CPU's generator, so a seed gives the same samples on
+    every device."""
     import torch
     from scipy.spatial import cKDTree
 
+    from offline_geometry.common.device import pick_device
     from offline_geometry.common.timing import perf_ns
+
+    dev = pick_device(device)
 
     cfg = cfg or PointsSDFConfig()
     check_cloud(cloud, min_points=16)
@@ -149,10 +156,10 @@ def fit_points_sdf(
     p = (pts - centre) / scale
     k = min(cfg.knn_sigma, len(p) - 1)
     sig = cKDTree(p).query(p, k=k + 1)[0][:, -1]
-    P = torch.from_numpy(p.astype(np.float32))
-    N = torch.from_numpy(nrm.astype(np.float32))
-    S = torch.from_numpy(sig.astype(np.float32))
-    net = _mlp(cfg)
+    P = torch.from_numpy(p.astype(np.float32)).to(dev)
+    N = torch.from_numpy(nrm.astype(np.float32)).to(dev)
+    S = torch.from_numpy(sig.astype(np.float32)).to(dev)
+    net = _mlp(cfg).to(dev)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.iters, eta_min=cfg.lr * 0.05)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -164,10 +171,10 @@ def fit_points_sdf(
         it = tqdm(it, desc="points-sdf", unit="it")
     b = min(cfg.batch, len(p))
     for step in it:
-        idx = torch.randint(0, len(P), (b,), generator=gen)
+        idx = torch.randint(0, len(P), (b,), generator=gen).to(dev)
         x = P[idx]
-        local = x + torch.randn(x.shape, generator=gen) * S[idx, None]
-        glob = torch.rand((b // 8, 3), generator=gen) * 2 - 1
+        local = x + torch.randn(x.shape, generator=gen).to(dev) * S[idx, None]
+        glob = torch.rand((b // 8, 3), generator=gen).to(dev) * 2 - 1
         l_surf, l_norm, l_eik, f_space = igr_terms(net, x, N[idx], torch.cat([local, glob]))
         l_off = torch.exp(-cfg.alpha_off * f_space.abs()).mean()
         loss = l_surf + cfg.tau_normal * l_norm + cfg.lam_eikonal * l_eik + cfg.mu_off * l_off
@@ -190,7 +197,7 @@ def fit_points_sdf(
     if not all(math.isfinite(h["loss"]) for h in history):
         raise ReconstructionError("the SDF fit diverged (a non-finite loss)")
     net.eval()
-    return FittedSDF(net, centre, scale, lo, hi, history, (perf_ns() - t0) * 1e-9)
+    return FittedSDF(net, centre, scale, lo, hi, history, (perf_ns() - t0) * 1e-9, str(dev))
 
 
 def extract_mesh(sdf: FittedSDF, resolution: int = 128, pad: float = 0.05) -> Mesh:
@@ -274,7 +281,11 @@ def oriented_cloud(path: str | Path, k: int = 16) -> Cloud:
 
 
 def reconstruct_points(
-    path: str | Path, out: str | Path, cfg: PointsSDFConfig | None = None, progress: bool = True
+    path: str | Path,
+    out: str | Path,
+    cfg: PointsSDFConfig | None = None,
+    progress: bool = True,
+    device="cpu",
 ) -> dict:
     """File → oriented points → fitted SDF → mesh written to `out`; returns a report."""
     from offline_geometry.common.timing import perf_ns
@@ -282,7 +293,7 @@ def reconstruct_points(
 
     cfg = cfg or PointsSDFConfig()
     cloud = oriented_cloud(path)
-    sdf = fit_points_sdf(cloud, cfg, progress=progress)
+    sdf = fit_points_sdf(cloud, cfg, progress=progress, device=device)
     t0 = perf_ns()
     mesh = extract_mesh(sdf, cfg.resolution)
     t_mc = (perf_ns() - t0) * 1e-9
@@ -295,5 +306,6 @@ def reconstruct_points(
         "fit_s": sdf.time_s,
         "marching_cubes_s": t_mc,
         "final_loss": sdf.history[-1],
+        "device": sdf.device,
         "config": asdict(cfg),
     }

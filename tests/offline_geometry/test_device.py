@@ -71,3 +71,18 @@ def test_register_and_focal_depth_run_on_the_cpu_when_asked(tmp_path, capsys):
          "--method", "former", "--out", str(tmp_path / "D.png"), "--device", "cpu", "--json"]
     )  # fmt: skip
     assert rc == 0 and np.isfinite(np.load(tmp_path / "D.npy")).all()
+
+
+def test_the_points_sdf_fit_takes_a_device(tmp_path, capsys):
+    from offline_geometry.cli import main
+
+    rng = np.random.default_rng(2)
+    d = rng.normal(size=(800, 3))
+    pts = d / np.linalg.norm(d, axis=1, keepdims=True) * 0.3  # a sphere, normals outward
+    np.save(tmp_path / "s.npy", np.c_[pts, pts / 0.3])
+    rc = main(
+        ["reconstruct-points", str(tmp_path / "s.npy"), "--out", str(tmp_path / "m.ply"),
+         "--iters", "30", "--resolution", "24", "--device", "cpu", "--json"]
+    )  # fmt: skip
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and out["device"] == "cpu" and (tmp_path / "m.ply").exists()
