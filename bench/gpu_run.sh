@@ -12,10 +12,10 @@
 #      steps (1 000 -> 10 000), capped at REG_MIN minutes of training;
 #   3. FocDepthFormer training, the shipped recipe (configs/default.toml) at 10x today's
 #      steps (1 070 -> 10 700), capped at FOC_MIN minutes;
-#   4. the thesis-scale photometric SDF fits (wavelet-sdf, sdf, 6-view bunny): NOT run.
-#      The view-based SDF fit runs on the CPU only in this version (reconstruct refuses
-#      --device cuda; reconstruct-points has been ported); the stage writes that down
-#      instead of a figure.
+#   4. the photometric SDF fits at the thesis's scale (triplane_sdf.THESIS_SCALE: 1 024
+#      rays x 64 + 64 samples, a 256-wide decoder), wavelet-sdf and sdf, on the 6-view
+#      bunny, SDF_ITERS steps each (the thesis's 100 000 do not fit in 10 minutes), with
+#      their Chamfer scores (reconstruction/bench.learned_views), capped at SDF_CAP s.
 # Each training stage writes its summary (steps reached, loss at the start and the end,
 # time, device) into OUT_DIR/<stage>/train.json; OUT_DIR/results.json gathers them,
 # OUT_DIR/device.txt says what ran it, OUT_DIR/run.log what happened when.
@@ -32,11 +32,12 @@ LOG="$OUT/run.log"
 log() { echo "[$(date -u +%H:%M:%S)] $*" | tee -a "$LOG"; }
 
 if [[ -n "${TINY:-}" ]]; then
-  REG_STEPS=2 REG_MIN=1 FOC_STEPS=2 FOC_MIN=1 FRAMES=4 CAP=300
+  REG_STEPS=2 REG_MIN=1 FOC_STEPS=2 FOC_MIN=1 FRAMES=4 CAP=300 SDF_ITERS=2 SDF_CAP=300
   REG_EXTRA=$'train_frames = 4\nmesh_objects = 0\noverlap = [0.0, 1.0]'
   FOC_EXTRA=$'variants_per_frame = 0\nn_procedural = 4\nckpt_every = 1'
 else
-  REG_STEPS=10000 REG_MIN=3.5 FOC_STEPS=10700 FOC_MIN=3.5 FRAMES=140 CAP=270
+  REG_STEPS=10000 REG_MIN=2.5 FOC_STEPS=10700 FOC_MIN=2.5 FRAMES=140 CAP=200
+  SDF_ITERS=${SDF_ITERS:-3000} SDF_CAP=200
   REG_EXTRA="" FOC_EXTRA=""
 fi
 
@@ -87,17 +88,39 @@ timeout "$CAP" "$PY" -m offline_geometry.focal_depth.train --out "$OUT/focal_dep
   --config "$OUT/focal_depth/config.toml" --device "$DEVICE" --minutes "$FOC_MIN" \
   > "$OUT/focal_depth/train.json" 2>> "$LOG" || log "FocDepthFormer training failed or hit its cap (rc $?)"
 
-# 4. the photometric SDF fits: not on a GPU in this version
-echo "not run: the view-based SDF fit (reconstruct --method sdf|wavelet-sdf) runs on the CPU only in this version; it refuses --device cuda" \
-  > "$OUT/sdf_fits.txt"
-log "SDF fits: not run (CPU only in this version)"
+# 4. the photometric SDF fits at the thesis's scale, on the 6-view bunny
+mkdir -p "$OUT/sdf"
+log "SDF fits (thesis scale, photometric): $SDF_ITERS steps each, at most $SDF_CAP s"
+timeout "$SDF_CAP" "$PY" - "$OUT/sdf" "$DEVICE" "$SDF_ITERS" "$DATA" <<'PYEOF' \
+  > "$OUT/sdf/train.json" 2>> "$LOG" || log "SDF fits failed or hit their cap (rc $?)"
+import json, os, sys
+from pathlib import Path
+import numpy as np
+from offline_geometry.common.device import pick_device
+from offline_geometry.reconstruction.bench import learned_views
+from offline_geometry.common.io import read_obj
+from offline_geometry.reconstruction.triplane_sdf import THESIS_SCALE
+out, dev, iters, data = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]), Path(sys.argv[4])
+gt_v, gt_f = read_obj(data / "meshes" / "stanford_bunny.obj")
+tau = float(np.ptp(gt_v, 0).max()) / 100.0
+scale = {k: v for k, v in THESIS_SCALE.items() if k != "iters"}
+hw = (240, 320)
+if os.environ.get("TINY"):  # the dry run: the same code on a toy scale
+    scale = dict(rays=64, n_samples=8, n_importance=8, hidden=32, mc_resolution=32)
+    hw = (64, 80)  # the wavelet prior needs sides divisible by 2^3
+res = learned_views(out, gt_v, gt_f, 6, hw, tau, iters, "photometric", scale, dev)
+res["scale"] = scale
+res["device"] = str(pick_device(dev))
+res["steps"] = iters
+print(json.dumps(res, default=str))
+PYEOF
 
 "$PY" - "$OUT" <<'PYEOF'
 import json, sys
 from pathlib import Path
 out = Path(sys.argv[1])
-res = {"device": (out / "device.txt").read_text(), "sdf_fits": (out / "sdf_fits.txt").read_text().strip()}
-for stage in ("registration", "focal_depth"):
+res = {"device": (out / "device.txt").read_text()}
+for stage in ("registration", "focal_depth", "sdf"):
     f = out / stage / "train.json"
     txt = f.read_text().strip().splitlines() if f.exists() else []
     res[stage] = json.loads(txt[-1]) if txt else {"failed": "no summary (see run.log)"}

@@ -56,7 +56,7 @@ from pathlib import Path
 
 import numpy as np
 
-from offline_geometry.common.device import DeviceError, cpu_only
+from offline_geometry.common.device import DeviceError
 
 EXIT_INPUT = 2
 CLOUD_SUFFIXES = (".ply", ".pcd", ".npy")
@@ -216,7 +216,9 @@ def cmd_reconstruct(a: argparse.Namespace) -> int:
     t0 = perf_ns()
     try:
         if a.method != "tsdf":
-            cpu_only(a.device, "the SDF fit")
+            from offline_geometry.common.device import pick_device
+
+            pick_device(a.device)  # refused before the frames are read
         mesh_format(a.out)
         from offline_geometry.pipeline import PipelineConfig, list_frames, read_frames
 
@@ -247,6 +249,7 @@ def cmd_reconstruct(a: argparse.Namespace) -> int:
                 a.scale,
                 not a.json,
                 sdf_loss_overrides(a.sdf_loss),
+                a.device,
             )
         path = write_mesh(mesh, a.out)
     except (GeometryInputError, ReconstructionError, OSError, DeviceError) as e:

@@ -39,12 +39,3 @@ def add_device_argument(ap) -> None:
         default="auto",
         help="cpu, cuda, cuda:N or auto (CUDA when torch sees a GPU; default)",
     )
-
-
-def cpu_only(name: str | None, what: str) -> str:
-    """For the parts that run on the CPU only (the view-based SDF fit, for now): `cpu` and `auto`
-    give "cpu"; asking for CUDA is refused, never silently run on the CPU."""
-    name = (name or "auto").strip().lower()
-    if name in ("auto", "cpu"):
-        return "cpu"
-    raise DeviceError(f"--device {name}: {what} runs on the CPU only in this version")

@@ -104,11 +104,22 @@ def bunny_views(
 
 
 def learned_views(
-    out: Path, gt_v, gt_f, n_views: int, hw, tau: float, iters: int, sdf_loss: str = "depth"
+    out: Path,
+    gt_v,
+    gt_f,
+    n_views: int,
+    hw,
+    tau: float,
+    iters: int,
+    sdf_loss: str = "depth",
+    scale: dict | None = None,
+    device: str = "cpu",
 ) -> dict:
     """The triplane SDF on colour renders of the bunny (procedural texture), with and
     without the wavelet prior's planes (the depth of the same views feeds the prior and,
-    with `sdf_loss` "depth", the loss, with the empty background as free space)."""
+    with `sdf_loss` "depth", the loss, with the empty background as free space). `scale`:
+    TriplaneSDFConfig fields (triplane_sdf.THESIS_SCALE: the thesis's rays, samples and
+    decoder; bench/gpu_run.sh); `device` where the fit runs."""
     from offline_geometry.reconstruction.sdf_frames import sdf_loss_overrides
     from offline_geometry.reconstruction.triplane_sdf import (
         SceneBox,
@@ -123,9 +134,9 @@ def learned_views(
     res = {}
     for key, use_w in (("wavelet_sdf", True), ("sdf", False)):
         loss = sdf_loss_overrides(sdf_loss, empty_background=True)
-        cfg = TriplaneSDFConfig(iters=iters, use_wavelet=use_w, **loss)
+        cfg = TriplaneSDFConfig(**{**(scale or {}), "iters": iters, "use_wavelet": use_w, **loss})
         t0 = perf_ns()
-        mesh, info = reconstruct_views(V, box, cfg, progress=True)
+        mesh, info = reconstruct_views(V, box, cfg, progress=True, device=device)
         m = mesh_scores(mesh, gt_v, gt_f, tau)
         m.update(
             mesh=write_mesh(mesh, out / f"bunny_{key}.ply"),
@@ -133,6 +144,7 @@ def learned_views(
             fit_s=info["fit_s"],
             iters=iters,
             sdf_loss=sdf_loss,
+            device=device,
             final=info["history"][-1],
             peak_rss_mb=peak_rss_mb(),
         )

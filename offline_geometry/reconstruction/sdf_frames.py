@@ -64,6 +64,7 @@ def sdf_mesh(
     scale: int = 4,
     progress: bool = True,
     overrides: dict | None = None,
+    device: str = "cpu",
 ):
     """The triplane SDF (NeuS) fitted to posed RGB-D frames, colour and depth at 1/scale
     resolution (K scaled), from `start_sphere` (a room: inside out, the cameras in free
@@ -102,6 +103,6 @@ def sdf_mesh(
         **start,
         **(overrides or {}),
     )
-    mesh, info = reconstruct_views(V, box, cfg, progress=progress)
+    mesh, info = reconstruct_views(V, box, cfg, progress=progress, device=device)
     info["resolution"] = f"{hw[1]}x{hw[0]}"
     return mesh, info

@@ -208,7 +208,9 @@ def render_rays(
     hit = far > near + 1e-4
     far = torch.where(hit, far, near + 1e-3)
     N, S = len(o), cfg.n_samples
-    u = (torch.arange(S, dtype=o.dtype) + (torch.rand(N, S, generator=gen) if train else 0.5)) / S
+    # the draws come from the CPU generator (the same samples on every device), then move
+    jitter = torch.rand(N, S, generator=gen).to(o.device) if train else 0.5
+    u = (torch.arange(S, dtype=o.dtype, device=o.device) + jitter) / S
     t = near[:, None] + (far - near)[:, None] * u
     if cfg.n_importance:
         with torch.no_grad():
@@ -217,8 +219,8 @@ def render_rays(
             w = _weights(_alpha(f.view(N, S), 64.0)) + 1e-5
             cdf = torch.cumsum(w / w.sum(1, keepdim=True), 1)
             cdf = torch.cat([torch.zeros_like(cdf[:, :1]), cdf], 1)
-            uu = torch.rand(N, cfg.n_importance, generator=gen) if train else (
-                torch.linspace(0, 1, cfg.n_importance + 2)[1:-1].expand(N, -1)
+            uu = torch.rand(N, cfg.n_importance, generator=gen).to(o.device) if train else (
+                torch.linspace(0, 1, cfg.n_importance + 2, device=o.device)[1:-1].expand(N, -1)
             )  # fmt: skip
             idx = torch.searchsorted(cdf, uu.contiguous(), right=True).clamp(1, S - 1)
             lo, hi = t.gather(1, idx - 1), t.gather(1, idx)
@@ -308,8 +310,9 @@ def depth_terms(model, planes, depth_r, acc, z, ray_len, surf, box, cfg, gen, sa
     from offline_geometry.reconstruction.points_sdf import igr_terms
 
     z = np.where(np.isfinite(z), z, 0.0)
-    ok = torch.from_numpy(z > 0)
-    t_true = torch.from_numpy((z * ray_len / box.half).astype(np.float32))
+    dev = depth_r.device
+    ok = torch.from_numpy(z > 0).to(dev)
+    t_true = torch.from_numpy((z * ray_len / box.half).astype(np.float32)).to(dev)
     zero = depth_r.new_zeros(())
     terms = {"depth": zero, "surface": zero, "normal": zero, "mask": zero}
     if ok.any():
@@ -318,9 +321,9 @@ def depth_terms(model, planes, depth_r, acc, z, ray_len, surf, box, cfg, gen, sa
             front = ok[:, None] & (samples["t"] < (t_true - cfg.free_margin)[:, None])
             terms["free"] = torch.relu(-samples["f"][front]).mean() if front.any() else zero
     if cfg.lam_surface:
-        idx = torch.randint(0, len(surf[0]), (cfg.surface_batch,), generator=gen)
+        idx = torch.randint(0, len(surf[0]), (cfg.surface_batch,), generator=gen).to(dev)
         x = surf[0][idx]
-        near = x + torch.randn(x.shape, generator=gen) * cfg.surface_sigma
+        near = x + torch.randn(x.shape, generator=gen).to(dev) * cfg.surface_sigma
         l_s, l_n, l_e, _ = igr_terms(
             lambda q: model.sdf(q, planes)[0], x, surf[1][idx], near
         )  # fmt: skip
@@ -347,12 +350,18 @@ def fit_views(
     progress=False,
     depths=None,
     step_callback=None,
+    device="cpu",
 ):
     """Per-scene optimisation on posed colour images (each H×W×3 in [0, 1]), and on their
     depth maps (H×W, world units, 0 = none) when the config's depth weights are set.
     `step_callback(step)`, if given, is called after each optimiser step (a timing or
-    progress hook). Returns the model and its history."""
+    progress hook). `device` (common/device.py): where the model and the rays live; every
+    random draw comes from the CPU generator, so a seed fits the same on every device.
+    Returns the model and its history."""
+    from offline_geometry.common.device import pick_device
     from offline_geometry.common.timing import perf_ns
+
+    dev = pick_device(device)
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -367,7 +376,8 @@ def fit_views(
         flat_depths = [np.asarray(D, np.float64).reshape(-1) for D in depths]
     if cfg.lam_surface:
         surf = oriented_depth_points(depths, Ks, poses, box, cfg.surface_max_points, rng)
-    model = TriplaneSDF(cfg, wave_planes)
+        surf = tuple(x.to(dev) for x in surf)
+    model = TriplaneSDF(cfg, wave_planes).to(dev)
     net_params = [p for n, p in model.named_parameters() if n != "planes"]
     opt = torch.optim.Adam(
         [{"params": [model.planes], "lr": cfg.lr_planes}, {"params": net_params, "lr": cfg.lr_net}]
@@ -388,11 +398,11 @@ def fit_views(
             g["lr"] = base * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
         v = int(rng.integers(len(images)))
         pix = rng.choice(n_pix, cfg.rays, replace=False)
-        o, d = rays_of(Ks[v], poses[v], hw, box, pix)
+        o, d = (x.to(dev) for x in rays_of(Ks[v], poses[v], hw, box, pix))
         planes = model.fused_planes()
         samples = {} if cfg.lam_free else None
         c, acc, eik, depth_r = render_rays(model, o, d, planes, gen, True, samples)
-        l_rgb = ((c - cols[v][pix]) ** 2).mean()
+        l_rgb = ((c - cols[v][pix].to(dev)) ** 2).mean()
         loss = l_rgb + cfg.lam_eikonal * eik
         terms = {}
         if use_depth:
@@ -432,8 +442,10 @@ def extract_mesh(model: TriplaneSDF, box: SceneBox, resolution: int = 128):
 
     planes = model.fused_planes()
 
+    dev = planes.device
+
     def f(x: np.ndarray) -> np.ndarray:
-        return model.sdf(torch.from_numpy(x).float(), planes)[0].numpy()
+        return model.sdf(torch.from_numpy(x).float().to(dev), planes)[0].cpu().numpy()
 
     m = mesh_of_sdf(f, np.full(3, -1.0), 2.0 / resolution, (resolution,) * 3)
     m.vertices = m.vertices * box.half + box.centre
@@ -463,7 +475,12 @@ def wavelet_planes_for(views, box: SceneBox, res: int, weights=None) -> torch.Te
 
 
 def reconstruct_views(
-    views, box: SceneBox, cfg: TriplaneSDFConfig, progress: bool = False, ae_weights=None
+    views,
+    box: SceneBox,
+    cfg: TriplaneSDFConfig,
+    progress: bool = False,
+    ae_weights=None,
+    device="cpu",
 ):
     """Posed colour (and, for the wavelet prior, depth) views → fitted SDF → mesh; returns
     (mesh, info) with the fit's history and timings."""
@@ -473,7 +490,7 @@ def reconstruct_views(
     wp = wavelet_planes_for(views, box, cfg.res, ae_weights) if cfg.use_wavelet else None
     t_wave = (perf_ns() - t0) * 1e-9
     model, info = fit_views(
-        views.images, views.Ks, views.poses, box, cfg, wp, progress, views.depths
+        views.images, views.Ks, views.poses, box, cfg, wp, progress, views.depths, device=device
     )
     t0 = perf_ns()
     mesh = extract_mesh(model, box, cfg.mc_resolution)

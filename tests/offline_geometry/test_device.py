@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from offline_geometry.common import se3
-from offline_geometry.common.device import DeviceError, cpu_only, pick_device
+from offline_geometry.common.device import DeviceError, pick_device
 
 NO_CUDA = not torch.cuda.is_available()
 
@@ -22,9 +22,6 @@ def test_pick_device():
     assert pick_device(None) == pick_device("auto")
     with pytest.raises(DeviceError, match="expected one of"):
         pick_device("tpu")
-    assert cpu_only("auto", "x") == "cpu" and cpu_only("cpu", "x") == "cpu"
-    with pytest.raises(DeviceError, match="runs on the CPU only"):
-        cpu_only("cuda", "the SDF fit")
 
 
 @pytest.mark.skipif(not NO_CUDA, reason="a GPU is visible")

@@ -1,6 +1,6 @@
 """bench/gpu_run.sh, dry-run on the CPU with tiny settings (issue 37): every stage runs
-(surfels, registration training, FocDepthFormer training), the SDF stage says it did not
-run, and the results land in one folder."""
+(surfels, registration training, FocDepthFormer training, the thesis-scale photometric
+SDF fits), and the results land in one folder."""
 
 from __future__ import annotations
 
@@ -34,10 +34,11 @@ def test_gpu_run_dry_run_on_the_cpu(tmp_path):
     )
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:] + log[-3000:]
     res = json.loads((tmp_path / "out" / "results.json").read_text())
-    for stage in ("registration", "focal_depth"):
+    for stage in ("registration", "focal_depth", "sdf"):
         assert res[stage].get("steps", 0) >= 1, (stage, res[stage], log[-3000:])
         assert res[stage].get("device") == "cpu", res[stage]
-    assert res["sdf_fits"].startswith("not run")
+    for fit in ("wavelet_sdf", "sdf"):  # the photometric fits, scored against the mesh
+        assert res["sdf"][fit]["iters"] == 2 and "chamfer" in res["sdf"][fit], res["sdf"][fit]
     assert "failed" not in log
 
 
