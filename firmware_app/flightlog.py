@@ -10,6 +10,7 @@ says how much it dropped.
 
 from __future__ import annotations
 
+import abc
 import base64
 import dataclasses
 import functools
@@ -89,7 +90,7 @@ def frame_payload(frame: Frame, jpeg_quality: int = 80) -> dict[str, Any] | None
     }
 
 
-class LogSink:
+class LogSink(abc.ABC):
     """The write API every log target shares (the MCAP file, the live view): records,
     JSON payloads, parameter events and frames, each as (topic, schema, payload, time) to
     `_emit`. `mirror` (a telemetry.foxglove_live.LiveView, or None) gets a copy of each
@@ -98,8 +99,9 @@ class LogSink:
 
     mirror = None
 
+    @abc.abstractmethod
     def _emit(self, topic: str, schema_name: str, schema: Any, payload: dict, t_ns: int) -> None:
-        raise NotImplementedError
+        """Write one message: the target's only duty (the file, the live view)."""
 
     def write(self, topic: str, record: Any, log_time_ns: int | None = None) -> None:
         """Log a record dataclass as JSON on `topic` (log time defaults to record.t_ns)."""

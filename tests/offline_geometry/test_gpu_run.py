@@ -16,17 +16,20 @@ ROOT = Path(__file__).resolve().parents[2]
 DATA = ROOT.parent / "shared" / "data"
 
 
-@pytest.mark.slow
-def test_gpu_run_dry_run_on_the_cpu(tmp_path):
-    env = dict(os.environ, TINY="1", DEVICE="cpu", PY=sys.executable, DATA=str(DATA))
-    r = subprocess.run(
-        ["bash", str(ROOT / "bench" / "gpu_run.sh"), str(tmp_path / "out")],
+def _gpu_run(out: Path, timeout: float, **env) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        ["bash", str(ROOT / "bench" / "gpu_run.sh"), str(out)],
         cwd=ROOT,
-        env=env,
+        env=dict(os.environ, PY=sys.executable, DATA=str(DATA), **env),
         capture_output=True,
         text=True,
-        timeout=900,
+        timeout=timeout,
     )
+
+
+@pytest.mark.slow
+def test_gpu_run_dry_run_on_the_cpu(tmp_path):
+    r = _gpu_run(tmp_path / "out", 900, TINY="1", DEVICE="cpu")
     log = (
         (tmp_path / "out" / "run.log").read_text()
         if (tmp_path / "out" / "run.log").exists()
@@ -47,13 +50,5 @@ def test_gpu_run_refuses_a_device_the_machine_lacks(tmp_path):
 
     if torch.cuda.is_available():
         pytest.skip("a GPU is visible")
-    env = dict(os.environ, DEVICE="cuda", PY=sys.executable, DATA=str(DATA))
-    r = subprocess.run(
-        ["bash", str(ROOT / "bench" / "gpu_run.sh"), str(tmp_path / "out")],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    r = _gpu_run(tmp_path / "out", 120, DEVICE="cuda")
     assert r.returncode == 2 and "--device cuda" in r.stderr

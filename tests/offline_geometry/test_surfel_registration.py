@@ -90,32 +90,17 @@ def test_free_space_violation_counts_points_in_front_of_the_seen_surface():
 
 def test_register_cli_with_the_learned_model_on_rgbd_prefixes():
     a, b = ROOT / "frame-000150", ROOT / "frame-000160"
-    p = subprocess.run(
-        [sys.executable, "-m", "offline_geometry", "register", str(a), str(b)]
-        + ["--method", "surfel+icp", "--voxel", "0.05", "--json"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=REPO,
-    )
-    assert p.returncode == 0, p.stderr
-    out = json.loads(p.stdout)
+    rc, out, err = _register(str(a), str(b), "--method", "surfel+icp", "--voxel", "0.05")
+    assert rc == 0, err
     T_gt = np.linalg.inv(read_rgbd(b).pose) @ read_rgbd(a).pose
     T = np.array(out["T"])
     assert se3.rotation_error_deg(T_gt[:3, :3], T[:3, :3]) < 5.0
     assert se3.translation_error(T_gt[:3, 3], T[:3, 3]) < 0.10
     assert out["method"] == "surfel+icp" and len(out["group_scores"]) == 8
     assert out["free_space_consistent"] and out["free_space_violation"] <= MAX_VIOLATION
-    g = subprocess.run(
-        [sys.executable, "-m", "offline_geometry", "register", str(a), str(b)]
-        + ["--method", "surfel+icp", "--surfels", "grid", "--json"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=REPO,
-    )
-    assert g.returncode == 0, g.stderr
-    Tg = np.array(json.loads(g.stdout)["T"])
+    rc, grid, err = _register(str(a), str(b), "--method", "surfel+icp", "--surfels", "grid")
+    assert rc == 0, err
+    Tg = np.array(grid["T"])
     assert se3.rotation_error_deg(T_gt[:3, :3], Tg[:3, :3]) < 5.0
 
 
