@@ -164,22 +164,19 @@ def main(argv=None) -> int:
                 flush=True,
             )
     print()
+    median_s = {}
     for m in methods:
         mine = [r for r in rows if r["method"] == m and r["counted"]]
         wrong_but_converged = sum(1 for r in mine if not r["success"] and r["converged"])
-        t = np.median([r["time_s"] for r in mine])
+        median_s[m] = t = float(np.median([r["time_s"] for r in mine]))
         print(
             f"{m:11s} {sum(r['success'] for r in mine)}/{len(mine)} cases; "
             f"wrong poses reported converged: {wrong_but_converged}; median time {t:.2f} s"
         )
-    if "check-only" in methods and "surfel+icp" in methods:
-        t_c = np.median([r["time_s"] for r in rows if r["method"] == "check-only" and r["counted"]])
-        t_s = np.median([r["time_s"] for r in rows if r["method"] == "surfel+icp" and r["counted"]])
-        print(f"surfel+icp / check-only median time: {t_s / t_c:.2f}x")
-    if "open3d" in methods and "surfel+icp" in methods:
-        t_o = np.median([r["time_s"] for r in rows if r["method"] == "open3d" and r["counted"]])
-        t_s = np.median([r["time_s"] for r in rows if r["method"] == "surfel+icp" and r["counted"]])
-        print(f"surfel+icp / open3d median time: {t_s / t_o:.2f}x")
+    for peer in ("check-only", "open3d"):
+        if peer in median_s and "surfel+icp" in median_s:
+            ratio = median_s["surfel+icp"] / median_s[peer]
+            print(f"surfel+icp / {peer} median time: {ratio:.2f}x")
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1, default=float))
     return 0
