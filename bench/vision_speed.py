@@ -6,7 +6,14 @@ is 25 ms for the whole vision step) and the 1 ms PF target.
 The flow is timed on a sequence of consecutive frames (400 m, 25 m/s, 20 Hz, a slow
 turn): its cost is the frame-to-frame tracking of every frame plus, once per keyframe
 interval, the corner detection and the fit; the median is of every frame's cost and the
-mean is reported beside it."""
+mean is reported beside it.
+
+The issue's figure is the whole step as the vision process runs it:
+`VisionPipeline.process` (segmenter, skyline, ground plane, flow, with the default
+parameter table) timed per frame on the consecutive sequence, at the camera's capture
+size (the scenarios' 320×240) and at 640×480; median and p90 of every frame over
+`--reps` passes. The itemised sum above is of separate medians and does not add up to
+the whole step exactly."""
 
 from __future__ import annotations
 
@@ -83,8 +90,37 @@ def sequence(n: int = 40, width: int = 640, height: int = 480):
     return out
 
 
+def whole_step(seq, reps: int = 3) -> list[float]:
+    """Seconds per frame of `VisionPipeline.process` over `seq` (frames, attitudes),
+    `reps` passes, each with a new pipeline (the first skyline reference and the flow's
+    keyframes come again)."""
+    from firmware_app.estimation.segmenter import Segmenter
+    from firmware_app.param_table import build_param_table
+    from firmware_app.records import Frame
+    from firmware_app.vision.pipeline import pipeline_from_table
+
+    table = build_param_table()
+    seg = Segmenter(params=table.snapshot("SEG_"))
+    out = []
+    for _rep in range(reps):
+        pipe = pipeline_from_table(seg, table)
+        rng = np.random.default_rng(0)
+        for k, (img, att) in enumerate(seq):
+            frame = Frame(int(k * 5e7), img, k)
+            t0 = time.perf_counter()
+            pipe.process(frame, rng, 400.0, att[2], att)
+            out.append(time.perf_counter() - t0)
+    return out
+
+
 def main() -> None:
+    import argparse
+
     import cv2
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--reps", type=int, default=3, help="passes of the whole-step sequence")
+    args = ap.parse_args()
 
     from firmware_app.estimation.geometry import PinholeCamera
     from firmware_app.estimation.ground_plane import GroundParams, ground_observation
@@ -154,10 +190,24 @@ def main() -> None:
         f"particle filter N={pf.params.n}: predict+update+estimate {ms(t_pf):.3f} ms "
         f"(median of 500); ratio to the 1 ms target {ms(t_pf):.2f}"
     )
+    whole = {}
+    for w, h in ((320, 240), (640, 480)):
+        ts = whole_step(seq if w == 640 else sequence(width=w, height=h), args.reps)
+        p90 = float(np.percentile(ts, 90)) * 1000
+        whole[f"{w}x{h}"] = (ms(ts), p90)
+        print(
+            f"whole vision step (VisionPipeline.process) @{w}x{h}: median {ms(ts):.2f} ms, "
+            f"p90 {p90:.2f} ms, max {max(ts) * 1000:.1f} ms ({len(ts)} frames, "
+            f"{args.reps} passes); ratio of the median to the 25 ms target {ms(ts) / 25:.2f}"
+        )
     print(
         json.dumps(
             {
                 "vision_speed": {
+                    "whole_320x240_median_ms": round(whole["320x240"][0], 3),
+                    "whole_320x240_p90_ms": round(whole["320x240"][1], 3),
+                    "whole_640x480_median_ms": round(whole["640x480"][0], 3),
+                    "whole_640x480_p90_ms": round(whole["640x480"][1], 3),
                     "segmenter_ms": round(ms(t_seg), 3),
                     "skyline_ms": round(ms(t_sky), 3),
                     "pf_ms": round(ms(t_pf), 4),
