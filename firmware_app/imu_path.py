@@ -83,6 +83,8 @@ class ImuPath:
         # the last optical-flow velocity: (forward, left, up) m/s in its heading's frame,
         # its standard deviation, the time it goes stale
         self._flow: tuple[np.ndarray, float, int] | None = None
+        # the current run of usable flow velocities: (its first arrival, the last's) ns
+        self._flow_run: tuple[int, int] | None = None
         self._aided_since = 0
         self._disagree: float | None = None  # mean |aided vertical − estimate|, rad
         self.path_acc = PathAcceleration(self.madgwick.params.vel_acc_s)
@@ -285,12 +287,25 @@ class ImuPath:
     def set_flow(self, fr, now_ns: int, fp) -> None:
         """A valid optical-flow result (ground_flow.FlowResult; `fp` the FLOW_ params).
         Its heading rate corrects the gyro's vertical offset (FLOW_BIAS_TAU). Its velocity
-        aids the level above FLOW_MIN_V (a hover has no turn to correct), kept in its
+        aids the level above FLOW_MIN_V (a hover has no turn to correct) and
+        FLOW_MIN_SNR of its own sigma, once such velocities have come without a break for
+        FLOW_RUN_S (a fast rotation reads as motion, in short bursts), kept in its
         heading's frame: a vehicle in a steady turn keeps its velocity there while the
         heading turns, so it is turned to the current heading when used, for FLOW_TO."""
         self._learn_vertical_offset(fr, fp)
         speed = math.hypot(fr.v_enu[0], fr.v_enu[1])
-        if speed < fp.min_v:
+        if speed < fp.min_v or speed < fp.min_snr * float(fr.sd_m_s):
+            self._flow = None  # no motion to correct, or none that the flow is sure of
+            self._flow_run = None
+            return
+        run = self._flow_run
+        if run is None or now_ns - run[1] > fp.to * 1e9:
+            run = (now_ns, now_ns)  # a new run (the last usable one went stale)
+        self._flow_run = run = (run[0], now_ns)
+        if now_ns - run[0] < fp.run_s * 1e9:
+            # Not yet: one stray velocity does not aid the level (a hovering camera that
+            # pitches fast reads 2-7 m/s of flow that is its rotation, in bursts; aiding
+            # on those let Madgwick learn a gyro offset of 3 mrad/s from them).
             self._flow = None
             return
         v_h = rot_z(-fr.heading_rad) @ np.asarray(fr.v_enu, float)

@@ -154,6 +154,16 @@ PARAMS = ParamGroup(
             units="rad/s",
             doc="bound of that learnt offset",
         ),
+        Param(
+            "AID_RUN_S",
+            float,
+            5.0,
+            range=(0.0, 120.0),
+            units="s",
+            doc="the velocity-aided IMU level corrects the level-start skyline reference "
+            "(which is exact until the vehicle moves) only once aided this long without a "
+            "break: a hovering camera's spurious flow aids it in bursts of 0.5-4 s",
+        ),
     ],
     name="FusionParams",
 )
@@ -179,6 +189,7 @@ class Fusion:
         self.restarts = 0
         self.aided = False
         self.aided_sd = 0.0
+        self._aided_since: int | None = None  # start of the current run of aided samples
         self.ref = ReferenceOffset()  # the skyline reference's offset (ref_offset.py)
         self.abs_rejected_in_row = 0  # absolute cues gated out while the skyline passed
         self.last_absolute_ns: int | None = None  # an absolute vision cue last accepted
@@ -211,6 +222,10 @@ class Fusion:
         self.yaw = imu_yaw
         self.aided = aided
         self.aided_sd = aided_sd
+        if not aided:
+            self._aided_since = None
+        elif self._aided_since is None:
+            self._aided_since = t_ns
         # The rotation over (t - dt, t] is that of the mean rate of the interval: the
         # trapezoid of the two samples. Integrating the end sample alone (rectangle) puts
         # the attitude half a sample (5 ms) ahead whenever the rate changes.
@@ -267,7 +282,7 @@ class Fusion:
         if cues and self.restarts == restarts:
             absolute_in = any(c[0] in trusted for c in cues)
             tau = self.params.bias_tau_abs if absolute_in else self.params.bias_tau
-            self._learn_bias([c[1:] for c in cues], tau)
+            self._learn_bias([c[1:] for c in cues], tau, absolute_in)
         if any(c[0] in trusted for c in cues):
             self.last_absolute_ns = self.t_ns
         kept = [c[1:] for c in cues]
@@ -323,7 +338,7 @@ class Fusion:
             var += math.atan(v_off * wz / 9.81) ** 2
         return self._last_imu[0], self._last_imu[1], var
 
-    def _learn_bias(self, cues: list, tau: float) -> None:
+    def _learn_bias(self, cues: list, tau: float, absolute_in: bool = False) -> None:
         """The gyro's residual offset after the boot calibration (its in-run drift, the
         calibration's own error) makes the prediction run ahead of every cue by the same
         sign, and the particle filter, a proportional correction, then sits behind the
@@ -333,10 +348,14 @@ class Fusion:
         b += −ν / FUS_BIAS_TAU per update: the integral term of a PI (Mahony-style)
         observer. Mapped to body rates through the ZYX kinematics, bounded by
         FUS_BIAS_MAX. Slow (minutes), because ν carries the cue's noise. A constant
-        reference error gives no steady innovation, so it is not taken for a bias. Not
-        while the IMU level is velocity-aided: Madgwick's ζ term learns the bias there."""
+        reference error gives no steady innovation, so it is not taken for a bias. While
+        the IMU level is velocity-aided Madgwick's ζ term learns the bias instead, from a
+        level good to the aiding velocity's error (the flow's: 0.02 rad in a turn), unless
+        an absolute vision cue (the ground horizon, a few mrad) is in the update
+        (`absolute_in`): then this learns the residual too, at FUS_BIAS_TAU_ABS
+        (turning_plain in docs/results/fusion_contract.md)."""
         t_last, self._bias_ns = self._bias_ns, self.t_ns
-        if tau <= 0 or self.aided or t_last is None:
+        if tau <= 0 or (self.aided and not absolute_in) or t_last is None:
             return
         r0, p0, _ = self.pf.estimate()
         if self.t_ns <= t_last or not (math.isfinite(r0) and math.isfinite(p0)):
@@ -378,17 +397,24 @@ class Fusion:
         its ground cues (inverse-variance mean), or without one the IMU's level (ref_offset.py).
 
         Which absolute level is trusted, and how fast: with a velocity-aided IMU (absolute
-        in turns too, its error fast noise) at FUS_REF_TAU; with a ground cue in the frame
-        always; otherwise only once the skyline has been handed over at a new heading (the
-        first reference, taken static and level, is better than an unaided IMU), at
-        FUS_CHAIN_TAU. Its default is a few seconds, not tens: in a hovering rig the
+        in turns too, its error fast noise) at FUS_REF_TAU, the level start's reference
+        only once aided for FUS_AID_RUN_S (it is exact until the vehicle moves; a short
+        burst of aiding is a spurious flow, and its offset would stay); with a ground cue
+        in the frame always; otherwise only once the skyline has been handed over at a new
+        heading (the first reference, taken static and level, is better than an unaided
+        IMU), at FUS_CHAIN_TAU. Its default is a few seconds, not tens: in a hovering rig the
         IMU's error is mostly gusts, which a few seconds of averaging remove, while a
         chain's error wanders below 0.1 Hz, so a crossover of a few seconds takes the
         better of each (the figures behind the default: docs/results/vision.md). The time
         constant shrinks as the absolute level's variance falls below the IMU's."""
         fp = self.params
         base = fp.ref_tau if self.aided else fp.chain_tau
-        if base <= 0 or not (absolute or self.aided or self.ref.chained):
+        settled = (
+            self.aided
+            and self._aided_since is not None
+            and self.t_ns - self._aided_since >= fp.aid_run_s * 1e9
+        )
+        if base <= 0 or not (absolute or settled or self.ref.chained):
             return
         abs_level = combine(absolute) if absolute else imu
         if abs_level is None:

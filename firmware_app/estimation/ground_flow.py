@@ -155,6 +155,25 @@ PARAMS = ParamGroup(
             units="rad/s",
             doc="a flow interval whose heading rate is less sure than this is not used",
         ),
+        Param(
+            "MIN_SNR",
+            float,
+            6.0,
+            range=(0.0, 100.0),
+            units="",
+            doc="and only when that speed is at least this many times its own sigma: a "
+            "hovering camera that pitches fast reads 2-7 m/s of flow that is its rotation, "
+            "at 1.5-5 sigma; a fixed wing at 25 m/s reads 40 sigma (0: off)",
+        ),
+        Param(
+            "RUN_S",
+            float,
+            1.0,
+            range=(0.0, 120.0),
+            units="s",
+            doc="and only once such velocities have come without a break (FLOW_TO) for "
+            "this long (0: the first one): one stray result does not aid the level",
+        ),
     ],
 )
 

@@ -17,7 +17,8 @@ the thesis, and eq. 21, line 873), in the sound form docs/architecture.md descri
 - Weights use a Gaussian likelihood of that distance, exp(−d²/2σ²). (The printed
   `exp(s − S)` is a typo: it does not decay with distance.)
 - One cue spawns children on Ω2 around it; two cues spawn children on Ω3 around the
-  inverse-variance fused mean μ_f = δ_f (μ1/δ1 + μ2/δ2), δ_f = (1/δ1 + 1/δ2)⁻¹. (The
+  inverse-variance fused mean (each weighted by how far its cell centre is from its draw,
+  see `_spawn`) μ_f = δ_f (μ1/δ1 + μ2/δ2), δ_f = (1/δ1 + 1/δ2)⁻¹. (The
   printed eq. 21 drops the δ_f factor, which makes μ_f scale with 1/δ.)
 - Particles older than PF_LIFE_S are demoted to the next coarser cells; coarse ones that old
   are culled (then refilled by resampling).
@@ -237,11 +238,24 @@ class ParticleFilter:
         worst = np.argsort(st.w)[:k]  # replace the least likely particles
         x = mu + rng.normal(0.0, math.sqrt(var), (k, 2))
         lv = np.full(k, level)
-        st.x[worst] = self._snap(x, lv)
+        born = self._snap(x, lv)
+        # Children are drawn from the cue, then born at their cells' centres. Given the
+        # mean weight each, a cue far sharper than a cell (the skyline's 1 mrad against
+        # Ω2's 4.4) put a fifth of the cloud on the nearest cell centre and pulled the
+        # estimate up to 0.4 mrad toward it (the fusion-contract test's roll sequences:
+        # pitch 1.16× the skyline's). The likelihood ratio of the centre to the draw
+        # undoes that pull: the mean weight times exp(−(d_born² − d_drawn²)/2σ²).
+        sig2 = var + omegas(p)[lv] ** 2 / 12.0
+        d_born = gravity_distance(born, (float(mu[0]), float(mu[1])))
+        d_drawn = gravity_distance(x, (float(mu[0]), float(mu[1])))
+        ratio = np.exp(-0.5 * (d_born**2 - d_drawn**2) / sig2)
+        # A draw beyond the limits is born at them, far from the cue by construction: no
+        # centre inside is nearer, so it keeps the mean weight (the limits decide there).
+        ratio = np.where(np.all(np.abs(x) <= p.lim, axis=1), ratio, 1.0)
+        st.x[worst] = born
         st.level[worst] = lv
         st.born_s[worst] = st.t_s
-        # Children share the cue's likelihood: give them the mean weight.
-        st.w[worst] = 1.0 / len(st.w)
+        st.w[worst] = ratio / len(st.w)
         st.w /= st.w.sum()
 
     def _resample(self, rng: np.random.Generator) -> None:

@@ -36,6 +36,10 @@ import math
 
 import numpy as np
 
+# The longest interval one measurement stands for in the tracking loop's gain (a 10 Hz
+# camera's frame; 20 Hz is the default).
+STEP_MAX_S = 0.1
+
 
 class ReferenceOffset:
     def __init__(self) -> None:
@@ -71,9 +75,13 @@ class ReferenceOffset:
             d = np.array([sky[0] - absolute[0], sky[1] - absolute[1]])
             self.offset = self.offset + self.drift * dt
             e = d - self.offset
-            k = min(2.0 * wn * dt, 1.0)
+            # One measurement is one frame's worth of evidence, however long ago the last
+            # one was: after a gap (the skyline out of view) the drift carries the offset
+            # over it, but the step toward this measurement stays a frame's.
+            dt_k = min(dt, STEP_MAX_S)
+            k = min(2.0 * wn * dt_k, 1.0)
             self.offset = self.offset + k * e
-            self.drift = self.drift + wn * wn * dt * e
+            self.drift = self.drift + wn * wn * dt_k * e
             self.var = (1.0 - k) ** 2 * self.var + k * k * absolute[2]
         self.last_ns = t_ns
 

@@ -300,11 +300,25 @@ def test_optical_flow_velocity_aids_the_level_and_goes_stale():
         if 20.0 < t < 50.0:
             errs.append(math.hypot(u.estimate.roll_rad, u.estimate.pitch_rad))
     assert float(np.sqrt(np.mean(np.square(errs)))) < 0.02  # plain: 0.18 rad (test above)
-    assert all(a and sd == pytest.approx(0.05 * 0.95 * v) for t, a, sd in aided_at if 1 < t < 50)
+    # aided once the flow's velocities have come for FLOW_RUN_S (1 s), not before
+    assert not any(a for t, a, _ in aided_at if t < 0.99)
+    assert all(a and sd == pytest.approx(0.05 * 0.95 * v) for t, a, sd in aided_at if 1.01 < t < 50)
     assert not any(a for t, a, _ in aided_at if t > 51.6)  # stale after FLOW_TO
     hover = FlowResult(0, 0, 0, (1.0, 0.5, 0.0), 0.05, 60, 0.1, True, "", 0.0)
     path.set_flow(hover, int(60e9), fp)  # below FLOW_MIN_V: no turn to correct
     assert path._flow is None
+    # A hovering camera pitching fast: 4.6 m/s of flow that is its rotation, at 4.9 sigma
+    # (pitch_test01_hold, 28 s): above FLOW_MIN_V, but unsure (FLOW_MIN_SNR 6), so unused.
+    spurious = FlowResult(0, 0, 0, (4.6, 0.2, 0.0), 0.94, 60, 0.1, True, "", 0.0)
+    path.set_flow(spurious, int(61e9), fp)
+    assert path._flow is None
+    # sure ones, every 0.5 s: used once they have come without a break for FLOW_RUN_S
+    sure = FlowResult(0, 0, 0, (8.0, 0.5, 0.0), 1.0, 60, 0.1, True, "", 0.0)
+    used = []
+    for k in range(14):
+        path.set_flow(sure, int(62e9 + k * 5e8), fp)
+        used.append(path._flow is not None)
+    assert used == [False] * 2 + [True] * 12  # from 1 s into the run on
 
 
 @pytest.mark.parametrize("offset_dps", [0.8, -3.0])
