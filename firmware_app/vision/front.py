@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from firmware_app.estimation import segmenter as seg_mod
 from firmware_app.estimation import skyline as sky_mod
 from firmware_app.estimation.cam_imu import CameraImuEstimator
@@ -144,7 +146,8 @@ class VisionFrontEnd:
             # first says it is within CAM_REF_LEVEL, so the IMU's level is taken instead
             # (and tracked: Fusion.new_reference).
             moving = bool(getattr(status, "moving_start", False))
-            imu = bool(self.params.get("CAM_REF_IMU")) or moving
+            turning = self._turning(fusion)
+            imu = bool(self.params.get("CAM_REF_IMU")) or moving or turning
             r, p, y = 0.0, 0.0, est.yaw_rad
             if imu:
                 # The IMU's level at the fitted frame's capture, not now: the frame is a
@@ -157,8 +160,31 @@ class VisionFrontEnd:
                 r, p, y = at
             self.backend.set_reference(fit, r, p, status.baro_alt_m, y)
             self._new_reference("imu" if imu else "initial", r, p, y, t_ns, fusion, log, fit.t_ns)
-            how = " at the IMU's level (the start was not still)" if moving else ""
+            how = (
+                " at the IMU's level (the start was not still)"
+                if moving
+                else " at the IMU's level (the camera was turning)"
+                if turning
+                else ""
+            )
             self._emit("vision", Severity.INFO, "skyline reference captured" + how)
+
+    def _turning(self, fusion) -> bool:
+        """The camera turned faster than CAM_REF_STILL over the last 0.5 s (the gyro's
+        rotation over that window): not the still start that level by procedure means
+        (a mixed sequence's skyline comes into view seconds into the motion)."""
+        lim = self.params.get("CAM_REF_STILL")
+        if lim <= 0:
+            return False
+        now = fusion.t_ns  # the last IMU sample's time (the history's newest)
+        hist = fusion.hist
+        if not hist.buf or hist.buf[0][0] > now - 500_000_000:
+            return False  # not 0.5 s of history yet: the boot's still start
+        dR = hist.delta(now - 500_000_000, now)
+        if dR is None:
+            return False
+        angle = math.acos(max(-1.0, min(1.0, (float(np.trace(dR)) - 1.0) / 2.0)))
+        return angle > lim * 0.5
 
     def _maybe_rereference(self, st, t_ns, status, fusion, log) -> None:
         est, fused = status.imu_estimate, status.fused

@@ -57,6 +57,16 @@ CAM_PARAMS = ParamGroup(
             units="",
             doc="reference attitude: 0 the start is level by procedure (thesis), 1 the IMU's",
         ),
+        Param(
+            "REF_STILL",
+            float,
+            0.04,
+            range=(0.0, 1.0),
+            units="rad/s",
+            doc="level by procedure holds only while the camera is still at its start: a "
+            "first reference taken while it turns faster than this (mean over the last "
+            "0.5 s) takes the IMU's level instead (the skyline came into view mid-motion)",
+        ),
     ],
 )
 
