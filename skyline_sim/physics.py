@@ -117,7 +117,13 @@ class MotionProfile:
         freqs = rng.uniform(0.02, 0.25, k)
         phases = rng.uniform(0, 2 * math.pi, k)
         weights = rng.uniform(0.5, 1.0, k)
-        s = sum(w * np.sin(2 * math.pi * f * t + p) for w, f, p in zip(weights, freqs, phases))
+        # minus its value at t = 0: the motion starts from level, as the scenarios' static
+        # start says (the thesis's rig starts static and level); without it the rig sat
+        # up to 2.4 deg off level through the start (mixed_test02_hold: -42/+43 mrad)
+        s = sum(
+            w * (np.sin(2 * math.pi * f * t + p) - math.sin(p))
+            for w, f, p in zip(weights, freqs, phases)
+        )
         sd = sum(
             w * 2 * math.pi * f * np.cos(2 * math.pi * f * t + p)
             for w, f, p in zip(weights, freqs, phases)
