@@ -219,16 +219,13 @@ def cue_rmse(data) -> dict[str, tuple[float, float, int]]:
     as measured (before the fusion removes its reference's offset), `ground` the
     ground-plane horizon. Only cues with samples."""
     est, sky, gnd, tr = data[1], data[2], data[3], data[4]
-    tt = np.array([x["t_ns"] for x in tr])
-    roll = np.unwrap([x["cam_roll_rad"] for x in tr])
-    pitch = np.array([x["cam_pitch_rad"] for x in tr])
     out = {}
     for name, rows in (("imu", est), ("skyline", sky), ("ground", gnd)):
         if not rows:
             continue
-        t = np.array([c["t_ns"] for c in rows])
-        er = np.array([c["roll_rad"] for c in rows]) - np.interp(t, tt, roll)
-        ep = np.array([c["pitch_rad"] for c in rows]) - np.interp(t, tt, pitch)
+        t = np.array([c["t_ns"] for c in rows], float)
+        r, p = (np.array([c[k] for c in rows]) for k in ("roll_rad", "pitch_rad"))
+        er, ep = _errors(tr, t, r, p)
         out[name] = (math.sqrt(np.mean(er**2)), math.sqrt(np.mean(ep**2)), len(rows))
     return out
 

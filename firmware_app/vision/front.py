@@ -21,11 +21,10 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from firmware_app.estimation import segmenter as seg_mod
 from firmware_app.estimation import skyline as sky_mod
 from firmware_app.estimation.cam_imu import CameraImuEstimator
+from firmware_app.estimation.geometry import rotmat_to_axis_angle
 from firmware_app.events import Emit, Severity
 from firmware_app.foxglove import (
     ANNOTATIONS_TOPIC,
@@ -177,14 +176,10 @@ class VisionFrontEnd:
         if lim <= 0:
             return False
         now = fusion.t_ns  # the last IMU sample's time (the history's newest)
-        hist = fusion.hist
-        if not hist.buf or hist.buf[0][0] > now - 500_000_000:
-            return False  # not 0.5 s of history yet: the boot's still start
-        dR = hist.delta(now - 500_000_000, now)
+        dR = fusion.hist.delta(now - 500_000_000, now)
         if dR is None:
-            return False
-        angle = math.acos(max(-1.0, min(1.0, (float(np.trace(dR)) - 1.0) / 2.0)))
-        return angle > lim * 0.5
+            return False  # not 0.5 s of history yet: the boot's still start
+        return rotmat_to_axis_angle(dR)[1] > lim * 0.5
 
     def _maybe_rereference(self, st, t_ns, status, fusion, log) -> None:
         est, fused = status.imu_estimate, status.fused
