@@ -189,6 +189,8 @@ class GimbalApp:
         self.mavlink = MavlinkGimbal(
             transport, self, signing_key, wall_time_s() if signing_key else None
         )
+        if self.vision is not None:  # the panorama's odometer takes its velocity too
+            self.vision.motion = self.mavlink.vehicle_motion
 
     @property
     def last_gyro(self) -> tuple[float, float, float]:

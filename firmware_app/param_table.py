@@ -178,6 +178,7 @@ def param_groups() -> list[ParamGroup]:
     from firmware_app.drivers.bno055 import PARAMS as BNO_PARAMS
     from firmware_app.estimation.accel_cal import PARAMS as INS_PARAMS
     from firmware_app.estimation.cam_imu import PARAMS as CAMIMU_PARAMS
+    from firmware_app.estimation.panorama import PARAMS as PANO_PARAMS
     from firmware_app.telemetry.endpoint import PARAMS as MAV_PARAMS
     from firmware_app.vision import CAM_PARAMS
 
@@ -199,6 +200,7 @@ def param_groups() -> list[ParamGroup]:
         INS_PARAMS,
         BNO_PARAMS,
         CAMIMU_PARAMS,
+        PANO_PARAMS,
     ]
 
 

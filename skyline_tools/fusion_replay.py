@@ -81,7 +81,12 @@ def load(path: str, tap: FusionTap | None = None):
     fits = [e["t_ns"] for e in iter_records(r, "/vision/line") if e.get("m") is not None]
     data.append(sorted(fits))
     refs = iter_records(r, "/vision/reference")
-    data.append([(e["t_ns"], e["why"], e.get("roll_rad"), e.get("pitch_rad")) for e in refs])
+    data.append(
+        [
+            (e["t_ns"], e["why"], e.get("roll_rad"), e.get("pitch_rad"), _entry(e.get("entry")))
+            for e in refs
+        ]
+    )
     if tap is not None:
         data[0] = [{k: v for k, v in m.items() if k != "est"} for m in tap.rows]
         data[1] = [
@@ -98,6 +103,11 @@ def load(path: str, tap: FusionTap | None = None):
 
 
 _FIXTURE_VERSION = 1
+
+
+def _entry(key) -> int:
+    """A hand-over's panorama entry (vision/front.py), -1 where it has none."""
+    return -1 if key is None else int(key)
 
 
 def save_fixture(data, path) -> None:
@@ -138,6 +148,7 @@ def save_fixture(data, path) -> None:
         fits=np.array(fits, np.int64),
         ref_t=np.array([r[0] for r in refs], np.int64),
         ref_why=np.array([r[1] for r in refs], str),
+        ref_entry=np.array([r[4] if len(r) > 4 else -1 for r in refs], np.int64),
         ref_rp=np.array(
             [(np.nan if r[2] is None else r[2], np.nan if r[3] is None else r[3]) for r in refs],
             np.float64,
@@ -193,14 +204,16 @@ def load_fixture(path):
             {"t_ns": int(t), "cam_roll_rad": float(x[0]), "cam_pitch_rad": float(x[1])}
             for t, x in zip(z["truth_t"], z["truth"])
         ]
+        entries = z["ref_entry"] if "ref_entry" in z.files else np.full(len(z["ref_t"]), -1)
         refs = [
             (
                 int(t),
                 str(w),
                 None if np.isnan(rp[0]) else float(rp[0]),
                 None if np.isnan(rp[1]) else float(rp[1]),
+                int(k),
             )
-            for t, w, rp in zip(z["ref_t"], z["ref_why"], z["ref_rp"])
+            for t, w, rp, k in zip(z["ref_t"], z["ref_why"], z["ref_rp"], entries)
         ]
         return [
             imu,
@@ -287,8 +300,12 @@ def replay_series(
     # those frames' skyline cues, which are the reference plus the change the skyline
     # measured (thesis eqs. 1-4: additive), move by the difference. So a change of the
     # filter is felt in the chain as it would be in the loop. (Logs without the reference
-    # attitude replay the hand-overs as logged.)
+    # attitude replay the hand-overs as logged.) A return to a stored reference (the
+    # panorama) takes that reference's shift back, and the replay's own offset of it.
     shifts: list[tuple[int, float, float]] = [(-1, 0.0, 0.0)]  # (from frame t_ns, roll, pitch)
+    entry_shift: dict[int, tuple[float, float]] = {}
+    entry_state: dict[int, tuple] = {}
+    cur = -1
     for m, e in zip(imu, est):
         t = m["t_ns"]
         aided = e.get("source") == "imu+vel"
@@ -303,13 +320,22 @@ def replay_series(
         last = t
         f.on_imu(t, g, dt, e["roll_rad"], e["pitch_rad"], e["yaw_rad"], rng, aided, sd)
         while refs and refs[0][0] <= t:
-            t_ref, why, ref_r, ref_p = refs.pop(0)
+            t_ref, why, ref_r, ref_p, *rest = refs.pop(0)
+            entry = rest[0] if rest else -1
+            if cur >= 0:
+                entry_state[cur] = f.ref.snapshot()
+            cur = entry
+            if why == "panorama":
+                shifts.append((t_ref, *entry_shift.get(entry, (0.0, 0.0))))
+                f.new_reference(why, entry_state.get(entry))
+                continue
             k = bisect.bisect_left(fit_ns, t_ref) - 1  # the last fitted frame before it
             att = f.attitude_at(fit_ns[k]) if k >= 0 else None
             if why in ("initial", "imu"):
                 shifts.append((t_ref, 0.0, 0.0))
             elif att is not None and ref_r is not None:
                 shifts.append((t_ref, att[0] - ref_r, att[1] - ref_p))
+            entry_shift[entry] = shifts[-1][1:]
             f.new_reference(why)
         batch = []
         while ci < len(cues) and cues[ci][0] <= t:

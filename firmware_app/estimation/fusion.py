@@ -227,7 +227,7 @@ class Fusion:
         self.gyro_bias[0] = min(max(self.gyro_bias[0] + d_wx, -lim), lim)
         self.gyro_bias[1] = min(max(self.gyro_bias[1] + d_wy, -lim), lim)
 
-    def new_reference(self, why: str) -> None:
+    def new_reference(self, why: str, resume: tuple | None = None) -> None:
         """The skyline took a new reference; its offset starts again from zero, with the
         reference's own error as its variance, and is tracked as `why` allows:
         - "initial": taken static and level by procedure (the thesis's start): no error,
@@ -238,14 +238,20 @@ class Fusion:
         - "heading" (a hand-over at a new heading) and "absolute" (on the ground
           horizon): taken at the fused attitude of its frame (which already has the old
           offset removed), so it inherits the fused estimate's variance; a hand-over is
-          tracked (FUS_CHAIN_TAU)."""
+          tracked (FUS_CHAIN_TAU);
+        - "panorama": the view came back to a stored reference (panorama.py); its offset
+          resumes from `resume` (ReferenceOffset.snapshot, taken when the view left it),
+          or without one starts again like a hand-over."""
+        if why == "panorama" and resume is not None:
+            self.ref.resume(resume)
+            return
         var = 0.0
-        if why in ("heading", "absolute") and self.pf.initialised:
+        if why in ("heading", "absolute", "panorama") and self.pf.initialised:
             _, _, cov = self.pf.estimate()
             var = float(np.trace(cov) / 2) if np.all(np.isfinite(cov)) else 0.0
         elif why == "imu":
             var = self.params.imu_sigma**2
-        self.ref.restart(var, chained=why in ("heading", "imu"))
+        self.ref.restart(var, chained=why in ("heading", "imu", "panorama"))
 
     def _track_ref_offset(self, r: float, p: float, absolute: list, imu) -> None:
         """Track the skyline reference's offset against the absolute level of this frame:

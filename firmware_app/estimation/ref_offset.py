@@ -56,6 +56,17 @@ class ReferenceOffset:
         self.chained = chained
         self.last_ns = None
 
+    def snapshot(self) -> tuple:
+        """The loop's state, to resume when the view returns to this reference (panorama)."""
+        return (self.offset.copy(), self.drift.copy(), self.var, self.chained)
+
+    def resume(self, state: tuple) -> None:
+        """Take up a stored reference's offset where it was left (panorama.py)."""
+        offset, drift, var, chained = state
+        self.offset, self.drift = np.array(offset, float), np.array(drift, float)
+        self.var, self.chained = float(var), bool(chained)
+        self.last_ns = None
+
     def reseat(self, offset: tuple[float, float], var: float) -> None:
         """Set the offset outright (an absolute cue overruled the chain: fusion's gate)."""
         self.offset = np.array(offset, float)

@@ -14,7 +14,10 @@ view has turned from it by more than SKY_MAX_YAW (as the registration measures i
 skyline.heading_since_reference), the current skyline becomes the new reference, at the
 fused attitude of its frame's capture. Each hand-over adds the fused error of that
 moment; the IMU's absolute level in the filter (FUS_IMU_SIGMA) keeps the chain from
-drifting.
+drifting. Every reference is stored in the skyline panorama (estimation/panorama.py):
+when the view turns back to a stored azimuth within the parallax gate, the skyline
+returns to that reference (and the fusion to its offset) instead of a new hand-over. The
+panorama's odometer takes the optical flow's ground velocity and the autopilot's.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from firmware_app.estimation import segmenter as seg_mod
 from firmware_app.estimation import skyline as sky_mod
 from firmware_app.estimation.cam_imu import CameraImuEstimator
 from firmware_app.estimation.geometry import rotmat_to_axis_angle
+from firmware_app.estimation.panorama import SkylinePanorama
 from firmware_app.events import Emit, Severity
 from firmware_app.foxglove import (
     ANNOTATIONS_TOPIC,
@@ -88,6 +92,9 @@ def start_vision(board, params, rng, emit: Emit) -> VisionFrontEnd | None:
     return VisionFrontEnd(sched, params, vision_rng, emit)
 
 
+_AUTOPILOT_V_SD = 0.2  # m/s: a GNSS velocity's accuracy, as the odometer counts it
+
+
 class VisionFrontEnd:
     def __init__(self, backend, params, rng, emit: Emit) -> None:
         self.backend = backend
@@ -103,9 +110,18 @@ class VisionFrontEnd:
             "CAMIMU_ON"
         ) else None  # fmt: skip
         self._cam_imu_logged = 0
+        self.panorama = SkylinePanorama(params.snapshot("PANO_"))
+        self.motion = None  # the autopilot's motion source (VehicleState.motion_at), if any
+        self._pano_cur = None  # the panorama entry that is the skyline's reference now
+        self._pending = None  # a reference to store once the camera's intrinsics are known
+        self._depth = 0  # hand-overs between the reference now and the chain's start
+        self._camera = None  # (f_y, c_x, c_y, width) of the last vision result
+        self._last_frame_ns: int | None = None
+        self.returns = 0  # returns to a stored reference
 
     # ----- camera task: a new frame ---------------------------------------------------------
     def on_frame(self, f, tick: int, t_ns: int, start_ns: int | None, status, fusion, log):
+        self._odometry(t_ns)
         view = self.backend.reference_view()
         if view is not None and view.ref is None:
             self._maybe_reference(view, t_ns, start_ns, status, fusion, log)
@@ -134,6 +150,7 @@ class VisionFrontEnd:
             att = fusion.attitude_at(fit.t_ns)
             if att is not None:
                 self.backend.set_reference(fit, att[0], att[1], status.baro_alt_m, att[2])
+                self._store(fit, att[0], att[1], att[2], status.baro_alt_m, 0, t_ns)
                 self._new_reference("absolute", *att, t_ns, fusion, log, fit.t_ns)
                 self._emit("vision", Severity.INFO, "skyline reference captured (ground horizon)")
                 return
@@ -158,6 +175,7 @@ class VisionFrontEnd:
                     return
                 r, p, y = at
             self.backend.set_reference(fit, r, p, status.baro_alt_m, y)
+            self._store(fit, r, p, y, status.baro_alt_m, 0, t_ns)
             self._new_reference("imu" if imu else "initial", r, p, y, t_ns, fusion, log, fit.t_ns)
             how = (
                 " at the IMU's level (the start was not still)"
@@ -196,7 +214,14 @@ class VisionFrontEnd:
         # gyro), not today's; in a turn they differ by the rates × the latency.
         att = fusion.attitude_at(fit.t_ns) if fit.t_ns is not None else None
         r, p, y = att if att is not None else (fused.roll_rad, fused.pitch_rad, est.yaw_rad)
+        if self._pano_cur is not None:  # the offset of the reference the view leaves
+            self._pano_cur.offset = fusion.ref.snapshot()
+        back = self.panorama.find(y, t_ns, self.params.get("SKY_MAX_YAW"))
+        if back is not None:
+            self._return_to(back, t_ns, fusion, log, fit.t_ns)
+            return
         self.backend.set_reference(fit, r, p, status.baro_alt_m, y)
+        self._store(fit, r, p, y, status.baro_alt_m, self._depth + 1, t_ns)
         self._new_reference("heading", r, p, y, t_ns, fusion, log, fit.t_ns)
         self.rerefs += 1
         if self.rerefs in (1, 10, 100) or self.rerefs % 1000 == 0:
@@ -204,16 +229,67 @@ class VisionFrontEnd:
                 "vision", Severity.INFO, f"skyline re-referenced (#{self.rerefs}) at a new heading"
             )
 
-    @staticmethod
-    def _new_reference(why, roll, pitch, yaw, t_ns, fusion, log, frame_t_ns=None) -> None:
-        """The fusion restarts its offset tracking, and the log records the hand-over
-        (skyline_tools/fusion_replay.py replays them from it): when it was taken (`t_ns`), the
-        capture time of the frame it was taken on, and the attitude given to it."""
-        fusion.new_reference(why)
+    # ----- the skyline panorama (estimation/panorama.py) -------------------------------------
+    def _store(self, fit, roll, pitch, yaw, alt_m, depth: int, t_ns: int) -> None:
+        """A new reference: the panorama keeps it (when it can place it). Before the
+        first result says the camera's intrinsics it waits for them (`update`)."""
+        self._depth = depth
+        self._pano_cur = None
+        self._pending = (fit, roll, pitch, yaw, alt_m, depth, t_ns)
+        self._store_pending()
+
+    def _store_pending(self) -> None:
+        if self._pending is None or self._camera is None:
+            return
+        fit, roll, pitch, yaw, alt_m, depth, t_ns = self._pending
+        self._pending = None
+        if yaw is not None:
+            self._pano_cur = self.panorama.add(
+                self._camera, fit, roll, pitch, yaw, alt_m, depth, t_ns,
+                self.params.get("SKY_MAX_YAW"),
+            )  # fmt: skip
+
+    def _return_to(self, e, t_ns: int, fusion, log, frame_t_ns) -> None:
+        """The view is back at a stored reference: the skyline registers against it and
+        the fusion resumes its offset."""
+        self.backend.set_reference(e.fit, e.roll, e.pitch, e.alt_m, e.yaw)
+        self._pano_cur, self._depth, self._pending = e, e.depth, None
+        e.uses += 1
+        self.returns += 1
+        self._new_reference(
+            "panorama", e.roll, e.pitch, e.yaw, t_ns, fusion, log, frame_t_ns, e.offset
+        )
+        if self.returns in (1, 10, 100) or self.returns % 1000 == 0:
+            self._emit(
+                "vision",
+                Severity.INFO,
+                f"skyline back at a stored reference (#{self.returns}, depth {e.depth}, "
+                f"parallax bound {self.panorama.parallax(e) * 1e3:.2f} mrad)",
+            )
+
+    def _odometry(self, t_ns: int) -> None:
+        """The autopilot's velocity, when fresh, moves the panorama's odometer over the
+        time since the last frame (the optical flow's comes in `_flow`)."""
+        last, self._last_frame_ns = self._last_frame_ns, t_ns
+        mot = self.motion(t_ns, 500_000_000) if self.motion is not None else None
+        if mot is not None and last is not None:
+            self.panorama.velocity(last, t_ns, mot[0][:2], _AUTOPILOT_V_SD)
+
+    def _new_reference(
+        self, why, roll, pitch, yaw, t_ns, fusion, log, frame_t_ns=None, resume=None
+    ) -> None:
+        """The fusion restarts its offset tracking (or resumes a stored reference's), and
+        the log records the hand-over (skyline_tools/fusion_replay.py replays them from
+        it): when it was taken (`t_ns`), the capture time of the frame it was taken on, the
+        attitude given to it, and its panorama entry (None: not stored)."""
+        fusion.new_reference(why, resume)
         if log is not None:
             rec = {"t_ns": t_ns, "why": why, "roll_rad": roll, "pitch_rad": pitch}
             rec["yaw_rad"] = yaw
             rec["frame_t_ns"] = frame_t_ns
+            e = self._pano_cur
+            rec["entry"] = e.key if e is not None else None
+            rec["depth"] = self._depth
             log.write_json("/vision/reference", "SkylineReference", rec, t_ns)
 
     # ----- fusion task: results released by now into the fusion --------------------------
@@ -235,6 +311,9 @@ class VisionFrontEnd:
                 )
         for res in vp.released(tick):
             self.seg_reason = res.seg_reason
+            if res.camera is not None:
+                self._camera = res.camera
+                self._store_pending()
             if res.flow is not None:
                 self._flow(res.flow, now_ns, log)
             cues = [res.skyline] + ([res.ground] if res.ground is not None else [])
@@ -313,6 +392,8 @@ class VisionFrontEnd:
     def _flow(self, fr, now_ns: int, log) -> None:
         """An optical-flow result: to the IMU path when valid, to the log
         either way, and a status event when it starts or stops being valid (with why)."""
+        if fr.valid:
+            self.panorama.velocity(fr.t0_ns, fr.t1_ns, fr.v_enu[:2], fr.sd_m_s)
         if fr.valid and self.on_flow is not None:
             self.on_flow(fr, now_ns, self.params.snapshot("FLOW_"))
         state = "" if fr.valid else fr.reason
@@ -343,6 +424,7 @@ class VisionFrontEnd:
 
     def apply_params(self, table) -> None:
         self.backend.apply_params(table)
+        self.panorama.params = table.snapshot("PANO_")
         if self.cam_imu is not None:  # its thresholds apply live, as the fusion's do
             self.cam_imu.params = table.snapshot("CAMIMU_")
 
