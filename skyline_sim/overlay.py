@@ -14,7 +14,13 @@ Each logged camera frame with
   valid) against the true horizon (red, sim logs only);
 - the optical flow's ground velocity (magenta arrows, from /vision/flow): where a grid of
   ground points moves in FLOW_ARROW_S of the measured velocity with the rotation left
-  out, on the fused attitude and the barometer's height, and the speed as text.
+  out, on the fused attitude and the barometer's height, and the speed as text;
+- the skyline reference the relative cue registers against (cyan, from
+  /vision/reference): its skyline points turned from the reference's attitude and
+  heading into this frame's estimated ones (the heading is the IMU's), so where the
+  estimate is right it lies on the frame's own skyline (off it by the parallax, and
+  sideways by the heading's drift), with its panorama entry and its depth in the
+  hand-over chain as text ("back" where the view returned to a stored reference).
 The horizon of a camera at roll φ and pitch θ is v = c_y − tan φ (u − c_x) − f tan θ / cos φ.
 
 Frames are logged one in SYS_FRAME_LOG_N (20 by default: 1 fps at 20 Hz); set it to 1 for
@@ -89,6 +95,24 @@ def flow_arrows(roll, pitch, heading, height_m, v_enu, w, h, fovy, dt_s=FLOW_ARR
     return out
 
 
+def reference_in_view(ref: dict, roll, pitch, yaw, w, h, fovy) -> np.ndarray | None:
+    """A /vision/reference record's skyline points (px) as a camera at (roll, pitch, yaw)
+    sees them, rows of (u, v); None where it has none in front of the camera."""
+    from firmware_app.estimation.geometry import R_BODY_CAM, PinholeCamera, euler_zyx_to_rotmat
+
+    b = np.asarray(ref.get("boundary") or [], float).reshape(-1, 2)
+    if len(b) == 0 or ref.get("yaw_rad") is None or ref.get("roll_rad") is None:
+        return None
+    cam = PinholeCamera.from_fovy(fovy, w, h)
+    r_ref = euler_zyx_to_rotmat(ref["yaw_rad"], ref["pitch_rad"], ref["roll_rad"]) @ R_BODY_CAM
+    r_now = euler_zyx_to_rotmat(yaw, pitch, roll) @ R_BODY_CAM
+    q = cam.unproject(b) @ r_ref.T @ r_now  # rows: world rays, then in the current camera
+    ahead = q[:, 2] > 1e-6
+    if not np.any(ahead):
+        return None
+    return cam.project(q[ahead])
+
+
 # what a browser plays, by the file's extension: (fourcc, container's name)
 VIDEO_CODECS = {".webm": ("VP90", "VP9 in WebM"), ".mp4": ("avc1", "H.264 in MP4")}
 
@@ -130,7 +154,9 @@ def write_video(log_path: str | Path, out_path: str | Path, fps: float = 10.0) -
     )
     truth = _series(res, "/sim/truth", ("cam_roll_rad", "cam_pitch_rad"), valid_only=False)
     fused = _series(res, "/estimate/fusion", ("roll_rad", "pitch_rad"))
-    imu = _series(res, "/estimate/imu", ("roll_rad", "pitch_rad"))
+    refs = [m.data for m in res.topic("/vision/reference")]
+    ref_t = np.array([float(x["t_ns"]) for x in refs])
+    imu = _series(res, "/estimate/imu", ("roll_rad", "pitch_rad", "yaw_rad"))
     lines = {m.data["t_ns"]: m.data for m in res.topic("/vision/line")}
     flows = [m.data for m in res.topic("/vision/flow") if m.data.get("valid")]
     baro = _series(res, "/baro", ("alt_m",))
@@ -185,6 +211,15 @@ def write_video(log_path: str | Path, out_path: str | Path, fps: float = 10.0) -
                 for a, b in flow_arrows(r, p, fl["heading_rad"], alt - ground_alt, v, w, h, fovy):
                     cv2.arrowedLine(bgr, a, b, (255, 0, 255), 1, tipLength=0.2)
                 text.append(f"flow {math.hypot(*v):5.1f} m/s")
+            k = int(np.searchsorted(ref_t, t, side="right")) - 1
+            yaw = _at(imu, t, "yaw_rad")  # the heading is the IMU's (the fusion's is too)
+            if k >= 0 and r is not None and yaw is not None:
+                uv = reference_in_view(refs[k], r, p, yaw, w, h, fovy)
+                if uv is not None and len(uv) > 1:
+                    cv2.polylines(bgr, [uv.round().astype(np.int32)], False, (255, 255, 0), 1)
+                ref = refs[k]
+                how = "back" if ref["why"] == "panorama" else ref["why"]
+                text.append(f"ref #{ref.get('entry')} depth {ref.get('depth')} ({how})")
             tr, tp = _at(truth, t, "cam_roll_rad"), _at(truth, t, "cam_pitch_rad")
             if tr is not None:
                 hp = horizon_points(tr, tp, w, h, fovy)

@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from firmware_app.estimation import segmenter as seg_mod
 from firmware_app.estimation import skyline as sky_mod
 from firmware_app.estimation.cam_imu import CameraImuEstimator
@@ -151,7 +153,7 @@ class VisionFrontEnd:
             if att is not None:
                 self.backend.set_reference(fit, att[0], att[1], status.baro_alt_m, att[2])
                 self._store(fit, att[0], att[1], att[2], status.baro_alt_m, 0, t_ns)
-                self._new_reference("absolute", *att, t_ns, fusion, log, fit.t_ns)
+                self._new_reference("absolute", *att, t_ns, fusion, log, fit)
                 self._emit("vision", Severity.INFO, "skyline reference captured (ground horizon)")
                 return
         if fusion.absolute_pending():
@@ -176,7 +178,7 @@ class VisionFrontEnd:
                 r, p, y = at
             self.backend.set_reference(fit, r, p, status.baro_alt_m, y)
             self._store(fit, r, p, y, status.baro_alt_m, 0, t_ns)
-            self._new_reference("imu" if imu else "initial", r, p, y, t_ns, fusion, log, fit.t_ns)
+            self._new_reference("imu" if imu else "initial", r, p, y, t_ns, fusion, log, fit)
             how = (
                 " at the IMU's level (the start was not still)"
                 if moving
@@ -218,11 +220,11 @@ class VisionFrontEnd:
             self._pano_cur.offset = fusion.ref.snapshot()
         back = self.panorama.find(y, t_ns, self.params.get("SKY_MAX_YAW"))
         if back is not None:
-            self._return_to(back, t_ns, fusion, log, fit.t_ns)
+            self._return_to(back, t_ns, fusion, log)
             return
         self.backend.set_reference(fit, r, p, status.baro_alt_m, y)
         self._store(fit, r, p, y, status.baro_alt_m, self._depth + 1, t_ns)
-        self._new_reference("heading", r, p, y, t_ns, fusion, log, fit.t_ns)
+        self._new_reference("heading", r, p, y, t_ns, fusion, log, fit)
         self.rerefs += 1
         if self.rerefs in (1, 10, 100) or self.rerefs % 1000 == 0:
             self._emit(
@@ -249,16 +251,14 @@ class VisionFrontEnd:
                 self.params.get("SKY_MAX_YAW"),
             )  # fmt: skip
 
-    def _return_to(self, e, t_ns: int, fusion, log, frame_t_ns) -> None:
+    def _return_to(self, e, t_ns: int, fusion, log) -> None:
         """The view is back at a stored reference: the skyline registers against it and
         the fusion resumes its offset."""
         self.backend.set_reference(e.fit, e.roll, e.pitch, e.alt_m, e.yaw)
         self._pano_cur, self._depth, self._pending = e, e.depth, None
         e.uses += 1
         self.returns += 1
-        self._new_reference(
-            "panorama", e.roll, e.pitch, e.yaw, t_ns, fusion, log, frame_t_ns, e.offset
-        )
+        self._new_reference("panorama", e.roll, e.pitch, e.yaw, t_ns, fusion, log, e.fit, e.offset)
         if self.returns in (1, 10, 100) or self.returns % 1000 == 0:
             self._emit(
                 "vision",
@@ -275,18 +275,19 @@ class VisionFrontEnd:
         if mot is not None and last is not None:
             self.panorama.velocity(last, t_ns, mot[0][:2], _AUTOPILOT_V_SD)
 
-    def _new_reference(
-        self, why, roll, pitch, yaw, t_ns, fusion, log, frame_t_ns=None, resume=None
-    ) -> None:
+    def _new_reference(self, why, roll, pitch, yaw, t_ns, fusion, log, fit, resume=None) -> None:
         """The fusion restarts its offset tracking (or resumes a stored reference's), and
         the log records the hand-over (skyline_tools/fusion_replay.py replays them from
         it): when it was taken (`t_ns`), the capture time of the frame it was taken on, the
-        attitude given to it, and its panorama entry (None: not stored)."""
+        attitude given to it, its panorama entry (None: not stored) and its skyline (the
+        boundary points, px; the overlay video draws it)."""
         fusion.new_reference(why, resume)
         if log is not None:
             rec = {"t_ns": t_ns, "why": why, "roll_rad": roll, "pitch_rad": pitch}
             rec["yaw_rad"] = yaw
-            rec["frame_t_ns"] = frame_t_ns
+            rec["frame_t_ns"] = fit.t_ns
+            b = fit.boundary if fit.boundary is not None else fit.points
+            rec["boundary"] = np.round(np.asarray(b, float), 2).tolist()
             e = self._pano_cur
             rec["entry"] = e.key if e is not None else None
             rec["depth"] = self._depth

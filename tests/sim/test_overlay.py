@@ -78,3 +78,29 @@ def test_flow_arrows_expand_from_the_direction_of_flight():
     assert flow_arrows(0.0, 0.2, 0.0, 100.0, (0.0, 0.0), 320, 240, 0.85) == [
         (a, a) for a, _ in flow_arrows(0.0, 0.2, 0.0, 100.0, (0.0, 0.0), 320, 240, 0.85)
     ]  # no velocity, no motion
+
+
+def test_the_reference_skyline_is_drawn_where_the_current_view_sees_it():
+    """A reference taken level at heading 0, seen from a camera rolled 5° and turned 3°
+    left: its points land where that camera projects the same world directions, and a
+    camera at the reference's own attitude sees them where they were."""
+    import math
+
+    import numpy as np
+
+    from firmware_app.estimation.geometry import R_BODY_CAM, PinholeCamera, euler_zyx_to_rotmat
+    from skyline_sim.overlay import reference_in_view
+
+    fovy = math.radians(48.8)
+    cam = PinholeCamera.from_fovy(fovy, 320, 240)
+    b = np.c_[np.linspace(10, 310, 12), 100 + 10 * np.sin(np.linspace(0, 3, 12))]
+    ref = {"boundary": b.tolist(), "roll_rad": 0.0, "pitch_rad": 0.0, "yaw_rad": 0.0}
+    same = reference_in_view(ref, 0.0, 0.0, 0.0, 320, 240, fovy)
+    assert np.allclose(same, b, atol=1e-6)
+    r, y = math.radians(5.0), math.radians(3.0)
+    uv = reference_in_view(ref, r, 0.0, y, 320, 240, fovy)
+    world = cam.unproject(b) @ R_BODY_CAM.T  # the reference camera is level at heading 0
+    expect = cam.project(world @ (euler_zyx_to_rotmat(y, 0.0, r) @ R_BODY_CAM))
+    assert np.allclose(uv, expect, atol=1e-6)
+    assert np.all(uv[:, 0] > b[:, 0])  # turned left: the skyline moves right in the image
+    assert reference_in_view({"boundary": [], "yaw_rad": 0.0}, 0, 0, 0, 320, 240, fovy) is None
