@@ -53,6 +53,7 @@ class Fusion:
         self._abs_last: dict[str, int] = {}  # cue -> its last frame time
         self.gyro_bias = np.zeros(3)  # residual body-rate offset learnt from vision, rad/s
         self._bias_ns: int | None = None
+        self._bias_abs_s = 0.0  # seconds of updates the offset has been learnt from the horizon
 
     def reset(self) -> None:
         self.__init__(self.pf.params, self.params)
@@ -202,7 +203,8 @@ class Fusion:
         measures it; low-passed with time constant FUS_BIAS_TAU that is
         b += −ν / FUS_BIAS_TAU per update: the integral term of a PI (Mahony-style)
         observer. Mapped to body rates through the ZYX kinematics, bounded by
-        FUS_BIAS_MAX. Slow (minutes), because ν carries the cue's noise. A constant
+        FUS_BIAS_MAX. Slow (minutes), because ν carries the cue's noise; from the absolute
+        horizon fast at first (FUS_BIAS_TAU_MIN, growing to FUS_BIAS_TAU_ABS). A constant
         reference error gives no steady innovation, so it is not taken for a bias. While
         the IMU level is velocity-aided Madgwick's ζ term learns the bias instead, from a
         level good to the aiding velocity's error (the flow's: 0.02 rad in a turn), unless
@@ -212,6 +214,12 @@ class Fusion:
         t_last, self._bias_ns = self._bias_ns, self.t_ns
         if tau <= 0 or (self.aided and not absolute_in) or t_last is None:
             return
+        if absolute_in and self.params.bias_tau_min > 0:
+            # A growing memory (the recursive mean's 1/n gain): at first the offset is
+            # unknown and a few seconds of the horizon say more than the zero it starts
+            # from; later its noise would only be learnt (FUS_BIAS_TAU_MIN).
+            self._bias_abs_s += min((self.t_ns - t_last) * 1e-9, 0.1)
+            tau = min(tau, max(self.params.bias_tau_min, self._bias_abs_s))
         r0, p0, _ = self.pf.estimate()
         if self.t_ns <= t_last or not (math.isfinite(r0) and math.isfinite(p0)):
             return  # (a second update in the same tick would count the same drift twice)

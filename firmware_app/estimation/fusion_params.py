@@ -146,6 +146,16 @@ PARAMS = ParamGroup(
             "(which is exact until the vehicle moves) only once aided this long without a "
             "break: a hovering camera's spurious flow aids it in bursts of 0.5-4 s",
         ),
+        Param(
+            "BIAS_TAU_MIN",
+            float,
+            2.0,
+            range=(0.0, 600.0),
+            units="s",
+            doc="learning from the absolute cue has a growing memory: its time constant is "
+            "the seconds learnt so far, from this up to BIAS_TAU_ABS (the offset is unknown "
+            "at first, then known well; 0: BIAS_TAU_ABS throughout)",
+        ),
     ],
     name="FusionParams",
 )

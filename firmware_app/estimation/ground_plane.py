@@ -12,8 +12,9 @@ radius D, whose edge dips by atan(h/D) (GND_DIP_MODEL). The normal is corrected 
 rotating it about the horizon direction by the dip, then aligned with the world up by
 Rodrigues (thesis eqs. 13-16) and turned into ZYX roll and pitch (eqs. 17-20).
 
-Active only above GND_MIN_ALT (barometer). Over mountains the skyline is not the horizon
-and this cue is biased by the skyline's elevation: its variance floor says so.
+Active only above GND_MIN_ALT (barometer). Over relief the skyline is not the horizon and
+this cue would be biased by the skyline's elevation: a boundary that is not straight
+within GND_MAX_RMS_PX is refused (over the simulator's mountains it never runs).
 """
 
 from __future__ import annotations
@@ -81,10 +82,12 @@ PARAMS = ParamGroup(
         Param(
             "VAR_FLOOR",
             float,
-            3e-5,
+            3e-6,
             range=(0.0, 1.0),
             units="rad2",
-            doc="variance floor (terrain above the horizon biases the cue)",
+            doc="variance floor: the dip model's error and the line fit's, about 5x the "
+            "cue's RMSE on a plain at 400 m (0.2-0.7 mrad); lower, and the particle filter's "
+            "finest spread (PF_OMEGA3) cannot follow it",
         ),
     ],
     name="GroundParams",
