@@ -266,9 +266,11 @@ class Fusion:
         its ground cues (inverse-variance mean), or without one the IMU's level (ref_offset.py).
 
         Which absolute level is trusted, and how fast: with a velocity-aided IMU (absolute
-        in turns too, its error fast noise) at FUS_REF_TAU, the level start's reference
-        only once aided for FUS_AID_RUN_S (it is exact until the vehicle moves; a short
-        burst of aiding is a spurious flow, and its offset would stay); with a ground cue
+        in turns too, its error fast noise) at FUS_REF_TAU (FUS_REF_TAU_V where the aiding
+        velocity is uncertain, the flow's or a cruise speed: its error is slow), the level
+        start's reference only once aided for FUS_AID_RUN_S (it is exact until the vehicle
+        moves; a short burst of aiding is a spurious flow, and its offset would stay); with
+        a ground cue
         in the frame always; otherwise only once the skyline has been handed over at a new
         heading (the first reference, taken static and level, is better than an unaided
         IMU), at FUS_CHAIN_TAU. Its default is a few seconds, not tens: in a hovering rig the
@@ -278,6 +280,8 @@ class Fusion:
         constant shrinks as the absolute level's variance falls below the IMU's."""
         fp = self.params
         base = fp.ref_tau if self.aided else fp.chain_tau
+        if self.aided and self.aided_sd > 0 and not absolute:
+            base = fp.ref_tau_v  # a velocity good to per cent: its level error is slow
         settled = (
             self.aided
             and self._aided_since is not None

@@ -156,6 +156,17 @@ PARAMS = ParamGroup(
             "the seconds learnt so far, from this up to BIAS_TAU_ABS (the offset is unknown "
             "at first, then known well; 0: BIAS_TAU_ABS throughout)",
         ),
+        Param(
+            "REF_TAU_V",
+            float,
+            20.0,
+            range=(0.0, 600.0),
+            units="s",
+            doc="as REF_TAU, while the aiding velocity is itself uncertain (the optical "
+            "flow's, a cruise airspeed) and no ground horizon is in view: its error, a few "
+            "per cent of the speed, lasts a whole turn and so does the level error it makes, "
+            "so the skyline holds the level through turns and follows that level slowly",
+        ),
     ],
     name="FusionParams",
 )

@@ -81,10 +81,17 @@ def test_path_acceleration_of_a_vehicle_yawing_on_a_circle(crab_rate):
     assert gap.accel(np.zeros(3)) is None  # no window yet: no aiding, not a guess
 
 
-def _run_fusion(aided: bool, offset=(0.05, -0.03), drift=(0.0, 0.002), seconds=30.0, chained=False):
+def _run_fusion(
+    aided: bool,
+    offset=(0.05, -0.03),
+    drift=(0.0, 0.002),
+    seconds=30.0,
+    chained=False,
+    aided_sd=0.0,
+):
     """A level, still camera: the skyline says level + a reference offset that drifts
     (parallax); the IMU says level with 9 mrad of white noise."""
-    f = Fusion(params=FusionParams(ref_tau=2.0, chain_tau=20.0))
+    f = Fusion(params=FusionParams(ref_tau=2.0, chain_tau=20.0, ref_tau_v=20.0))
     f.new_reference("heading" if chained else "initial")
     rng = np.random.default_rng(1)
     noise = np.random.default_rng(2)
@@ -92,7 +99,7 @@ def _run_fusion(aided: bool, offset=(0.05, -0.03), drift=(0.0, 0.002), seconds=3
     for k in range(int(seconds * 100)):
         t = k * 10_000_000
         ir, ip = noise.normal(0, 0.009, 2)
-        f.on_imu(t, (0.0, 0.0, 0.0), 0.01, ir, ip, 0.0, rng, aided)
+        f.on_imu(t, (0.0, 0.0, 0.0), 0.01, ir, ip, 0.0, rng, aided, aided_sd)
         if k % 5 == 4:
             s = t * 1e-9
             o = SkyObservation(
@@ -111,6 +118,18 @@ def test_reference_offset_is_removed_only_when_the_imu_level_is_aided():
     # ... but a chain of hand-overs is pulled to the IMU level, slowly (FUS_CHAIN_TAU)
     chain = _run_fusion(aided=False, drift=(0.0, 0.0), seconds=120.0, chained=True)
     assert abs(chain.roll_rad) < 0.01 and abs(chain.pitch_rad) < 0.01
+
+
+def test_a_level_aided_by_an_uncertain_velocity_corrects_the_reference_slowly():
+    """Aided by the optical flow's velocity (good to per cent: aided σ > 0), the IMU's
+    level is off by a few per cent of the bank for a whole turn, so the skyline's offset
+    follows it at FUS_REF_TAU_V (20 s here), not FUS_REF_TAU (2 s): after 10 s a 50 mrad
+    offset is mostly left with the flow, gone with the autopilot's velocity."""
+    precise = _run_fusion(aided=True, drift=(0.0, 0.0), seconds=10.0, chained=True)
+    rough = _run_fusion(aided=True, drift=(0.0, 0.0), seconds=10.0, chained=True, aided_sd=1.0)
+    assert abs(precise.roll_rad) < 0.006 and abs(precise.pitch_rad) < 0.006
+    assert 0.01 < rough.roll_rad < 0.04  # on its way from 0.05, at a tenth of the rate
+    assert -0.025 < rough.pitch_rad < -0.005  # (from -0.03)
 
 
 def test_new_reference_restarts_the_offset():
