@@ -64,16 +64,9 @@ def views(alt: float):
     return out
 
 
-def elevation(cam, boundary: np.ndarray) -> float:
-    """Median elevation (rad) of a level camera's skyline points."""
-    from firmware_app.estimation.geometry import R_BODY_CAM
-
-    rays = cam.unproject(boundary) @ R_BODY_CAM.T  # body FLU = world, the camera level
-    return float(np.median(np.arctan2(rays[:, 2], np.hypot(rays[:, 0], rays[:, 1]))))
-
-
 def score(alt: float, dist_m: float) -> None:
     from firmware_app.estimation.geometry import PinholeCamera
+    from firmware_app.estimation.panorama import skyline_elevation
     from firmware_app.estimation.skyline import SkylineTracker
 
     cam = PinholeCamera.from_fovy(math.radians(48.8), 320, 240)
@@ -86,7 +79,7 @@ def score(alt: float, dist_m: float) -> None:
         if ref is None:
             continue
         trk.set_reference(ref, 0.0, 0.0, None, 0.0)
-        eps = elevation(cam, ref.boundary)
+        eps = skyline_elevation((cam.fy, cam.cx, cam.cy, cam.width), ref.boundary, 0.0, 0.0)
         elevs.append(eps)
         for key, mask in moved.items():
             trk.state.history.clear()

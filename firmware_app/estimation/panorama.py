@@ -37,7 +37,7 @@ nearest the chain's start (lowest depth) kept.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -95,13 +95,14 @@ class Odometer:
     origin (the old positions mean nothing against it)."""
 
     def __init__(self) -> None:
-        self.restart()
-
-    def restart(self) -> None:
         self.pos = np.zeros(2)
         self.var = 0.0
         self.covered_ns: int | None = None
-        self.epoch = 0 if not hasattr(self, "epoch") else self.epoch + 1
+        self.epoch = 0
+
+    def restart(self) -> None:
+        self.pos, self.var, self.covered_ns = np.zeros(2), 0.0, None
+        self.epoch += 1
 
     def advance(self, t0_ns: int, t1_ns: int, v_en: tuple[float, float], sd: float) -> None:
         """A velocity (m/s, east and north) measured over [t0, t1]; only the part of it
@@ -136,7 +137,7 @@ class PanoramaEntry:
     pos_var: float
     epoch: int  # the odometer's origin it was taken in
     offset: tuple | None = None  # the fusion's offset state when the view last left it
-    uses: int = field(default=0)
+    uses: int = 0
 
 
 def skyline_elevation(camera: tuple, boundary: np.ndarray, roll: float, pitch: float) -> float:
