@@ -236,16 +236,14 @@ class ImuPath:
         # The in-flight gyro bias estimate (zero unless it was ever aided) for the filter's
         # prediction and the rate damping too.
         gyro = gyro - self.madgwick.state.gyro_bias
-        roll, pitch = self.madgwick.roll_pitch()
-        yaw = quat_to_euler_zyx(self.madgwick.state.q)[0]
+        yaw, pitch, roll = quat_to_euler_zyx(self.madgwick.state.q)
         est = AttitudeEstimate(s.t_ns, "imu+vel" if self.vel_aided else "imu", roll, pitch, yaw)
         if log is not None:
             log.write("/imu", s)
             if self.madgwick_raw is None:
                 log.write("/estimate/imu", est)
             else:
-                r0, p0 = self.madgwick_raw.roll_pitch()
-                y0 = quat_to_euler_zyx(self.madgwick_raw.state.q)[0]
+                y0, p0, r0 = quat_to_euler_zyx(self.madgwick_raw.state.q)
                 log.write("/estimate/imu", AttitudeEstimate(s.t_ns, "imu", r0, p0, y0))
                 log.write("/estimate/imu_vel", est)
         g = (float(gyro[0]), float(gyro[1]), float(gyro[2]))

@@ -174,7 +174,20 @@ def euler_zyx_to_quat(yaw: float, pitch: float, roll: float) -> np.ndarray:
 
 
 def quat_to_euler_zyx(q: np.ndarray) -> tuple[float, float, float]:
-    return rotmat_to_euler_zyx(quat_to_rotmat(q))
+    """rotmat_to_euler_zyx(quat_to_rotmat(q)) in scalars, with only the five elements of
+    R it reads: the IMU path calls it twice a sample."""
+    w, x, y, z = (float(v) for v in q)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    r20 = 2 * (x * z - w * y)
+    pitch = math.asin(min(1.0, max(-1.0, -r20)))
+    if abs(r20) < 1.0 - 1e-9:
+        yaw = math.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
+        roll = math.atan2(2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
+    else:  # gimbal lock: put everything in yaw
+        yaw = math.atan2(-2 * (x * y - w * z), 1 - 2 * (x * x + z * z))
+        roll = 0.0
+    return yaw, pitch, roll
 
 
 def up_in_body(roll: float, pitch: float) -> np.ndarray:

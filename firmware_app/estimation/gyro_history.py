@@ -14,7 +14,6 @@ import numpy as np
 
 from firmware_app.estimation.geometry import (
     euler_zyx_to_rotmat,
-    quat_mul,
     quat_to_rotmat,
     rotmat_to_euler_zyx,
 )
@@ -29,22 +28,42 @@ class GyroHistory:
         self.q = np.array([1.0, 0.0, 0.0, 0.0])
 
     def add(self, t_ns: int, gyro_rad_s, dt_s: float) -> None:
-        w = np.asarray(gyro_rad_s, float)
-        ang = float(np.linalg.norm(w)) * dt_s
+        # In scalars: one sample a run of the imu task, and numpy's per-call cost was
+        # most of this one's.
+        wx, wy, wz = (float(v) for v in gyro_rad_s)
+        n = math.sqrt(wx * wx + wy * wy + wz * wz)
+        ang = n * dt_s
         if ang > 0 and math.isfinite(ang):
-            axis = w / np.linalg.norm(w)
-            dq = np.concatenate([[math.cos(ang / 2)], math.sin(ang / 2) * axis])
-            self.q = quat_mul(self.q, dq)
-            self.q /= np.linalg.norm(self.q)
-        self.buf.append((t_ns, self.q.copy()))
+            h = math.sin(ang / 2) / n
+            w2, x2, y2, z2 = math.cos(ang / 2), h * wx, h * wy, h * wz
+            w1, x1, y1, z1 = (float(v) for v in self.q)
+            q = (
+                w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+                w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+                w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+            )
+            nq = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+            self.q = np.array([q[0] / nq, q[1] / nq, q[2] / nq, q[3] / nq])
+        self.buf.append((t_ns, self.q))  # (a new array each step: stored as it is)
         while self.buf and self.buf[0][0] < t_ns - self.keep_ns:
             self.buf.popleft()
 
     def _at(self, t_ns: int) -> np.ndarray | None:
-        if not self.buf or t_ns < self.buf[0][0] - 20_000_000:
+        buf = self.buf
+        if not buf or t_ns < buf[0][0] - 20_000_000:
             return None
-        best = min(self.buf, key=lambda e: abs(e[0] - t_ns))
-        return best[1]
+        # The stamps increase: bisect for the nearest (the earlier one on a tie).
+        lo, hi = 0, len(buf)
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if buf[mid][0] < t_ns:
+                lo = mid + 1
+            else:
+                hi = mid
+        if lo == len(buf) or (lo > 0 and t_ns - buf[lo - 1][0] <= buf[lo][0] - t_ns):
+            lo -= 1
+        return buf[lo][1]
 
     def delta(self, t_from: int, t_to: int) -> np.ndarray | None:
         """ΔR (3×3) with R(t_to) = R(t_from) · ΔR, or None if t_from is too old."""

@@ -143,6 +143,10 @@ class ParticleFilter:
         self.params = params or PfParams()
         self.state = PfState()
         self._est: tuple | None = None  # (state, roll, pitch, cov) until the state changes
+        # _age's pass changes nothing before this filter time unless a weight changed
+        # (update, spawn, resample and reset set it to −inf): no particle turns older than
+        # LIFE_S before it. Most samples then skip the pass (it was a sixth of a sample).
+        self._age_due = -math.inf
 
     def reset(
         self, roll: float, pitch: float, rng: np.random.Generator, spread: float = 0.05
@@ -156,6 +160,7 @@ class ParticleFilter:
             w=np.full(p.n, 1.0 / p.n),
         )
         self._est = None
+        self._age_due = -math.inf
 
     def _snap(self, x: np.ndarray, level: np.ndarray) -> np.ndarray:
         om = omegas(self.params)[level][:, None]
@@ -179,10 +184,11 @@ class ParticleFilter:
             return
         st.t_s += dt_s
         drift = np.array([d_roll + p.bias_r * dt_s, d_pitch + p.bias_p * dt_s])
-        sigma = p.q * math.sqrt(dt_s)
-        noise = rng.normal(0.0, sigma, st.x.shape)
-        st.x = np.clip(st.x + drift + noise, -p.lim, p.lim)
-        self._age()
+        x = st.x + drift
+        x += rng.normal(0.0, p.q * math.sqrt(dt_s), x.shape)
+        st.x = np.clip(x, -p.lim, p.lim, out=x)
+        if st.t_s >= self._age_due:
+            self._age()
         self._est = None
 
     def _age(self) -> None:
@@ -192,10 +198,15 @@ class ParticleFilter:
         st.level[demote] -= 1
         st.born_s[demote] = st.t_s  # (its position stays: re-centring on the coarser grid
         # would jump it by up to half a coarse cell, 0.5°, and bias the mean)
-        cull = old & (st.level == 1) & (st.w < 0.5 / len(st.w))
-        if cull.any() and not cull.all():
+        cull = old & (st.level == 1) & (st.w < 0.5 / len(st.w)) & (st.w > 0.0)
+        if cull.any() and not (cull | (st.w == 0.0)).all():
             st.w[cull] = 0.0
             st.w /= st.w.sum()
+        # Until a particle not old now turns old, a pass finds what this one left: the old
+        # demoted (born now), the old at level 1 culled or kept by weights that only an
+        # update changes. The margin keeps rounding from ever skipping a real change.
+        young = st.born_s[~old | demote]
+        self._age_due = (float(young.min()) + p.life_s - 1e-9) if len(young) else math.inf
 
     def update(
         self,
@@ -229,6 +240,7 @@ class ParticleFilter:
         if ess < p.ess * len(st.w):
             self._resample(rng)
         self._est = None
+        self._age_due = -math.inf
 
     def _spawn(self, mu: np.ndarray, var: float, level: int, rng: np.random.Generator) -> None:
         st, p = self.state, self.params
@@ -279,13 +291,17 @@ class ParticleFilter:
         memo = self._est
         if memo is not None and memo[0] is st:
             return memo[1], memo[2], memo[3].copy()
-        u = (up_vectors(st.x) * st.w[:, None]).sum(axis=0)
-        u /= np.linalg.norm(u)
-        pitch = math.asin(float(np.clip(-u[0], -1, 1)))
-        roll = math.atan2(u[1], u[2])
-        dx = st.x - np.array([roll, pitch])
-        dx[:, 0] = (dx[:, 0] + math.pi) % (2 * math.pi) - math.pi
-        cov = (dx * st.w[:, None]).T @ dx
-        cov = 0.5 * (cov + cov.T) + np.eye(2) * 1e-12
+        # The weighted mean of the up vectors (up_vectors), one dot product a component.
+        w, xr, xp = st.w, st.x[:, 0], st.x[:, 1]
+        cp = np.cos(xp)
+        ux = -float(w @ np.sin(xp))
+        uy, uz = float(w @ (cp * np.sin(xr))), float(w @ (cp * np.cos(xr)))
+        pitch = math.asin(min(1.0, max(-1.0, -ux / math.sqrt(ux * ux + uy * uy + uz * uz))))
+        roll = math.atan2(uy, uz)
+        dr = (xr - roll + math.pi) % (2 * math.pi) - math.pi
+        dp = xp - pitch
+        wdr = w * dr
+        c_rp = float(wdr @ dp)
+        cov = np.array([[float(wdr @ dr) + 1e-12, c_rp], [c_rp, float((w * dp) @ dp) + 1e-12]])
         self._est = (st, roll, pitch, cov)
         return roll, pitch, cov.copy()
