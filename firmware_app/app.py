@@ -45,6 +45,10 @@ TASKS = (
     Task("control", 200, 1200),
     Task("telemetry", 50, 2500),
     Task("log", 200, 600),
+    # log_flush: the flight log's buffered chunk written out every 100 ms (0.3–0.6 ms of
+    # Python in the MCAP writer), on the ticks the imu task leaves free; before, the write
+    # that crossed the interval did it, in the imu task on about one run in twenty.
+    Task("log_flush", 100, 1500, phase=1),
 )
 
 __all__ = [
@@ -127,6 +131,7 @@ class GimbalApp:
             "control": self._task_control,
             "telemetry": self._task_telemetry,
             "log": self._task_log,
+            "log_flush": self._task_log_flush,
         }
         self._tick_t_ns = 0
         self._tick = 0
@@ -359,6 +364,10 @@ class GimbalApp:
         self._record = rec
         if self.log is not None:
             self.log.write("/loop", rec)
+
+    def _task_log_flush(self) -> None:
+        if self.log is not None:
+            self.log.flush_due(self._tick_t_ns)
 
     def shutdown_servos(self) -> None:
         """End of run (SIGTERM, Ctrl-C, duration): torque off, said in the log."""

@@ -103,6 +103,11 @@ class LogSink(abc.ABC):
     def _emit(self, topic: str, schema_name: str, schema: Any, payload: dict, t_ns: int) -> None:
         """Write one message: the target's only duty (the file, the live view)."""
 
+    def flush_due(self, t_ns: int) -> None:
+        """The loop's log task, on a tick it chooses: write out what is buffered if the
+        target's flush interval has passed by `t_ns`. Nothing to do for most targets."""
+        return None
+
     def write(self, topic: str, record: Any, log_time_ns: int | None = None) -> None:
         """Log a record dataclass as JSON on `topic` (log time defaults to record.t_ns)."""
         cls = type(record)
@@ -202,6 +207,12 @@ class LogFile:
 class FlightLogWriter(LogSink):
     """Append-only MCAP writer. Not thread-safe: call it from the loop thread only.
 
+    Buffered messages are written out (a chunk finished, compressed and flushed: 0.3–0.6 ms
+    of Python) every `flush_interval_ns` of log time, by the write that crosses it, unless
+    a caller drives the flushes with `flush_due` (the loop does, on the ticks the imu task
+    leaves free); from its first call the writer flushes on its own only as a backstop, at
+    three intervals, should the calls stop.
+
     When a write fails (disk full, I/O error) logging stops and `error` says why; the loop
     goes on. Every `retry_ns` of log time after that the writer tries a continuation file
     (`run.1.mcap`, `run.2.mcap`, ... beside `run.mcap`, each a complete MCAP with the same
@@ -231,6 +242,7 @@ class FlightLogWriter(LogSink):
         self.parts = 0  # continuation files opened after a failure
         self._error_ns: int | None = None
         self._closed = False
+        self._driven = False  # flush_due has been called: the caller times the flushes
         self._open(self.path, self._metadata)
         # Continuation files only beside a regular file (never for /dev/full or a pipe).
         self._can_continue = self.path.is_file()
@@ -307,11 +319,23 @@ class FlightLogWriter(LogSink):
             self.messages += 1
             if self._last_flush_ns is None:
                 self._last_flush_ns = log_time_ns
-            elif log_time_ns - self._last_flush_ns >= self.flush_interval_ns:
+            elif log_time_ns - self._last_flush_ns >= self.flush_interval_ns * (
+                3 if self._driven else 1
+            ):
                 self._w.flush()
                 self._last_flush_ns = log_time_ns
         except OSError as e:  # disk full, I/O error: degrade to no logging, never crash
             self._fail("write", e, log_time_ns)
+
+    def flush_due(self, t_ns: int) -> None:
+        self._driven = True
+        last = self._last_flush_ns
+        if last is not None and t_ns - last >= self.flush_interval_ns and self.ok:
+            try:
+                self._w.flush()
+                self._last_flush_ns = t_ns
+            except OSError as e:
+                self._fail("write", e, t_ns)
 
     def _emit(self, topic: str, schema_name: str, schema: Any, payload: dict, t_ns: int) -> None:
         ch = self._channels.get(topic)

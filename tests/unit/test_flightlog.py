@@ -174,3 +174,32 @@ def test_disk_full_then_freed_resumes_in_a_continuation_file(tmp_path):
     assert t2[0] <= 805 * 5_000_000 + 1_000_000_000 and t2[-1] == 1999 * 5_000_000
     assert second.metadata["run"]["continues"] == "run.mcap"
     assert second.metadata["run"]["scenario"] == "x"
+
+
+def test_a_driven_writer_flushes_on_flush_due_and_otherwise_only_as_a_backstop(tmp_path):
+    """The loop times the flushes (its log_flush task, on the ticks the imu task leaves
+    free): from the first flush_due on, a write never finishes a chunk before three
+    intervals have passed, and flush_due finishes one once an interval has."""
+    p = tmp_path / "d.mcap"
+    w = FlightLogWriter(p, flush_interval_ns=100_000_000)
+
+    def write(t_ms):
+        w.write("/imu", ImuSample(t_ms * 1_000_000, (0.0, 0.0, 0.0), (0.0, 0.0, 9.81)))
+
+    write(0)
+    w.flush_due(0)  # the caller takes over; nothing is due yet
+    size0 = p.stat().st_size
+    for t in range(5, 300, 5):  # 295 ms of writes: past one interval, short of three
+        write(t)
+    assert p.stat().st_size == size0  # no write flushed
+    w.flush_due(295_000_000)
+    size1 = p.stat().st_size
+    assert size1 > size0  # an interval had passed: flushed
+    w.flush_due(300_000_000)
+    assert p.stat().st_size == size1  # not due again yet
+    for t in range(300, 700, 5):  # the caller stops: the writes flush at three intervals
+        write(t)
+    assert p.stat().st_size > size1
+    w.close()
+    res = read_log(p)
+    assert res.complete and len(res.topic("/imu")) == 1 + 59 + 80
