@@ -120,9 +120,16 @@ def test_a_client_subscribes_and_decodes_attitude_frames_and_annotations(tmp_pat
     t_img, img = m["/camera/image"][-1]
     px = cv2.imdecode(np.frombuffer(base64.b64decode(img["data"]), np.uint8), cv2.IMREAD_COLOR)
     assert px.shape == (120, 160, 3)
-    # each annotation is stamped like the logged frame it belongs to
+    # Each annotation is stamped like the logged frame it belongs to. The live view may drop
+    # any message under load (its queue, the SDK's backlog: by design), so the stamps are
+    # checked against the log's frames, and the overlay against the frames that came live.
     ann = {_ns(p["points"][0]["timestamp"]): p for _, p in m["/camera/annotations"] if p["points"]}
-    assert ann and set(ann) <= {_ns(p["timestamp"]) for _, p in m["/camera/image"]}
+    from firmware_app.flightlog import read_log
+
+    frames = read_log(tmp_path / "run.mcap").topic("/camera/image")
+    logged = {_ns(x.data["timestamp"]) for x in frames}
+    assert ann and set(ann) <= logged, (sorted(set(ann) - logged), lv.summary())
+    assert set(ann) & {_ns(p["timestamp"]) for _, p in m["/camera/image"]}, lv.summary()
     kinds = [len(a["points"]) for a in ann.values()]
     assert max(kinds) >= 2  # boundary, line (and the horizon once fusion is valid)
     assert lv.sent > 0 and lv.errors == 0, lv.last_error
