@@ -19,7 +19,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from skyline_sim.evaluate import LogColumns, _columns, _truth, _wrap, cue_errors  # noqa: E402
+from skyline_sim.evaluate import (  # noqa: E402
+    LogColumns,
+    _columns,
+    _truth,
+    cue_errors,
+    level_errors,
+)
 
 WINDOWS = ((1, 2), (2, 3), (3, 5), (5, 10), (10, 15), (15, 20), (20, 30), (30, 45), (45, 60))
 CUES = ("imu", "imu_vel", "skyline", "ground", "fusion")
@@ -34,11 +40,7 @@ def main(argv: list[str]) -> int:
     tr = _truth(src)
     t0 = tr["t_ns"][0]
     ts = (tr["t_ns"] - t0) * 1e-9
-    loops = _columns(src, "/loop")
-    lt = loops["t_ns"] if len(loops["t_ns"]) else tr["t_ns"][:1]
-    spr = np.interp(tr["t_ns"], lt, loops["setpoint_roll_rad"] if len(lt) > 1 else np.zeros(1))
-    spp = np.interp(tr["t_ns"], lt, loops["setpoint_pitch_rad"] if len(lt) > 1 else np.zeros(1))
-    lr, lp = _wrap(tr["cam_roll_rad"] - spr), tr["cam_pitch_rad"] - spp
+    lr, lp = level_errors(_columns(src, "/loop"), tr)
     errs = {c: cue_errors(src, c, tr) for c in CUES}
     errs = {c: e for c, e in errs.items() if e is not None}
     end = float(ts[-1])

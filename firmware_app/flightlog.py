@@ -330,12 +330,9 @@ class FlightLogWriter(LogSink):
     def flush_due(self, t_ns: int) -> None:
         self._driven = True
         last = self._last_flush_ns
-        if last is not None and t_ns - last >= self.flush_interval_ns and self.ok:
-            try:
-                self._w.flush()
-                self._last_flush_ns = t_ns
-            except OSError as e:
-                self._fail("write", e, t_ns)
+        if last is not None and t_ns - last >= self.flush_interval_ns:
+            self.flush()
+            self._last_flush_ns = t_ns
 
     def _emit(self, topic: str, schema_name: str, schema: Any, payload: dict, t_ns: int) -> None:
         ch = self._channels.get(topic)

@@ -138,6 +138,18 @@ def cue_errors(src, cue: str, truth: dict[str, np.ndarray]):
     return t, _wrap(est_r - tr_r), _wrap(est_p - tr_p)
 
 
+def level_errors(loops: dict[str, np.ndarray], truth: dict[str, np.ndarray]):
+    """(roll, pitch) of the true camera against the loop's setpoint at each truth sample
+    (a setpoint of zero when the log has no loop records)."""
+    n = len(loops["t_ns"])
+    sp_r = loops["setpoint_roll_rad"] if n else np.zeros(1)
+    sp_p = loops["setpoint_pitch_rad"] if n else np.zeros(1)
+    lt = loops["t_ns"] if n else truth["t_ns"][:1]
+    spr = np.interp(truth["t_ns"], lt, sp_r)
+    spp = np.interp(truth["t_ns"], lt, sp_p)
+    return _wrap(truth["cam_roll_rad"] - spr), truth["cam_pitch_rad"] - spp
+
+
 def evaluate_log(path: str | Path) -> dict[str, Any]:
     cols = LogColumns(path)
     res = cols.result
@@ -174,16 +186,12 @@ def evaluate_log(path: str | Path) -> dict[str, Any]:
             "failed": bool(frames_bad > 0.5 * max(len(t), 1)),
             "samples": len(t),
         }
-    sp_r = loops["setpoint_roll_rad"] if n_loops else np.zeros(1)
-    sp_p = loops["setpoint_pitch_rad"] if n_loops else np.zeros(1)
-    lt = loops["t_ns"] if n_loops else truth["t_ns"][:1]
-    spr = np.interp(truth["t_ns"], lt, sp_r)
-    spp = np.interp(truth["t_ns"], lt, sp_p)
+    lr, lp = level_errors(loops, truth)
     settle = truth["t_ns"] >= truth["t_ns"][0] + 1e9  # skip the first second (start-up)
     if not settle.any():
         settle[:] = True
-    sr = float(np.sqrt(np.mean(_wrap(truth["cam_roll_rad"] - spr)[settle] ** 2)))
-    sp = float(np.sqrt(np.mean((truth["cam_pitch_rad"] - spp)[settle] ** 2)))
+    sr = float(np.sqrt(np.mean(lr[settle] ** 2)))
+    sp = float(np.sqrt(np.mean(lp[settle] ** 2)))
     out["stabilization"] = {"roll_rms_rad": sr, "pitch_rms_rad": sp, "max_rms_rad": max(sr, sp)}
     stats = cols.last.get("/loop/stats")
     out["loop"] = {

@@ -14,6 +14,7 @@ import numpy as np
 
 from firmware_app.estimation.geometry import (
     euler_zyx_to_rotmat,
+    quat_mul,
     quat_to_rotmat,
     rotmat_to_euler_zyx,
 )
@@ -35,16 +36,8 @@ class GyroHistory:
         ang = n * dt_s
         if ang > 0 and math.isfinite(ang):
             h = math.sin(ang / 2) / n
-            w2, x2, y2, z2 = math.cos(ang / 2), h * wx, h * wy, h * wz
-            w1, x1, y1, z1 = (float(v) for v in self.q)
-            q = (
-                w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-                w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-            )
-            nq = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-            self.q = np.array([q[0] / nq, q[1] / nq, q[2] / nq, q[3] / nq])
+            q = quat_mul(self.q, (math.cos(ang / 2), h * wx, h * wy, h * wz))
+            self.q = q / math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
         self.buf.append((t_ns, self.q))  # (a new array each step: stored as it is)
         while self.buf and self.buf[0][0] < t_ns - self.keep_ns:
             self.buf.popleft()
