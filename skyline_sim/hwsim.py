@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-import struct
 from dataclasses import dataclass
 from multiprocessing import shared_memory
 from pathlib import Path
@@ -33,42 +32,56 @@ import numpy as np
 
 from firmware_app.clock import MonotonicClock
 
-_HDR = struct.Struct("<qqqq")  # seq, capture monotonic ns, height, width
+_HDR_BYTES = 6 * 8  # FrameRing's header: six int64 words
 TICK_NS = 5_000_000
 
 
 class FrameRing:
-    """Two frame slots and a sequence number in shared memory. The writer fills slot
-    (seq+1) % 2, then publishes seq+1; a reader copies slot seq % 2 and retries if the
-    writer overtook it meanwhile."""
+    """Two frame slots in shared memory, each with its capture stamp, and a sequence
+    number. The writer announces seq+1, fills slot (seq+1) % 2 and its stamp, then
+    publishes seq+1; a reader takes slot seq % 2 and its stamp, and retries if the writer
+    announced seq+2 (the same slot) meanwhile. The header is aligned int64 words, each
+    written and read in one store or load, in order on x86-64 (struct's pack_into zeroes
+    its bytes before writing them: a reader that caught that moment took a frame stamped
+    0)."""
 
     def __init__(self, h: int, w: int, name: str | None = None) -> None:
         self.h, self.w = h, w
         self.frame_bytes = h * w * 3
-        size = _HDR.size + 2 * self.frame_bytes
+        size = _HDR_BYTES + 2 * self.frame_bytes
         if name is None:
             self.shm = shared_memory.SharedMemory(create=True, size=size)
-            _HDR.pack_into(self.shm.buf, 0, 0, 0, h, w)
+            self._hdr()[:] = (0, 0, h, w, 0, 0)
         else:
             self.shm = shared_memory.SharedMemory(name=name)
         self.name = self.shm.name
 
+    def _hdr(self) -> np.ndarray:
+        # published seq, announced seq, height, width, slot 0's and slot 1's stamps
+        # (capture monotonic ns)
+        return np.ndarray((6,), np.int64, self.shm.buf, 0)
+
     def _slot(self, i: int) -> np.ndarray:
-        off = _HDR.size + (i % 2) * self.frame_bytes
+        off = _HDR_BYTES + (i % 2) * self.frame_bytes
         return np.ndarray((self.h, self.w, 3), np.uint8, self.shm.buf, off)
 
     def write(self, bgr: np.ndarray, t_ns: int) -> None:
-        seq = _HDR.unpack_from(self.shm.buf, 0)[0]
+        hdr = self._hdr()
+        seq = int(hdr[0])
+        hdr[1] = seq + 1
         self._slot(seq + 1)[:] = bgr
-        _HDR.pack_into(self.shm.buf, 0, seq + 1, t_ns, self.h, self.w)
+        hdr[4 + (seq + 1) % 2] = t_ns
+        hdr[0] = seq + 1
 
     def read(self, after_seq: int) -> tuple[int, int, np.ndarray | None]:
+        hdr = self._hdr()
         for _ in range(3):
-            seq, t_ns, _, _ = _HDR.unpack_from(self.shm.buf, 0)
+            seq = int(hdr[0])
+            t_ns = int(hdr[4 + seq % 2])
             if seq <= after_seq:
                 return seq, t_ns, None
             img = self._slot(seq).copy()
-            if _HDR.unpack_from(self.shm.buf, 0)[0] <= seq + 1:
+            if int(hdr[1]) <= seq + 1:  # the writer has not come back to this slot
                 return seq, t_ns, img
         return seq, t_ns, None
 
@@ -191,6 +204,11 @@ def _render_main(conn, scenario_path: str, seed: int, ring_name: str, t0: int) -
     try:
         while True:
             msg = conn.recv()
+            # A camera delivers its newest frame: when this process falls behind (it runs
+            # at the lowest priority), the states queued in the pipe are skipped, not
+            # rendered one by one seconds late.
+            while msg != "stop" and conn.poll():
+                msg = conn.recv()
             if msg == "stop":
                 break
             t_ns, qpos, cam_quat, gyro = msg

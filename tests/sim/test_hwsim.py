@@ -45,6 +45,43 @@ def test_frame_ring_hands_over_each_frame_once():
         ring.close(unlink=True)
 
 
+def _hammer(name: str, n: int) -> None:
+    ring = FrameRing(4, 6, name)
+    for k in range(1, n + 1):
+        ring.write(np.full((4, 6, 3), k % 251, np.uint8), k * 1000)
+    ring.close()
+
+
+def test_frame_ring_never_pairs_a_frame_with_a_torn_stamp():
+    # The writer in a process of its own (as the render process is): struct's pack_into
+    # zeroes the header before it writes the fields, and a reader that caught that moment
+    # once took a frame stamped 0 (a 10-minute soak). Every frame read must carry the stamp
+    # it was written with.
+    import multiprocessing as mp
+
+    ring = FrameRing(4, 6)
+    n = 200_000
+    w = mp.get_context("spawn").Process(target=_hammer, args=(ring.name, n))
+    w.start()
+    try:
+        cap = ShmCapture(FrameRing(4, 6, ring.name))
+        reads = bad = 0
+        while w.is_alive() or reads == 0:
+            ok, img = cap.read()
+            if not ok:
+                continue
+            reads += 1
+            t = cap.capture_time_ns()
+            if t <= 0 or t % 1000 or (t // 1000) % 251 != int(img[0, 0, 0]):
+                bad += 1
+        w.join(timeout=60)
+        assert reads > 100, reads
+        assert bad == 0, f"{bad} of {reads} frames read with a stamp not their own"
+        cap.release()
+    finally:
+        ring.close(unlink=True)
+
+
 def test_hwsim_board_runs_the_realtime_loop_on_ptys(tmp_path):
     log = tmp_path / "hw.mcap"
     p = subprocess.run(
