@@ -120,6 +120,8 @@ class VisionFrontEnd:
         self._camera = None  # (f_y, c_x, c_y, width) of the last vision result
         self._last_frame_ns: int | None = None
         self.returns = 0  # returns to a stored reference
+        self.too_old = 0  # results older than the gyro history: not fused
+        self._late_since: int | None = None  # start of the current run of such results
 
     # ----- camera task: a new frame ---------------------------------------------------------
     def on_frame(self, f, tick: int, t_ns: int, start_ns: int | None, status, fusion, log):
@@ -312,6 +314,7 @@ class VisionFrontEnd:
                 )
         for res in vp.released(tick):
             self.seg_reason = res.seg_reason
+            self._check_age(res.t_ns, now_ns, fusion.hist.keep_ns)
             if res.camera is not None:
                 self._camera = res.camera
                 self._store_pending()
@@ -355,6 +358,32 @@ class VisionFrontEnd:
         if self.cam_imu is not None:
             self._update_cam_imu(fusion, now_ns, log)
         return fused_any
+
+    def _check_age(self, frame_ns: int, now_ns: int, keep_ns: int) -> None:
+        """A result whose frame is older than the gyro history cannot be carried to now:
+        the fusion drops its cues (and the flow has no attitude for it). Said when such
+        results start and when they stop, with their age: a camera or vision process that
+        falls behind (a capture queue, a starved process) otherwise shows only as the
+        control falling back to the IMU."""
+        age = now_ns - frame_ns
+        if age > keep_ns:
+            self.too_old += 1
+            if self._late_since is None:
+                self._late_since = now_ns
+                self._emit(
+                    "vision",
+                    Severity.WARNING,
+                    f"vision results {age * 1e-9:.2f} s old, older than the gyro history "
+                    f"(FUS_HIST_S {keep_ns * 1e-9:g} s): not fused until they catch up",
+                )
+        elif self._late_since is not None:
+            self._emit(
+                "vision",
+                Severity.NOTICE,
+                f"vision results fused again ({age * 1e-9:.2f} s old) after "
+                f"{(now_ns - self._late_since) * 1e-9:.1f} s too late ({self.too_old} so far)",
+            )
+            self._late_since = None
 
     @staticmethod
     def _annotate(res, fusion, log, now_ns: int) -> None:
