@@ -10,7 +10,10 @@ Prints, for the 200 Hz tick: jitter p50 / p99 / max, overruns per task, the firm
 process's RSS at the start and the end, and the ratio of each figure to its target
 (p99 jitter <= 1 ms, 0 control overruns, RSS growth <= 2 %), the hypervisor's steal, and
 the canary's figures (bench/canary.py: the control law alone in a process one SCHED_FIFO
-level above the loop, the machine's floor for a 200 Hz job). `--variants` runs short soaks
+level above the loop, the machine's floor for a 200 Hz job). Each soak writes a flight log,
+as the deployed service does (`--log PATH` keeps it, `--no-log` soaks without one; the
+MCAP writer holds its chunk index until the file closes, about 10 KB/s of the RSS growth
+with this loop's channels). `--variants` runs short soaks
 with the camera off, with the camera on but vision off, and with both on, so the note can
 say where the time goes. `--foxglove` runs two soaks that both write a flight log, the
 second with `--foxglove`'s live view and a WebSocket client subscribed to every channel
@@ -298,6 +301,17 @@ def main() -> int:
         help="a soak with a flight log, then one with the log, the live view and a client",
     )
     ap.add_argument("--json", help="write the results here")
+    ap.add_argument(
+        "--log",
+        help="keep the (first) soak's flight log here (MCAP: its /status texts say when the "
+        "control's estimate changed and why); by default it goes to a temporary file",
+    )
+    ap.add_argument(
+        "--no-log",
+        action="store_true",
+        help="soak without a flight log (the deployed service always writes one: "
+        "deploy/skyline-gimbal.service's --log-dir)",
+    )
     a = ap.parse_args()
     runs = []
     plan = [(True, True, False)]
@@ -321,7 +335,13 @@ def main() -> int:
             a.spin_us,
             a.rt_io,
             not a.no_canary,
-            log_path=str(Path(tmp.name) / f"soak{k}.mcap") if a.foxglove else None,
+            log_path=(
+                a.log
+                if a.log and k == 0
+                else None
+                if a.no_log and not a.foxglove
+                else str(Path(tmp.name) / f"soak{k}.mcap")
+            ),
             foxglove=fx,
         )
         report(r)
