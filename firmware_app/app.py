@@ -21,7 +21,7 @@ from firmware_app.camera_input import CameraInput
 from firmware_app.control.gimbal_controller import MODES, ControllerParams, GimbalController
 from firmware_app.estimation import fusion as fusion_mod
 from firmware_app.events import EventLog, Severity, StatusEvent, log_event
-from firmware_app.flightlog import LogSink
+from firmware_app.flightlog import LogSink, RecordQueue
 from firmware_app.foxglove import LOG, LOG_TOPIC, SCHEMAS, TransformPublisher, log_message
 from firmware_app.health import HealthMonitor, health_change_text
 from firmware_app.imu_path import ImuPath
@@ -100,6 +100,8 @@ class GimbalApp:
         self.board = board
         self.params = params
         self.log = log
+        # the imu task's records, written by the log task of the same tick (RecordQueue)
+        self._imu_log = RecordQueue(log) if log is not None else None
         self.scheduler = Scheduler(TASKS, timer=timer)
         self.rng = board.rng
         self.status = AppStatus()
@@ -256,7 +258,7 @@ class GimbalApp:
         for s in samples:
             if s is None:
                 continue
-            u = self.imu.on_sample(s, motion, self.log)
+            u = self.imu.on_sample(s, motion, self._imu_log)
             if u is None:
                 continue
             fresh = True
@@ -270,7 +272,7 @@ class GimbalApp:
                     u.vel_aided, u.vel_sd,
                 )  # fmt: skip
         if fresh and self.vision is not None:
-            self._publish_fused()
+            self._publish_fused(self._imu_log)
         self.procedures.poll()
 
     def _task_fusion(self) -> None:
@@ -278,11 +280,12 @@ class GimbalApp:
             if self.vision.update(self._tick, self._tick_t_ns, self.fusion, self.rng, self.log):
                 self._publish_fused()
 
-    def _publish_fused(self) -> None:
+    def _publish_fused(self, log=None) -> None:
         fused = self.fusion.estimate()
         self.status.fused = fused
-        if self.log is not None and fused.valid:
-            self.log.write("/estimate/fusion", fused)
+        log = log if log is not None else self.log
+        if log is not None and fused.valid:
+            log.write("/estimate/fusion", fused)
 
     def _task_baro(self) -> None:
         b = self.board.baro.read() if self.board.baro is not None else None
@@ -363,6 +366,7 @@ class GimbalApp:
         rec = self._make_record(self.scheduler.due(self._tick))
         self._record = rec
         if self.log is not None:
+            self._imu_log.drain()
             self.log.write("/loop", rec)
 
     def _task_log_flush(self) -> None:
@@ -379,6 +383,7 @@ class GimbalApp:
         if self.mavlink is not None:
             self.mavlink.close()
         if self.log is not None:
+            self._imu_log.drain()
             stats = self.scheduler.stats()
             self.log.write("/loop/stats", stats, log_time_ns=self._tick_t_ns)
             self.log.close()

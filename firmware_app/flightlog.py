@@ -166,6 +166,27 @@ class LiveOnlyLog(LogSink):
         pass
 
 
+class RecordQueue:
+    """Records the imu task hands over for the log task of the same tick to write (three
+    a sample: `/imu`, `/estimate/imu`, `/estimate/fusion`, 25–55 µs each to encode and add,
+    and the chunk's flush when one falls due). The imu task's deadline is the sensor's;
+    the log's is not. `drain()` writes them in the order they came, each at its own log
+    time, so the file holds the same records; the app drains before its own close."""
+
+    def __init__(self, log: LogSink) -> None:
+        self.log = log
+        self.pending: list[tuple[str, Any, int | None]] = []
+
+    def write(self, topic: str, record: Any, log_time_ns: int | None = None) -> None:
+        self.pending.append((topic, record, log_time_ns))
+
+    def drain(self) -> None:
+        pending, self.pending = self.pending, []
+        write = self.log.write
+        for topic, record, t in pending:
+            write(topic, record, t)
+
+
 def open_log(path: str | Path | None, metadata: dict[str, str] | None = None, live=None):
     """The run's log: the MCAP file at `path` (mirrored to `live`, a LiveView, when given),
     the live view alone when there is no file, or None."""

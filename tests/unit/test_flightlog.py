@@ -203,3 +203,25 @@ def test_a_driven_writer_flushes_on_flush_due_and_otherwise_only_as_a_backstop(t
     w.close()
     res = read_log(p)
     assert res.complete and len(res.topic("/imu")) == 1 + 59 + 80
+
+
+def test_a_record_queue_writes_what_it_was_given_in_order_only_when_drained(tmp_path):
+    from firmware_app.flightlog import RecordQueue
+
+    p = tmp_path / "q.mcap"
+    with FlightLogWriter(p) as w:
+        q = RecordQueue(w)
+        recs = [ImuSample(i * 10_000_000, (0.01 * i, 0.0, 0.0), (0.0, 0.0, 9.81)) for i in range(5)]
+        for r in recs[:3]:
+            q.write("/imu", r)
+        q.write("/estimate/imu", AttitudeEstimate(7, "imu", 0.1, 0.2), log_time_ns=25_000_000)
+        assert w.messages == 0  # nothing reaches the file before the drain
+        q.drain()
+        assert w.messages == 4 and not q.pending
+        for r in recs[3:]:
+            q.write("/imu", r)
+        q.drain()
+    res = read_log(p)
+    assert [from_dict("ImuSample", m.data) for m in res.topic("/imu")] == recs
+    (est,) = res.topic("/estimate/imu")
+    assert est.log_time_ns == 25_000_000 and from_dict("AttitudeEstimate", est.data).t_ns == 7
