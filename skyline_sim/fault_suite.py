@@ -295,30 +295,50 @@ def run_case(case: FaultCase, work: Path, seed: int = DEFAULT_SEED) -> CaseResul
     return _score(_run_hil(case, work, seed))
 
 
+def _run_named(name: str, work: Path) -> CaseResult:
+    """run_case by name (a worker process looks the case up: its check is a function)."""
+    return run_case(next(c for c in CASES if c.name == name), work)
+
+
 def run_suite(
-    only: list[str] | None = None, work: Path | None = None, progress=None
+    only: list[str] | None = None, work: Path | None = None, progress=None, workers: int = 1
 ) -> list[CaseResult]:
+    """Every case (or `only` these), in CASES' order. `workers` > 1 runs them in that many
+    processes of their own: each case is a lockstep run of its own, seeded, so the results
+    are the same (the suite's test uses 2 on a 2-core machine: half the wall time)."""
     names = [c.name for c in CASES]
     for n in only or []:
         if n not in names:
             raise ValueError(f"unknown fault case {n!r} (known: {', '.join(names)})")
+    todo = [c for c in CASES if not only or c.name in only]
     tmp = None
     if work is None:
         tmp = tempfile.TemporaryDirectory(prefix="faults_")
         work = Path(tmp.name)
-    out = []
+    out: dict[str, CaseResult] = {}
     try:
-        for c in CASES:
-            if only and c.name not in only:
-                continue
-            r = run_case(c, work)
-            out.append(r)
-            if progress is not None:
-                progress(r)
+        if workers > 1 and len(todo) > 1:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            ctx = mp.get_context("spawn")
+            with ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx) as pool:
+                futs = [pool.submit(_run_named, c.name, work) for c in todo]
+                for f in as_completed(futs):
+                    r = f.result()
+                    out[r.name] = r
+                    if progress is not None:
+                        progress(r)
+        else:
+            for c in todo:
+                r = run_case(c, work)
+                out[r.name] = r
+                if progress is not None:
+                    progress(r)
     finally:
         if tmp is not None:
             tmp.cleanup()
-    return out
+    return [out[c.name] for c in todo]
 
 
 def markdown_table(results: list[CaseResult]) -> str:

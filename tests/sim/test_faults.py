@@ -11,7 +11,8 @@ from skyline_sim.faults import FAULT_KINDS
 
 @pytest.fixture(scope="module")
 def results(tmp_path_factory):
-    return {r.name: r for r in run_suite(work=tmp_path_factory.mktemp("faults"))}
+    # two processes: each case is a seeded lockstep run of its own (fault_suite.run_suite)
+    return {r.name: r for r in run_suite(work=tmp_path_factory.mktemp("faults"), workers=2)}
 
 
 def test_every_fault_kind_has_a_case():
