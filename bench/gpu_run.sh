@@ -104,11 +104,11 @@ out, dev, iters, data = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]), Path(s
 gt_v, gt_f = read_obj(data / "meshes" / "stanford_bunny.obj")
 tau = float(np.ptp(gt_v, 0).max()) / 100.0
 scale = {k: v for k, v in THESIS_SCALE.items() if k != "iters"}
-hw = (240, 320)
+hw, score_n = (240, 320), 200_000
 if os.environ.get("TINY"):  # the dry run: the same code on a toy scale
     scale = dict(rays=64, n_samples=8, n_importance=8, hidden=32, mc_resolution=32)
-    hw = (64, 80)  # the wavelet prior needs sides divisible by 2^3
-res = learned_views(out, gt_v, gt_f, 6, hw, tau, iters, "photometric", scale, dev)
+    hw, score_n = (64, 80), 20_000  # the wavelet prior needs sides divisible by 2^3
+res = learned_views(out, gt_v, gt_f, 6, hw, tau, iters, "photometric", scale, dev, score_n)
 res["scale"] = scale
 res["device"] = str(pick_device(dev))
 res["steps"] = iters

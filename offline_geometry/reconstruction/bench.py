@@ -115,12 +115,15 @@ def learned_views(
     sdf_loss: str = "depth",
     scale: dict | None = None,
     device: str = "cpu",
+    score_n: int = 200_000,
 ) -> dict:
     """The triplane SDF on colour renders of the bunny (procedural texture), with and
     without the wavelet prior's planes (the depth of the same views feeds the prior and,
     with `sdf_loss` "depth", the loss, with the empty background as free space). `scale`:
     TriplaneSDFConfig fields (triplane_sdf.THESIS_SCALE: the thesis's rays, samples and
-    decoder; bench/gpu_run.sh); `device` where the fit runs."""
+    decoder; bench/gpu_run.sh); `device` where the fit runs; `score_n` the surface samples
+    each way for the scores (a dry run's untrained blob is far from the bunny everywhere,
+    which makes the nearest-neighbour search slow: 40 s at 200 000)."""
     from offline_geometry.reconstruction.sdf_frames import sdf_loss_overrides
     from offline_geometry.reconstruction.triplane_sdf import (
         SceneBox,
@@ -138,7 +141,7 @@ def learned_views(
         cfg = TriplaneSDFConfig(**{**(scale or {}), "iters": iters, "use_wavelet": use_w, **loss})
         t0 = perf_ns()
         mesh, info = reconstruct_views(V, box, cfg, progress=True, device=device)
-        m = mesh_scores(mesh, gt_v, gt_f, tau)
+        m = mesh_scores(mesh, gt_v, gt_f, tau, n=score_n)
         m.update(
             mesh=write_mesh(mesh, out / f"bunny_{key}.ply"),
             time_s=(perf_ns() - t0) * 1e-9,
