@@ -179,6 +179,7 @@ def soak(
                 **viewer,
             }
         ),
+        "log_figures": log_figures(log_path) if log_path else None,
         "messages": res["messages"][-8:],
         "notes": [m for m in res["messages"] if "SCHED_FIFO" in m or "vision" in m][:4],
     }
@@ -211,6 +212,36 @@ def attach_foxglove():
 
     live = LiveView(port=0)
     return live, _Viewer(live.url)
+
+
+def log_figures(path: str) -> dict:
+    """From a soak's flight log: how old each vision result was when the loop took it
+    (its `/vision/line` log time against its frame's capture time), and the gaps in the
+    fused estimate (`/estimate/fusion` is logged only while it is valid: a gap over 0.5 s
+    is time the control spent on the IMU)."""
+    import numpy as np
+
+    from firmware_app.logread import read_log
+
+    res = read_log(path, topics=("/vision/line", "/estimate/fusion"))
+    lines = [m for m in res.messages if m.topic == "/vision/line"]
+    # a frame stamped 0 (a torn stamp: skyline_sim/hwsim.py's FrameRing) is counted apart
+    age = np.array([m.log_time_ns - m.data["t_ns"] for m in lines if m.data["t_ns"]], float)
+    age *= 1e-9
+    stamped_0 = sum(1 for m in lines if not m.data["t_ns"])
+    fused = np.array([m.log_time_ns for m in res.messages if m.topic == "/estimate/fusion"])
+    gaps = np.diff(np.sort(fused)) * 1e-9 if len(fused) > 1 else np.zeros(0)
+    big = gaps[gaps > 0.5]
+    return {
+        "results": int(len(age)),
+        "age_s": {
+            "p50": float(np.median(age)) if len(age) else None,
+            "p99": float(np.percentile(age, 99)) if len(age) else None,
+            "max": float(age.max()) if len(age) else None,
+        },
+        "frames_stamped_0": stamped_0,
+        "fusion_gaps_s": [round(float(g), 2) for g in big],
+    }
 
 
 def report(r: dict) -> None:
@@ -250,6 +281,14 @@ def report(r: dict) -> None:
         print(
             f"  camera frames {r['frames']} ({fps:.1f}/s), vision skipped {r['vision_dropped']}"
             f" (busy), vision errors {r['vision_errors']}, control on {r['control_source']}"
+        )
+    lf = r.get("log_figures")
+    if lf and lf["results"]:
+        a = lf["age_s"]
+        print(
+            f"  vision results: {lf['results']}, their frames' age when taken p50 "
+            f"{a['p50']:.3f} s, p99 {a['p99']:.3f} s, max {a['max']:.3f} s; stamped 0: "
+            f"{lf['frames_stamped_0']}; fused estimate gaps over 0.5 s: {lf['fusion_gaps_s']}"
         )
     print(f"  hypervisor steal during the run: {r['steal_s']:.2f} s (both CPUs)")
     if r.get("canary"):
