@@ -34,18 +34,19 @@ def main(argv: list[str]) -> int:
     sc = load_scenario(a.scenario)
     if a.calibrated:
         sc = replace(sc, realism=replace(sc.realism, calibrated=True))
-    rows, refs = [], []
+    rows, refs, hooked = [], [], []
 
     def on_tick(tick, app, world) -> None:
         f = app.fusion
-        if not refs and not hasattr(f, "_traced"):
+        if not hooked:  # count the references the vision gives the fusion
             orig = f.new_reference
 
             def traced(why, resume=None):
                 refs.append((world.t_ns * 1e-9, why))
                 return orig(why, resume)
 
-            f.new_reference, f._traced = traced, True
+            f.new_reference = traced
+            hooked.append(True)
         if tick % 10:
             return
         tr = world.truth_sample()

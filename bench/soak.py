@@ -244,6 +244,16 @@ def log_figures(path: str) -> dict:
     }
 
 
+def _log_path(a, k: int, tmp: str) -> str | None:
+    """Soak k's flight log: `--log` for the first, none with `--no-log` (unless the
+    Foxglove pair, which compares two logged soaks), else a temporary file."""
+    if a.log and k == 0:
+        return a.log
+    if a.no_log and not a.foxglove:
+        return None
+    return str(Path(tmp) / f"soak{k}.mcap")
+
+
 def report(r: dict) -> None:
     j = r["jitter_us"]
     print(
@@ -374,13 +384,7 @@ def main() -> int:
             a.spin_us,
             a.rt_io,
             not a.no_canary,
-            log_path=(
-                a.log
-                if a.log and k == 0
-                else None
-                if a.no_log and not a.foxglove
-                else str(Path(tmp.name) / f"soak{k}.mcap")
-            ),
+            log_path=_log_path(a, k, tmp.name),
             foxglove=fx,
         )
         report(r)

@@ -300,12 +300,26 @@ def _run_named(name: str, work: Path) -> CaseResult:
     return run_case(next(c for c in CASES if c.name == name), work)
 
 
+def _results(todo: list[FaultCase], work: Path, workers: int):
+    """Each case's result as it completes: in this process, or in `workers` of their own."""
+    if workers <= 1 or len(todo) <= 1:
+        for c in todo:
+            yield run_case(c, work)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(min(workers, len(todo)), mp_context=mp.get_context("spawn")) as pool:
+        for f in as_completed([pool.submit(_run_named, c.name, work) for c in todo]):
+            yield f.result()
+
+
 def run_suite(
     only: list[str] | None = None, work: Path | None = None, progress=None, workers: int = 1
 ) -> list[CaseResult]:
     """Every case (or `only` these), in CASES' order. `workers` > 1 runs them in that many
     processes of their own: each case is a lockstep run of its own, seeded, so the results
-    are the same (the suite's test uses 2 on a 2-core machine: half the wall time)."""
+    are the same (the suite's test uses 2 on a 2-core machine: 146 -> 101 s)."""
     names = [c.name for c in CASES]
     for n in only or []:
         if n not in names:
@@ -317,24 +331,10 @@ def run_suite(
         work = Path(tmp.name)
     out: dict[str, CaseResult] = {}
     try:
-        if workers > 1 and len(todo) > 1:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor, as_completed
-
-            ctx = mp.get_context("spawn")
-            with ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx) as pool:
-                futs = [pool.submit(_run_named, c.name, work) for c in todo]
-                for f in as_completed(futs):
-                    r = f.result()
-                    out[r.name] = r
-                    if progress is not None:
-                        progress(r)
-        else:
-            for c in todo:
-                r = run_case(c, work)
-                out[r.name] = r
-                if progress is not None:
-                    progress(r)
+        for r in _results(todo, work, workers):
+            out[r.name] = r
+            if progress is not None:
+                progress(r)
     finally:
         if tmp is not None:
             tmp.cleanup()
