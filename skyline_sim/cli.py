@@ -249,6 +249,12 @@ def cmd_campaign(a: argparse.Namespace) -> int:
         if unknown:
             raise CliError(f"--only: unknown {unknown} (the campaign has {known})", EXIT_CONFIG)
         camp.runs = [r for r in camp.runs if r.scenario in a.only]
+    if a.variants:
+        known = sorted({r.variant for r in camp.runs})
+        unknown = [n for n in a.variants if n not in known]
+        if unknown:
+            raise CliError(f"--variants: unknown {unknown} (the campaign has {known})", EXIT_CONFIG)
+        camp.runs = [r for r in camp.runs if r.variant in a.variants]
     if a.seeds is not None:
         keep = sorted({r.seed for r in camp.runs})[: a.seeds]
         camp.runs = [r for r in camp.runs if r.seed in keep]
@@ -326,6 +332,7 @@ def add_commands(sub) -> None:
     ca.add_argument("--retry-failed", action="store_true", help="run failed runs again")
     ca.add_argument("--keep-logs", action="store_true", help="local: keep each run's log")
     ca.add_argument("--only", nargs="+", help="run only these scenarios (or fault cases)")
+    ca.add_argument("--variants", nargs="+", help="run only these variants (by name)")
     ca.add_argument("--seeds", type=int, help="run only the campaign's first N seeds")
     ca.add_argument("--duration", type=float, help="every scenario run this long (a quick look)")
     ca.add_argument("--quiet", action="store_true")

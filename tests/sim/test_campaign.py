@@ -157,6 +157,18 @@ def test_the_cli_refuses_a_bad_campaign_with_exit_2(tmp_path, capsys):
     assert "seeds" in capsys.readouterr().err
 
 
+def test_the_cli_refuses_an_unknown_variant_with_exit_2(tmp_path, capsys):
+    """--variants names variants of the campaign; a name it lacks is refused before
+    anything runs, with the names it has."""
+    from skyline_gimbal.cli import main
+
+    out = tmp_path / "o"
+    assert main(["campaign", "level_field", "--out", str(out), "--variants", "fieldd"]) == 2
+    err = capsys.readouterr().err
+    assert "fieldd" in err and "field_calibrated" in err
+    assert not out.exists()
+
+
 def test_a_variants_parameter_wins_over_the_scenarios_own():
     """turning_cruise sets AHRS_CRUISE_V = 25 in its [params]; a variant at 22.5 must run
     at 22.5 (run_scenario applies the scenario's [params] last), other values kept."""
