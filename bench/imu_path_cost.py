@@ -9,6 +9,12 @@ With a peer checkout (another commit's code) it measures both, alternating, thre
 passes each in fresh processes, and prints the medians and the ratio this/peer:
 
     git worktree add /tmp/peer HEAD~3 && python bench/imu_path_cost.py /tmp/peer
+
+`--aided` times a steady turn at 25 m/s with the autopilot's velocity at 50 Hz instead (the
+level velocity-aided), with the matched vertical (AHRS_VEL_MATCH 1, the default) and the
+turn-rate model (0), three passes each, and prints the ratio of the two:
+
+    python bench/imu_path_cost.py --aided
 """
 
 from __future__ import annotations
@@ -25,8 +31,9 @@ HERE = Path(__file__).resolve().parents[1]
 PARTS = ("ImuPath.on_sample", "Fusion.on_imu", "Fusion.estimate")
 
 
-def measure(root: Path) -> dict[str, float]:
-    """Per-sample means (µs) with `root`'s code; run in a process of its own."""
+def measure(root: Path, match: int | None = None) -> dict[str, float]:
+    """Per-sample means (µs) with `root`'s code; run in a process of its own. With
+    `match` (0 or 1, AHRS_VEL_MATCH) the samples are those of an autopilot-aided turn."""
     sys.path.insert(0, str(root))
     import numpy as np
 
@@ -36,14 +43,33 @@ def measure(root: Path) -> dict[str, float]:
     from firmware_app.records import ImuSample
 
     path = ImuPath(gyro_cal.PARAMS.snapshot_class(), lambda *a: None)
-    fusion = fusion_mod.Fusion()
+    motion = None
+    if match is not None:
+        from firmware_app.estimation.madgwick import PARAMS as AHRS
+
+        path.set_params(AHRS.snapshot_class(vel_match=match))
+        w, v = 0.1, 25.0  # a steady left turn: 0.1 rad/s at 25 m/s, 2.5 m/s² inward
+
+        def motion(now_ns, _max_age):
+            t_v = now_ns // 20_000_000 * 20_000_000  # the last 50 Hz velocity
+            h = w * t_v * 1e-9
+            return np.array([v * math.cos(h), v * math.sin(h), 0.0]), h, w, t_v
+
     rng = np.random.default_rng(0)
+    fusion = fusion_mod.Fusion()
     tot = dict.fromkeys(PARTS, 0.0)
+    bank = math.atan(0.1 * 25.0 / 9.81)
     for k in range(6000):
-        wobble = 0.3 * math.sin(k) if k < 1200 else 0.0  # moving at boot
-        s = ImuSample(int(k * 1e7), (0.01 * math.sin(k * 0.1) + wobble, 0.0, 0.0), (0.0, 0.0, 9.81))
+        if motion is None:
+            wobble = 0.3 * math.sin(k) if k < 1200 else 0.0  # moving at boot
+            gyro = (0.01 * math.sin(k * 0.1) + wobble, 0.0, 0.0)
+            accel = (0.0, 0.0, 9.81)
+        else:  # banked with the turn, level camera: the apparent vertical is the bank
+            gyro = (0.0, 0.0, 0.1)
+            accel = (0.0, 9.81 * math.tan(bank), 9.81)
+        s = ImuSample(int(k * 1e7), gyro, accel)
         t0 = time.perf_counter()
-        u = path.on_sample(s, None, None)
+        u = path.on_sample(s, motion, None)
         t1 = time.perf_counter()
         e = u.estimate
         fusion.on_imu(
@@ -55,29 +81,38 @@ def measure(root: Path) -> dict[str, float]:
         if k >= 3000:
             for name, dt in zip(PARTS, (t1 - t0, t2 - t1, t3 - t2)):
                 tot[name] += dt
-    if not path.gyro_cal.failed:
+    if motion is None and not path.gyro_cal.failed:
         raise SystemExit("the boot in motion did not fail the gyro calibration: not the case timed")
+    if motion is not None and not path.vel_aided:
+        raise SystemExit("the turn was not velocity-aided: not the case timed")
     return {k: v / 3000 * 1e6 for k, v in tot.items()}
 
 
-def run_child(root: Path) -> dict[str, float]:
-    out = subprocess.run(
-        [sys.executable, __file__, "--child", str(root)], capture_output=True, text=True, check=True
-    )
+def run_child(root: Path, match: int | None = None) -> dict[str, float]:
+    cmd = [sys.executable, __file__, "--child", str(root)]
+    if match is not None:
+        cmd.append(str(match))
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def main(argv: list[str]) -> int:
     if argv[:1] == ["--child"]:
-        print(json.dumps(measure(Path(argv[1]))))
+        match = int(argv[2]) if len(argv) > 2 else None
+        print(json.dumps(measure(Path(argv[1]), match)))
         return 0
-    roots = {"this": HERE}
-    if argv:
-        roots["peer"] = Path(argv[0]).resolve()
+    if argv[:1] == ["--aided"]:
+        cases = {"this": (HERE, 1), "peer": (HERE, 0)}
+        print("aided turn: this = AHRS_VEL_MATCH 1 (matched vertical), peer = 0 (turn-rate model)")
+    else:
+        cases = {"this": (HERE, None)}
+        if argv:
+            cases["peer"] = (Path(argv[0]).resolve(), None)
+    roots = {n: c[0] for n, c in cases.items()}
     got: dict[str, list[dict[str, float]]] = {k: [] for k in roots}
-    for _ in range(3 if argv else 1):
-        for name, root in roots.items():
-            got[name].append(run_child(root))
+    for _ in range(3 if len(cases) > 1 else 1):
+        for name, (root, match) in cases.items():
+            got[name].append(run_child(root, match))
     med = {n: {p: statistics.median(r[p] for r in runs) for p in PARTS} for n, runs in got.items()}
     for n, root in roots.items():
         parts = ", ".join(f"{p} {med[n][p]:.1f} us" for p in PARTS)

@@ -38,6 +38,7 @@ from firmware_app.estimation.geometry import (
 from firmware_app.estimation.level_cal import LevelCalibration, LevelResult, trim_rotation
 from firmware_app.estimation.madgwick import Madgwick
 from firmware_app.estimation.vel_aid import (
+    MatchedVertical,
     PathAcceleration,
     enu_in_body,
     turn_acceleration,
@@ -54,7 +55,7 @@ LEVEL_INIT_N = 25
 FLOW_SD_REL = 0.05
 
 # (now_ns, max_age_ns) -> (velocity ENU m/s, heading ENU rad, yaw rate ENU rad/s or None,
-# the velocity's arrival time ns), or None when there is no fresh one
+# the time the velocity describes ns), or None when there is no fresh one
 MotionSource = Callable[[int, int], "tuple[np.ndarray, float, float | None, int] | None"]
 
 
@@ -88,6 +89,7 @@ class ImuPath:
         self._aided_since = 0
         self._disagree: float | None = None  # mean |aided vertical − estimate|, rad
         self.path_acc = PathAcceleration(self.madgwick.params.vel_acc_s)
+        self.matched = MatchedVertical(self.madgwick.params.vel_acc_s)
         self.rejected = 0
         self._last_t: int | None = None
         self._emit = emit
@@ -109,6 +111,7 @@ class ImuPath:
         self._R_trim = None if trim == (0.0, 0.0) else trim_rotation(*trim)
         if ahrs.vel_acc_s * 1e9 != self.path_acc.window_ns:
             self.path_acc = PathAcceleration(ahrs.vel_acc_s)
+            self.matched = MatchedVertical(ahrs.vel_acc_s)
         if self.madgwick_raw is not None:
             self.madgwick_raw.params = ahrs
 
@@ -370,7 +373,9 @@ class ImuPath:
     ) -> np.ndarray | None:
         """The accelerometer less the path's acceleration (vel_aid.py), when the vehicle's
         velocity and heading are fresh (or AHRS_CRUISE_V stands in for them), AHRS_VEL_AID
-        is on and a velocity window (AHRS_VEL_ACC_S) has been seen; else None."""
+        is on and a velocity window (AHRS_VEL_ACC_S) has been seen; else None. With the
+        autopilot's velocity and AHRS_VEL_MATCH, the vertical of the window's centre
+        (MatchedVertical) in the current axes instead."""
         a = self.madgwick.params
         if not a.vel_aid or not self.madgwick.state.initialised:
             return None
@@ -385,6 +390,7 @@ class ImuPath:
             source = ""
         if source != self._source:
             self.path_acc.reset()  # the integral of the model must not span a gap
+            self.matched.reset()
             self._source = source
         if not source:
             return None
@@ -400,6 +406,12 @@ class ImuPath:
             return accel - enu_in_body(a_model, heading, roll, pitch)
         v, heading, yaw_rate, t_v = mot
         wz = turn_rate_up(roll, pitch, gyro) if yaw_rate is None else float(yaw_rate)
+        if a.vel_match:
+            # The heading of the velocity's time, carried to this sample by the turn rate.
+            hd = heading + wz * (t_ns - t_v) * 1e-9
+            self.matched.sample(t_ns, gyro, dt, accel)
+            self.matched.velocity(t_v, v)
+            return self.matched.now(hd, roll, pitch)
         a_model = turn_acceleration(v, wz)
         self.path_acc.model(dt, a_model)
         self.path_acc.velocity(t_v, v)

@@ -89,6 +89,18 @@ PARAMS = ParamGroup(
             "path's acceleration (estimation/vel_aid.py)",
         ),
         Param(
+            "VEL_MATCH",
+            int,
+            1,
+            range=(0, 1),
+            units="",
+            doc="1: the autopilot's velocity aids the level as ArduPilot's DCM does, the "
+            "accelerometer averaged over the velocity's window with its derivative's "
+            "weights, less that derivative (estimation/vel_aid.py, MatchedVertical); 0: "
+            "the turn-rate model corrected by a derivative half a window old "
+            "(PathAcceleration)",
+        ),
+        Param(
             "CRUISE_V",
             float,
             0.0,

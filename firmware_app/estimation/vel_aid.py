@@ -8,7 +8,13 @@ AUTOPILOT_STATE_FOR_GIMBAL_DEVICE, which PX4 sends a gimbal device):
 
     f_aided = f − R_levelᵀ(roll, pitch) · Rz(heading)ᵀ · a_path
 
-a_path (ENU) is the path's acceleration. Differentiating a velocity that carries the
+a_path (ENU) is the path's acceleration. By default (AHRS_VEL_MATCH = 1) the
+autopilot's velocity aids the level the way ArduPilot's DCM uses GPS: `MatchedVertical`
+averages the accelerometer over the velocity's window with the weights the velocity's
+least-squares slope gives its derivative, and subtracts that slope, so both describe the
+same stretch of time and every acceleration in the velocity cancels. The rest of this text
+is the older way (AHRS_VEL_MATCH = 0), kept for comparison and for the cruise and flow
+sources, which have no velocity stream to differentiate. Differentiating a velocity that carries the
 EKF's noise (0.1 m/s at 50 Hz is 7 m/s² sample to sample) needs a window, and a window
 lags: in an S-turn the acceleration changes by 0.5 m/s³, so half a second of lag is a
 30 mrad error. `PathAcceleration` takes the best of both: the turn-rate model
@@ -129,3 +135,125 @@ class PathAcceleration:
             [-dw * v[1] + da * along[0], dw * v[0] + da * along[1], dz]
         )  # δω ẑ × v + a_t v̂ + a_z ẑ
         return np.asarray(a_model, float) + corr
+
+
+class MatchedVertical:
+    """The measured vertical as ArduPilot's DCM takes it from GPS: the accelerometer's
+    specific force averaged over the velocity's window with exactly the weights that the
+    velocity's least-squares slope gives its derivative, less that slope. Both sides then
+    describe the same stretch of time, so every acceleration the velocity holds (gusts,
+    the turn, a crab, a climb) cancels, whatever its frequency, with no model of the path.
+    `PathAcceleration` instead subtracts, from the accelerometer of now, a derivative
+    centred half a window (and the autopilot's delay) ago: a gust of 0.5-1 Hz, a quarter
+    to half a period out of step, passes almost whole into the level.
+
+    Each sample is carried into the current body axes by the gyro alone (a frame the gyro
+    integrates, `sample`), never by the attitude estimate: the estimate's own corrections
+    over the window would otherwise come back a quarter second late as a measurement of
+    its error, a delayed loop that Madgwick's constant-rate step turns into a limit cycle
+    (β × the delay; ten times that while boosted). Only the slope, a world vector, is
+    turned into the body by the estimate (`now`): an error of the estimate moves it by
+    that error × |a|/g, second order. Feed `sample` every IMU sample and `velocity` every
+    new autopilot velocity, stamped at its estimate's time (the arrival less the 286's
+    v_estimated_delay_us).
+
+    The weights: with v_k = v_0 + ∫a, the slope Σ c_k v_k (c_k = (t_k − t̄)/Σ(t_j − t̄)²)
+    is ∫ a(t)·W(t) dt with W(t) = Σ_{t_k > t} c_k, a staircase close to a parabola that
+    integrates to one over the window."""
+
+    # samples the ring holds per second of window and margin: a 400 Hz IMU at most
+    RATE_MAX_HZ = 400
+
+    def __init__(self, window_s: float = 0.5) -> None:
+        self.window_ns = int(window_s * 1e9)
+        self.R = np.eye(3)  # body → the gyro's frame
+        self._n_int = 0  # samples since R was last re-orthonormalised
+        cap = int((window_s + 0.6) * self.RATE_MAX_HZ) + 8
+        self._t = np.zeros(cap, np.int64)  # a ring: sample times (ns)
+        self._f = np.zeros((cap, 3))  # and specific forces in the gyro's frame
+        self._head = 0  # where the next sample goes
+        self._count = 0
+        self.v: deque[tuple[int, np.ndarray]] = deque()  # (t, velocity ENU)
+        self.force: np.ndarray | None = None  # the window's mean specific force, gyro frame
+        self.slope: np.ndarray | None = None  # the window's mean acceleration, ENU
+
+    def reset(self) -> None:
+        self.__init__(self.window_ns * 1e-9)
+
+    def sample(self, t_ns: int, gyro, dt_s: float, f_body) -> None:
+        """One IMU sample: the gyro (body rad/s, bias removed) over dt_s, and the
+        accelerometer's specific force (body m/s²)."""
+        wx, wy, wz = (float(x) for x in gyro)
+        n = math.sqrt(wx * wx + wy * wy + wz * wz)
+        a = n * dt_s
+        if a > 1e-12:  # Rodrigues: R ← R·exp([ω]× dt)
+            x, y, z = wx / n, wy / n, wz / n
+            s, c = math.sin(a), 1.0 - math.cos(a)
+            dR = np.array(
+                [
+                    [1 - c * (y * y + z * z), -s * z + c * x * y, s * y + c * x * z],
+                    [s * z + c * x * y, 1 - c * (x * x + z * z), -s * x + c * y * z],
+                    [-s * y + c * x * z, s * x + c * y * z, 1 - c * (x * x + y * y)],
+                ]
+            )
+            self.R = self.R @ dR
+            self._n_int += 1
+            if self._n_int >= 1000:  # rounding: keep R a rotation
+                u, _, vt = np.linalg.svd(self.R)
+                self.R, self._n_int = u @ vt, 0
+        cap = len(self._t)
+        self._t[self._head] = t_ns
+        self._f[self._head] = self.R @ np.asarray(f_body, float)
+        self._head = (self._head + 1) % cap
+        self._count = min(self._count + 1, cap)
+
+    def _samples(self) -> tuple[np.ndarray, np.ndarray]:
+        """The ring's samples, oldest first."""
+        cap = len(self._t)
+        idx = (self._head - self._count + np.arange(self._count)) % cap
+        return self._t[idx], self._f[idx]
+
+    def velocity(self, t_ns: int, v_enu) -> None:
+        if self.v and t_ns <= self.v[-1][0]:
+            return  # the same sample again (it is read every IMU tick)
+        if self.v and t_ns - self.v[-1][0] > self.window_ns:
+            self.v.clear()  # a gap: the old samples describe another flight
+            self.force = self.slope = None
+        self.v.append((t_ns, np.asarray(v_enu, float)))
+        while self.v and self.v[0][0] < t_ns - self.window_ns:
+            self.v.popleft()
+        n = len(self.v)
+        if n < 5 or self._count == 0:
+            return
+        t0_ns, t1_ns = self.v[0][0], self.v[-1][0]
+        if t1_ns - t0_ns < 0.9 * self.window_ns:
+            return
+        ts, fs = self._samples()
+        if ts[0] > t0_ns or ts[-1] < t1_ns:
+            return  # the accelerometer does not cover the window (yet)
+        inside = (ts >= t0_ns) & (ts < t1_ns)
+        if np.count_nonzero(inside) < n:
+            return  # fewer accelerometer samples than velocities: a stalled IMU
+        t = (np.array([s[0] for s in self.v], np.int64) - t0_ns) * 1e-9
+        tc = t - t.mean()
+        c = tc / float(tc @ tc)
+        slope = c @ np.array([s[1] for s in self.v])
+        tf = (ts[inside] - t0_ns) * 1e-9
+        # each sample stands for the time to the next (the last: to the window's end)
+        dt = np.diff(np.append(tf, t[-1]))
+        # W(t) = Σ_{t_k > t} c_k: the suffix sums of c, looked up at each sample's time
+        suffix = np.cumsum(c[::-1])[::-1]
+        w = suffix[np.searchsorted(t, tf, side="right")] * dt
+        sw = float(w.sum())
+        if not sw > 0:
+            return
+        self.force, self.slope = (w @ fs[inside]) / sw, slope
+
+    def now(self, heading_enu: float, roll: float, pitch: float) -> np.ndarray | None:
+        """The vertical (gravity's specific force) in the current body axes, the body at
+        the estimate's (roll, pitch) and the vehicle's heading; None until a window has
+        been seen."""
+        if self.force is None or self.slope is None:
+            return None
+        f_now = self.R.T @ self.force
+        return f_now - enu_in_body(self.slope, heading_enu, roll, pitch)

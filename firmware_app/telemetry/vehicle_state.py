@@ -22,6 +22,7 @@ from firmware_app.estimation.geometry import (
 from firmware_app.telemetry.endpoint import MavEndpoint, mavlink
 
 VEL_MAX_M_S = 150.0  # a 286 velocity faster than this is a corrupt field
+VEL_AGE_MAX_US = 500_000  # a 286 velocity older than this is a bad delay field
 
 
 @dataclass
@@ -32,16 +33,18 @@ class VehicleState:
     estimator_status: int = 0
     landed_state: int = 0
     # From the last 286 with a velocity: (velocity ENU m/s, heading ENU rad, yaw rate ENU
-    # rad/s or None), for the IMU's velocity aiding; None when it sent NaN (unknown).
+    # rad/s or None, the estimate's time ns), for the IMU's velocity aiding; None when it sent
+    # NaN (unknown).
     motion: tuple[np.ndarray, float, float | None, int] | None = None
     motion_t_ns: int = -(1 << 62)
 
     def motion_at(
         self, now_ns: int, max_age_ns: int
     ) -> tuple[np.ndarray, float, float | None, int] | None:
-        """(velocity ENU m/s, vehicle heading ENU rad, yaw rate ENU rad/s or None, its
-        arrival time ns) from the autopilot's last 286, if it was received less than
-        max_age_ns before now_ns with an attitude and a velocity; else None."""
+        """(velocity ENU m/s, vehicle heading ENU rad, yaw rate ENU rad/s or None, the time
+        it describes ns: its arrival less the 286's v_estimated_delay_us) from the
+        autopilot's last 286, if it was received less than max_age_ns before now_ns with
+        an attitude and a velocity; else None."""
         if self.motion is None or now_ns - self.motion_t_ns > max_age_ns:
             return None
         return self.motion
@@ -89,7 +92,12 @@ class VehicleReceiver:
         wz = float(getattr(m, "angular_velocity_z", math.nan))
         wz_enu = -wz if math.isfinite(wz) and wz != 0.0 and abs(wz) < 10.0 else None
         heading = wrap_pi(math.pi / 2 - quat_to_euler_zyx(self.state.q_ned)[0])
-        self.state.motion = (ned_to_enu(v), heading, wz_enu, ep.t_ns)
+        # The velocity describes the autopilot's estimate of v_estimated_delay_us ago (its
+        # EKF's delay horizon): stamped then, for the aiding's window (vel_aid.py). An age
+        # beyond VEL_AGE_MAX_US is a bad field, and the arrival stands.
+        age = int(getattr(m, "v_estimated_delay_us", 0) or 0)
+        stamp = ep.t_ns - age * 1000 if 0 < age <= VEL_AGE_MAX_US else ep.t_ns
+        self.state.motion = (ned_to_enu(v), heading, wz_enu, stamp)
         self.state.motion_t_ns = ep.t_ns
 
     def _on_attitude(self, m: Any, src: tuple[int, int]) -> None:

@@ -81,6 +81,60 @@ def test_path_acceleration_of_a_vehicle_yawing_on_a_circle(crab_rate):
     assert gap.accel(np.zeros(3)) is None  # no window yet: no aiding, not a guess
 
 
+@pytest.mark.parametrize("gust_hz", [0.15, 0.5, 1.0])
+def test_matched_vertical_cancels_gusts_that_a_lagged_derivative_passes(gust_hz):
+    """A multicopter orbits at 25 m/s and 4.5 deg/s, yawing relative to its track at
+    4.5 deg/s, through a 0.5 m/s² RMS gust of `gust_hz`; the autopilot's velocity comes at
+    50 Hz, 20 ms old and stamped so. The accelerometer averaged with the slope's weights,
+    less the slope (MatchedVertical), gives the camera's level back to a milliradian at
+    every gust frequency; the turn-rate model corrected by a derivative centred a quarter
+    second ago (PathAcceleration) passes a 0.5-1 Hz gust almost whole."""
+    from firmware_app.estimation.vel_aid import MatchedVertical, PathAcceleration
+
+    v, w_track, crab = 25.0, math.radians(4.5), math.radians(4.5)
+    roll, pitch = 0.01, -0.2
+    amp, wg = 0.5 * math.sqrt(2.0), 2.0 * math.pi * gust_hz
+    mv, pa = MatchedVertical(0.5), PathAcceleration(0.5)
+    past = []
+    err_m, err_p, err_e = [], [], []
+    for k in range(200 * 6):
+        t = k * 0.005
+        track, heading = w_track * t, (w_track + crab) * t
+        v_enu = v * np.array([math.cos(track), math.sin(track), 0.0])
+        v_enu[0] -= amp / wg * math.cos(wg * t)
+        a_true = w_track * v * np.array([-math.sin(track), math.cos(track), 0.0])
+        a_true[0] += amp * math.sin(wg * t)
+        past.append((t, v_enu))
+        R = euler_zyx_to_rotmat(heading, pitch, roll)
+        accel = R.T @ (a_true + [0.0, 0.0, G])
+        a_model = turn_acceleration(v_enu, w_track + crab)
+        pa.model(0.005, a_model)
+        mv.sample(int(t * 1e9), R.T @ [0.0, 0.0, w_track + crab], 0.005, accel)
+        if k % 4 == 0 and k >= 4:
+            tv, vv = past[k - 4]  # 20 ms old
+            pa.velocity(int(tv * 1e9), vv)
+            mv.velocity(int(tv * 1e9), vv)
+        if t > 1.5:
+            r, p = roll_pitch_from_up(mv.now(heading, roll, pitch))
+            err_m.append(math.hypot(r - roll, p - pitch))
+            # An estimate 50 mrad off in roll does not see its own error come back: only
+            # the slope is turned by it (0.05 × |a|/g: 0.05 × 2.6/9.8 = 13 mrad at most here).
+            r, p = roll_pitch_from_up(mv.now(heading, roll + 0.05, pitch))
+            err_e.append(math.hypot(r - roll, p - pitch))
+            a = pa.accel(a_model)
+            r, p = roll_pitch_from_up(accel - enu_in_body(a, heading, roll, pitch))
+            err_p.append(math.hypot(r - roll, p - pitch))
+    rms_m = float(np.sqrt(np.mean(np.square(err_m))))
+    rms_p = float(np.sqrt(np.mean(np.square(err_p))))
+    assert rms_m < 0.001
+    assert max(err_e) < 0.02
+    assert rms_p > 10 * rms_m  # the lagged derivative's error, which this removes
+    gap = MatchedVertical(0.5)
+    gap.sample(0, np.zeros(3), 0.005, np.array([0.0, 0.0, G]))
+    gap.velocity(0, np.zeros(3))
+    assert gap.now(0.0, 0.0, 0.0) is None  # no window yet: no aiding, not a guess
+
+
 def _run_fusion(
     aided: bool,
     offset=(0.05, -0.03),
@@ -167,7 +221,9 @@ def test_turning_with_the_virtual_autopilot_aids_the_imu_level(tmp_path):
 
 def test_autopilot_velocity_fields(tmp_path):
     """286 velocity: NaN is 'unknown' (no aiding, not an error); an impossible speed is a
-    bad field; a good one gives the ENU velocity, heading and yaw rate; an old one none."""
+    bad field; a good one gives the ENU velocity, heading and yaw rate; an old one none.
+    The velocity is stamped at the time it describes: its arrival less the 286's
+    v_estimated_delay_us, unless that is beyond any EKF's delay (a bad field)."""
     from pymavlink.dialects.v20 import common as mavlink
 
     from firmware_app.telemetry.mavlink_gimbal import COMP_ID
@@ -177,10 +233,10 @@ def test_autopilot_velocity_fields(tmp_path):
     q_east = [math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)]  # FRD yaw 90°: east
     got = {}
 
-    def send(v, wz=0.0):
+    def send(v, wz=0.0, age_us=0):
         return lambda app, w: p.send(
             p.mav.autopilot_state_for_gimbal_device_encode(
-                1, COMP_ID, w.t_ns // 1000, q_east, 0, *v, 0, 0.0, 0, 0, wz
+                1, COMP_ID, w.t_ns // 1000, q_east, 0, *v, age_us, 0.0, 0, 0, wz
             )
         )
 
@@ -194,6 +250,10 @@ def test_autopilot_velocity_fields(tmp_path):
             }
         )
 
+    def _stamps(app):  # (the time the velocity describes, its arrival)
+        vs = app.mavlink.vehicle
+        return vs.motion[3], vs.motion_t_ns
+
     p.at(40, send((math.nan, math.nan, math.nan)))
     p.at(60, snap("nan"))
     p.at(80, send((1e4, 0.0, 0.0)))
@@ -203,7 +263,11 @@ def test_autopilot_velocity_fields(tmp_path):
     p.at(160, send((0.0, 20.0, -1.0), wz=0.1))  # yawing right at 0.1 rad/s
     p.at(180, snap("rate"))
     p.at(195, lambda app, w: got.update(stale=app.mavlink.vehicle_motion(w.t_ns, 100_000_000)))
-    run(p, 1.0)
+    p.at(205, send((0.0, 20.0, -1.0), wz=0.1, age_us=30_000))
+    p.at(212, lambda app, w: got.update(aged=_stamps(app)))
+    p.at(220, send((0.0, 20.0, -1.0), wz=0.1, age_us=10_000_000))
+    p.at(227, lambda app, w: got.update(bad_age=_stamps(app)))
+    run(p, 1.2)
     assert got["nan"] == (None, 0)
     assert got["huge"] == (None, 1)
     (v, heading, wz, _t), bad = got["good"]
@@ -212,6 +276,10 @@ def test_autopilot_velocity_fields(tmp_path):
     assert wz is None  # zero-filled extension (an older autopilot): our gyro's rate is used
     assert got["rate"][0][2] == pytest.approx(-0.1)  # ENU: yawing right is negative
     assert got["stale"] is None  # older than the timeout (AHRS_VEL_TO): no aiding
+    aged_stamp, aged_arrival = got["aged"]
+    assert aged_stamp == aged_arrival - 30_000_000
+    bad_stamp, bad_arrival = got["bad_age"]
+    assert bad_stamp == bad_arrival
     assert mavlink.MAVLINK_MSG_ID_AUTOPILOT_STATE_FOR_GIMBAL_DEVICE == 286
 
 
