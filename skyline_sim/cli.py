@@ -221,6 +221,18 @@ def cmd_faults(a: argparse.Namespace) -> int:
     return 0 if all(r.passed for r in results) else 1
 
 
+def _keep_runs(runs: list, field: str, names: list[str] | None, flag: str) -> list:
+    """The runs whose `field` (scenario or variant) is one of `names` (all if none); a
+    name the campaign lacks is a configuration error."""
+    if not names:
+        return runs
+    known = sorted({getattr(r, field) for r in runs})
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise CliError(f"{flag}: unknown {unknown} (the campaign has {known})", EXIT_CONFIG)
+    return [r for r in runs if getattr(r, field) in names]
+
+
 def cmd_campaign(a: argparse.Namespace) -> int:
     """A grid of runs on Ray; the table and the goals (docs/campaigns.md)."""
     import datetime
@@ -243,18 +255,8 @@ def cmd_campaign(a: argparse.Namespace) -> int:
         camp = load_campaign(src)
     except CampaignError as e:
         raise CliError(str(e), EXIT_CONFIG) from None
-    if a.only:
-        known = sorted({r.scenario for r in camp.runs})
-        unknown = [n for n in a.only if n not in known]
-        if unknown:
-            raise CliError(f"--only: unknown {unknown} (the campaign has {known})", EXIT_CONFIG)
-        camp.runs = [r for r in camp.runs if r.scenario in a.only]
-    if a.variants:
-        known = sorted({r.variant for r in camp.runs})
-        unknown = [n for n in a.variants if n not in known]
-        if unknown:
-            raise CliError(f"--variants: unknown {unknown} (the campaign has {known})", EXIT_CONFIG)
-        camp.runs = [r for r in camp.runs if r.variant in a.variants]
+    camp.runs = _keep_runs(camp.runs, "scenario", a.only, "--only")
+    camp.runs = _keep_runs(camp.runs, "variant", a.variants, "--variants")
     if a.seeds is not None:
         keep = sorted({r.seed for r in camp.runs})[: a.seeds]
         camp.runs = [r for r in camp.runs if r.seed in keep]
