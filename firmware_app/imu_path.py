@@ -348,9 +348,10 @@ class ImuPath:
 
     def _disagrees(self, aided: np.ndarray, dt: float) -> bool:
         """Whether the aided accelerometer's vertical is, on average over half a second,
-        more than AHRS_BOOST_ERR from the estimate's: a level started on the apparent
-        vertical of a turn, which the boosted gain then corrects; a level that already
-        agrees is left to the normal gain (boosting it would only add noise)."""
+        more than AHRS_BOOST_ERR (AHRS_BOOST_AP on the matched vertical) from the
+        estimate's: a level started on the apparent vertical of a turn, which the boosted
+        gain then corrects; a level that already agrees is left to the normal gain
+        (boosting it would only add noise)."""
         n = float(np.linalg.norm(aided))
         if n < 1e-6:
             return False
@@ -361,7 +362,9 @@ class ImuPath:
         self._disagree = (
             err if self._disagree is None else self._disagree + k * (err - self._disagree)
         )
-        return self._disagree > self.madgwick.params.boost_err
+        a = self.madgwick.params
+        matched = self.vel_source == "autopilot" and a.vel_match
+        return self._disagree > (a.boost_ap if matched else a.boost_err)
 
     def _aided_accel(
         self,

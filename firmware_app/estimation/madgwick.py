@@ -72,6 +72,17 @@ PARAMS = ParamGroup(
             doc="the disagreement (mean over 0.5 s) above which the gain is boosted",
         ),
         Param(
+            "BOOST_AP",
+            float,
+            0.03,
+            range=(0.0, 1.0),
+            units="rad",
+            doc="BOOST_ERR while the autopilot's velocity aids the level with the matched "
+            "vertical (VEL_MATCH): that vertical's error is the velocity's noise alone, so "
+            "a smaller disagreement is a level still wrong; the flow's and the cruise "
+            "speed's verticals carry a scale error and keep BOOST_ERR",
+        ),
+        Param(
             "BOOST",
             float,
             10.0,

@@ -458,3 +458,21 @@ def test_the_flows_heading_rate_removes_the_gyros_vertical_offset(offset_dps):
         assert np.linalg.norm(p1.vert_offset) == pytest.approx(0.035)  # FLOW_BIAS_MAX
         assert on < off
     print(f"offset {offset_dps} deg/s: level {off:.4f} rad unlearnt, {on:.4f} learnt")
+
+
+def test_the_boost_threshold_is_tighter_on_the_matched_vertical():
+    """A level 50 mrad off: on the matched vertical (the autopilot's velocity, whose error
+    is its noise alone) that is a level still wrong, boosted (AHRS_BOOST_AP); on the
+    optical flow's or the cruise speed's vertical, which carry a scale error, it is within
+    AHRS_BOOST_ERR and left to the normal gain."""
+    from firmware_app.estimation import gyro_cal
+    from firmware_app.imu_path import ImuPath
+
+    path = ImuPath(gyro_cal.PARAMS.snapshot_class(), lambda *a: None)
+    path.madgwick.init_from_accel(np.array([0.0, 0.0, G]))
+    off = np.array([0.0, math.sin(0.05), math.cos(0.05)]) * G  # 50 mrad of roll
+    a = path.madgwick.params
+    assert a.boost_ap < 0.05 < a.boost_err
+    for source, boosted in (("autopilot", True), ("flow", False), ("cruise", False)):
+        path.vel_source, path._disagree = source, None
+        assert path._disagrees(off, 0.01) is boosted, source
