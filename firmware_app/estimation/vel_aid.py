@@ -14,8 +14,8 @@ averages the accelerometer over the velocity's window with the weights the veloc
 least-squares slope gives its derivative, and subtracts that slope, so both describe the
 same stretch of time and every acceleration in the velocity cancels. The rest of this text
 is the older way (AHRS_VEL_MATCH = 0), kept for comparison and for the cruise and flow
-sources, which have no velocity stream to differentiate. Differentiating a velocity that carries the
-EKF's noise (0.1 m/s at 50 Hz is 7 m/s² sample to sample) needs a window, and a window
+sources, which have no velocity stream to differentiate. Differentiating a velocity that
+carries the EKF's noise (0.1 m/s at 50 Hz is 7 m/s² sample to sample) needs a window, and a window
 lags: in an S-turn the acceleration changes by 0.5 m/s³, so half a second of lag is a
 30 mrad error. `PathAcceleration` takes the best of both: the turn-rate model
 ω_z ẑ × v, which has no lag, plus the velocity derivative's low-frequency correction of
@@ -68,6 +68,28 @@ def turn_acceleration(v_enu, wz: float) -> np.ndarray:
     return np.array([-wz * float(v_enu[1]), wz * float(v_enu[0]), 0.0])
 
 
+def push_velocity(samples: deque, item: tuple, window_ns: int) -> str | None:
+    """Append a velocity sample (its time first) to a window of them and drop those older
+    than window_ns. None: the same sample again (it is read every IMU tick), not added;
+    "gap": the window was emptied first (the old samples describe another flight)."""
+    t_ns = item[0]
+    last = samples[-1][0] if samples else None
+    if last is not None and t_ns <= last:
+        return None
+    gap = last is not None and t_ns - last > window_ns
+    if gap:
+        samples.clear()
+    samples.append(item)
+    while samples[0][0] < t_ns - window_ns:
+        samples.popleft()
+    return "gap" if gap else "added"
+
+
+def window_filled(samples: deque, window_ns: int) -> bool:
+    """The window holds five samples over at least nine tenths of its length."""
+    return len(samples) >= 5 and samples[-1][0] - samples[0][0] >= 0.9 * window_ns
+
+
 class PathAcceleration:
     """The path's acceleration (ENU): the turn-rate model corrected at low frequency by the
     velocity's derivative (see the module's text). Feed `model(dt, a_model)` every IMU
@@ -80,7 +102,6 @@ class PathAcceleration:
         # The correction in the track frame: (turn rate, along-track, vertical) m/s², or
         # in ENU when the vehicle is nearly still (no track to speak of).
         self.correction: tuple[str, np.ndarray] | None = None
-        self._last_t: int | None = None
 
     def reset(self) -> None:
         self.__init__(self.window_ns * 1e-9)
@@ -89,20 +110,15 @@ class PathAcceleration:
         self.u = self.u + np.asarray(a_model, float) * dt_s
 
     def velocity(self, t_ns: int, v_enu) -> None:
-        if self._last_t is not None and t_ns <= self._last_t:
-            return  # the same sample again (it is read every IMU tick)
-        if self._last_t is not None and t_ns - self._last_t > self.window_ns:
-            self.samples.clear()  # a gap: the old samples describe another flight
-            self.correction = None
-        self._last_t = t_ns
         v = np.asarray(v_enu, float)
-        self.samples.append((t_ns, v, v - self.u))
-        while self.samples and self.samples[0][0] < t_ns - self.window_ns:
-            self.samples.popleft()
-        n = len(self.samples)
-        t = np.array([s[0] for s in self.samples], float) * 1e-9
-        if n < 5 or t[-1] - t[0] < 0.9 * self.window_ns * 1e-9:
+        pushed = push_velocity(self.samples, (t_ns, v, v - self.u), self.window_ns)
+        if pushed is None:
             return
+        if pushed == "gap":
+            self.correction = None
+        if not window_filled(self.samples, self.window_ns):
+            return
+        t = np.array([s[0] for s in self.samples], float) * 1e-9
         r = np.array([s[2] for s in self.samples])
         tc = t - t.mean()
         c = (tc @ (r - r.mean(axis=0))) / float(tc @ tc)  # least-squares slope, ENU
@@ -214,25 +230,19 @@ class MatchedVertical:
         return self._t[idx], self._f[idx]
 
     def velocity(self, t_ns: int, v_enu) -> None:
-        if self.v and t_ns <= self.v[-1][0]:
-            return  # the same sample again (it is read every IMU tick)
-        if self.v and t_ns - self.v[-1][0] > self.window_ns:
-            self.v.clear()  # a gap: the old samples describe another flight
+        pushed = push_velocity(self.v, (t_ns, np.asarray(v_enu, float)), self.window_ns)
+        if pushed is None:
+            return
+        if pushed == "gap":
             self.force = self.slope = None
-        self.v.append((t_ns, np.asarray(v_enu, float)))
-        while self.v and self.v[0][0] < t_ns - self.window_ns:
-            self.v.popleft()
-        n = len(self.v)
-        if n < 5 or self._count == 0:
+        if not window_filled(self.v, self.window_ns) or self._count == 0:
             return
         t0_ns, t1_ns = self.v[0][0], self.v[-1][0]
-        if t1_ns - t0_ns < 0.9 * self.window_ns:
-            return
         ts, fs = self._samples()
         if ts[0] > t0_ns or ts[-1] < t1_ns:
             return  # the accelerometer does not cover the window (yet)
         inside = (ts >= t0_ns) & (ts < t1_ns)
-        if np.count_nonzero(inside) < n:
+        if np.count_nonzero(inside) < len(self.v):
             return  # fewer accelerometer samples than velocities: a stalled IMU
         t = (np.array([s[0] for s in self.v], np.int64) - t0_ns) * 1e-9
         tc = t - t.mean()
