@@ -94,8 +94,10 @@ class VehicleReceiver:
         heading = wrap_pi(math.pi / 2 - quat_to_euler_zyx(self.state.q_ned)[0])
         # The velocity describes the autopilot's estimate of v_estimated_delay_us ago (its
         # EKF's delay horizon): stamped then, for the aiding's window (vel_aid.py). An age
-        # beyond VEL_AGE_MAX_US is a bad field, and the arrival stands.
+        # beyond VEL_AGE_MAX_US is a bad field (counted), and the arrival stands.
         age = int(getattr(m, "v_estimated_delay_us", 0) or 0)
+        if age > VEL_AGE_MAX_US:
+            ep.counters.rx_invalid_fields += 1
         stamp = ep.t_ns - age * 1000 if 0 < age <= VEL_AGE_MAX_US else ep.t_ns
         self.state.motion = (ned_to_enu(v), heading, wz_enu, stamp)
         self.state.motion_t_ns = ep.t_ns

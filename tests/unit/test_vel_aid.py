@@ -250,9 +250,9 @@ def test_autopilot_velocity_fields(tmp_path):
             }
         )
 
-    def _stamps(app):  # (the time the velocity describes, its arrival)
+    def _stamps(app):  # (the time the velocity describes, its arrival, bad fields)
         vs = app.mavlink.vehicle
-        return vs.motion[3], vs.motion_t_ns
+        return vs.motion[3], vs.motion_t_ns, app.mavlink.counters.rx_invalid_fields
 
     p.at(40, send((math.nan, math.nan, math.nan)))
     p.at(60, snap("nan"))
@@ -276,10 +276,11 @@ def test_autopilot_velocity_fields(tmp_path):
     assert wz is None  # zero-filled extension (an older autopilot): our gyro's rate is used
     assert got["rate"][0][2] == pytest.approx(-0.1)  # ENU: yawing right is negative
     assert got["stale"] is None  # older than the timeout (AHRS_VEL_TO): no aiding
-    aged_stamp, aged_arrival = got["aged"]
+    aged_stamp, aged_arrival, bad_before = got["aged"]
     assert aged_stamp == aged_arrival - 30_000_000
-    bad_stamp, bad_arrival = got["bad_age"]
+    bad_stamp, bad_arrival, bad_after = got["bad_age"]
     assert bad_stamp == bad_arrival
+    assert bad_after == bad_before + 1  # an impossible delay is a bad field, counted
     assert mavlink.MAVLINK_MSG_ID_AUTOPILOT_STATE_FOR_GIMBAL_DEVICE == 286
 
 
