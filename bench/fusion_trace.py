@@ -4,7 +4,10 @@ IMU's level, the skyline reference's tracked offset, and the references taken (h
 and why). Where bench/level_timeline.py reads a log, this one looks inside the fusion
 (`run_scenario`'s `on_tick` hook), for what the log does not hold.
 
-    python bench/fusion_trace.py turning_yaw --seed 1 [--calibrated] [--until 30]
+    python bench/fusion_trace.py turning_yaw --seed 1 [--profile field] [--calibrated] [--until 30]
+
+The rig is the scenario's own (`demo`: the field profile, calibrated) unless --profile
+or --calibrated say otherwise.
 """
 
 from __future__ import annotations
@@ -21,19 +24,36 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def main(argv: list[str]) -> int:
-    from skyline_sim.hil import run_scenario
-    from skyline_sim.scenario import load_scenario
-
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def rig_parser(doc: str, until_s: float, until_help: str) -> argparse.ArgumentParser:
+    """The arguments of a trace of one run (also bench/aided_vertical.py's): the scenario,
+    its seed, the rig (the scenario's own unless --profile or --calibrated say otherwise)
+    and how long."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
     ap.add_argument("scenario")
     ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument("--profile", choices=["ideal", "field"], help="the realism profile")
     ap.add_argument("--calibrated", action="store_true", help="after the documented calibration")
-    ap.add_argument("--until", type=float, default=30.0, help="print the first N seconds")
-    a = ap.parse_args(argv)
+    ap.add_argument("--until", type=float, default=until_s, help=until_help)
+    return ap
+
+
+def load_rig(a: argparse.Namespace):
+    """The scenario of rig_parser's arguments, with its rig as they set it."""
+    from skyline_sim.scenario import load_scenario
+
     sc = load_scenario(a.scenario)
+    if a.profile is not None:
+        sc = replace(sc, realism=replace(sc.realism, profile=a.profile))
     if a.calibrated:
         sc = replace(sc, realism=replace(sc.realism, calibrated=True))
+    return sc
+
+
+def main(argv: list[str]) -> int:
+    from skyline_sim.hil import run_scenario
+
+    a = rig_parser(__doc__, 30.0, "print the first N seconds").parse_args(argv)
+    sc = load_rig(a)
     rows, refs, hooked = [], [], []
 
     def on_tick(tick, app, world) -> None:

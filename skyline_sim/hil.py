@@ -67,12 +67,24 @@ class RunSummary:
     procedures: list[dict] = field(default_factory=list)  # calibration results (if any)
 
 
+# documented_calibration's results by (rig, seed): the benches are deterministic, and a
+# process that flies one rig several times (tests, a replay) runs them once
+_CALIBRATIONS: dict[tuple, dict[str, float]] = {}
+
+
 def documented_calibration(scenario: Scenario) -> dict[str, float]:
     """The parameters the documented calibration (docs/calibration.md) gives this
     scenario's rig: `calibrate imu` on its bench (skyline_sim/scenarios/calibration_imu.toml),
     then `calibrate level` on its bench (calibration.toml) with the IMU's result, both
     with the same realism and seed, as a user sets a gimbal up before flying it.
     ScenarioError if either fails."""
+    key = (repr(scenario.realism), scenario.seed)  # (its overrides may hold lists)
+    if key not in _CALIBRATIONS:
+        _CALIBRATIONS[key] = _run_calibration(scenario)
+    return dict(_CALIBRATIONS[key])
+
+
+def _run_calibration(scenario: Scenario) -> dict[str, float]:
     from dataclasses import replace
 
     from firmware_app.app import build_param_table

@@ -366,6 +366,12 @@ def not_emulated(sc) -> list[str]:
             "hwsim: the [realism] camera errors (lens, time stamp, compression, "
             "vignetting) are not applied to the render process's frames; the IMU's are"
         )
+    if sc.realism.calibrated:
+        out.append(
+            "hwsim: [realism] calibrated = true is not applied here (the documented "
+            "calibration's benches run in `--board sim` only): the rig flies uncalibrated "
+            "unless its parameter file holds a calibration"
+        )
     return out
 
 

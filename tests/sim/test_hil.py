@@ -47,17 +47,27 @@ def test_gentle_stabilize_keeps_the_camera_level(tmp_path):
     assert summ.ticks == rep["loop"]["ticks"]
 
 
-def test_the_demo_keeps_the_camera_level_through_its_first_turn(tmp_path):
+@pytest.mark.parametrize("profile, limit_deg", [("ideal", 1.0), ("field", 2.0)])
+def test_the_demo_keeps_the_camera_level_through_its_first_turn(tmp_path, profile, limit_deg):
     """`make run`'s scenario, its first 20 s (the vehicle banks to about −17°): with the
-    flight controller on the link the camera stays level to a degree, where the plain
-    Madgwick estimate is off by the bank."""
+    flight controller on the link the camera stays level to a degree on the ideal rig,
+    where the plain Madgwick estimate is off by the bank. The demo as shipped flies the
+    field rig after its documented calibration: 1.47° of roll over these 20 s at its seed
+    (the propellers' vibration, aliased into the accelerometer, disturbs the start and
+    the skyline's first reference is taken 4.6° off: docs/results/calibration.md)."""
+    from dataclasses import replace
+
     sc = load_scenario("demo")
     assert sc.autopilot.enabled
+    assert sc.realism.profile == "field" and sc.realism.calibrated  # as shipped
+    if profile == "ideal":
+        sc = replace(sc, realism=replace(sc.realism, profile="ideal", calibrated=False))
     log = tmp_path / "demo.mcap"
     run_scenario(sc, log_path=log, duration_s=20.0)
     rep = evaluate_log(log)
     s = rep["stabilization"]
-    assert math.degrees(s["roll_rms_rad"]) <= 1.0 and math.degrees(s["pitch_rms_rad"]) <= 1.0, s
+    assert math.degrees(s["roll_rms_rad"]) <= limit_deg, s
+    assert math.degrees(s["pitch_rms_rad"]) <= limit_deg, s
     assert math.degrees(rep["estimation"]["imu"]["roll_rmse_rad"]) > 4.0
 
 

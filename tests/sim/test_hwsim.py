@@ -147,6 +147,9 @@ def test_hwsim_says_what_a_scenario_asks_for_that_it_does_not_emulate():
     from skyline_sim.hwsim import not_emulated
     from skyline_sim.scenario import load_scenario
 
-    (line,) = not_emulated(load_scenario("demo"))  # the demo flies with an autopilot
-    assert "[autopilot] is not emulated" in line and "--board sim" in line
+    # the demo flies with an autopilot, on the field rig after its documented calibration
+    auto, camera, cal = not_emulated(load_scenario("demo"))
+    assert "[autopilot] is not emulated" in auto and "--board sim" in auto
+    assert "camera errors" in camera
+    assert "calibrated = true is not applied" in cal
     assert not_emulated(load_scenario("soak")) == []
