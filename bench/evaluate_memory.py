@@ -21,6 +21,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -98,7 +99,11 @@ def main() -> int:
 
     tmp = tempfile.TemporaryDirectory()
     piece = Path(tmp.name) / "piece.mcap"
-    run_scenario(load_scenario("demo"), log_path=piece, duration_s=PIECE_S)
+    # demo on the ideal rig, as in the published figure (docs/results/realtime.md); the
+    # shipped demo flies the field rig, whose log has the same channels at the same rates
+    sc = load_scenario("demo")
+    sc = replace(sc, realism=replace(sc.realism, profile="ideal", calibrated=False))
+    run_scenario(sc, log_path=piece, duration_s=PIECE_S)
     log = Path(a.keep) if a.keep else Path(tmp.name) / "long.mcap"
     t0 = time.perf_counter()
     n = tile(piece, log, a.minutes)
