@@ -202,7 +202,9 @@ class MatchedVertical:
         wx, wy, wz = (float(x) for x in gyro)
         n = math.sqrt(wx * wx + wy * wy + wz * wz)
         a = n * dt_s
-        if a > 1e-12:  # Rodrigues: R ← R·exp([ω]× dt)
+        # Rodrigues in scalars, R ← R·exp([ω]× dt): geometry.axis_angle_to_rotmat's
+        # formula without its numpy calls, which cost most of this step in the imu task
+        if a > 1e-12:
             x, y, z = wx / n, wy / n, wz / n
             s, c = math.sin(a), 1.0 - math.cos(a)
             dR = np.array(
