@@ -70,7 +70,7 @@ def main(argv: list[str]) -> int:
         if tick % 10:
             return
         tr = world.truth_sample()
-        er, ep = f.pf.estimate()[:2] if f.pf.initialised else (math.nan, math.nan)
+        er, ep = f.level()[:2] if f.pf.initialised else (math.nan, math.nan)
         ir, ip = f._last_imu or (math.nan, math.nan)
         rows.append((world.t_ns * 1e-9, er - tr.cam_roll_rad, ep - tr.cam_pitch_rad,
                      ir - tr.cam_roll_rad, ip - tr.cam_pitch_rad, *f.ref.offset))  # fmt: skip

@@ -269,7 +269,7 @@ class GimbalApp:
                 e = u.estimate
                 self.fusion.on_imu(
                     u.t_ns, u.gyro, u.dt_s, e.roll_rad, e.pitch_rad, e.yaw_rad, self.rng,
-                    u.vel_aided, u.vel_sd,
+                    u.vel_aided, u.vel_sd, u.gyro_epoch,
                 )  # fmt: skip
         if fresh and self.vision is not None:
             self._publish_fused(self._imu_log)

@@ -69,6 +69,9 @@ class ImuUpdate:
     estimate: AttitudeEstimate  # the estimate the gimbal uses
     vel_aided: bool
     vel_sd: float = 0.0  # m/s: how far the aiding velocity may be off (AHRS_CRUISE_SD)
+    # counts the changes of the offset removed from `gyro` (the boot calibration done, a
+    # restart): an estimate of the gyro's residual offset made before one is void after
+    gyro_epoch: int = 0
 
 
 class ImuPath:
@@ -76,6 +79,7 @@ class ImuPath:
         self.madgwick = Madgwick()  # the estimate the gimbal uses (velocity-aided if it can)
         self.madgwick_raw: Madgwick | None = None  # the thesis's plain Madgwick, once aided
         self.gyro_cal = gcal_mod.GyroCalibrator(gcal_params)
+        self.gyro_epoch = 0  # ImuUpdate.gyro_epoch
         self.vel_aided = False
         self.vel_source = ""  # "autopilot", "cruise" or "flow" while aided, else ""
         # where the last sample's velocity came from (aided or not: the autopilot's path
@@ -145,6 +149,7 @@ class ImuPath:
         self._last_t = None
         self._level_n = 0
         self.gyro_cal.restart()
+        self.gyro_epoch += 1
 
     def set_accel_cal(self, ins) -> None:
         """The INS_ parameters (accel_cal.py): offset and scale, identity by default."""
@@ -178,6 +183,7 @@ class ImuPath:
         cal = self.gyro_cal
         if not (cal.done or cal.failed):
             if cal.add(s.t_ns, s.gyro_rad_s, accel):
+                self.gyro_epoch += 1
                 b = np.degrees(cal.bias)
                 self._emit(
                     "calibration",
@@ -255,7 +261,7 @@ class ImuPath:
             sd = self.madgwick.params.cruise_sd
         elif self.vel_source == "flow" and self._flow is not None:
             sd = self._flow[1]
-        return ImuUpdate(s.t_ns, dt, g, est, self.vel_aided, sd)
+        return ImuUpdate(s.t_ns, dt, g, est, self.vel_aided, sd, self.gyro_epoch)
 
     def start_level(self) -> bool:
         """Start a level calibration (level_cal.py); False if one is running."""

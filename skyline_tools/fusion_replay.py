@@ -51,7 +51,7 @@ class FusionTap:
         self._wrapped = True
         inner = app.fusion.on_imu
 
-        def on_imu(t_ns, gyro, dt_s, roll, pitch, yaw, rng, aided=False, aided_sd=0.0):
+        def on_imu(t_ns, gyro, dt_s, roll, pitch, yaw, rng, aided=False, aided_sd=0.0, epoch=0):
             self.rows.append(
                 {
                     "t_ns": int(t_ns),
@@ -59,10 +59,11 @@ class FusionTap:
                     "dt_s": float(dt_s),
                     "fusion_input": True,
                     "aided_sd": float(aided_sd),
+                    "gyro_epoch": int(epoch),
                     "est": (float(roll), float(pitch), float(yaw), bool(aided)),
                 }
             )
-            return inner(t_ns, gyro, dt_s, roll, pitch, yaw, rng, aided, aided_sd)
+            return inner(t_ns, gyro, dt_s, roll, pitch, yaw, rng, aided, aided_sd, epoch)
 
         app.fusion.on_imu = on_imu
 
@@ -135,6 +136,7 @@ def save_fixture(data, path) -> None:
         gyro=np.array([m["gyro_rad_s"] for m in imu], np.float32),
         dt=np.array([m["dt_s"] for m in imu], np.float32),
         aided_sd=np.array([m["aided_sd"] for m in imu], np.float32),
+        gyro_epoch=np.array([m.get("gyro_epoch", 0) for m in imu], np.int32),
         est=np.array([(e["roll_rad"], e["pitch_rad"], e["yaw_rad"]) for e in est], np.float32),
         aided=np.array([e.get("source") == "imu+vel" for e in est], bool),
         sky_t=s["t"],
@@ -174,8 +176,15 @@ def load_fixture(path):
                 "dt_s": float(dt),
                 "fusion_input": True,
                 "aided_sd": float(sd),
+                "gyro_epoch": int(ep),
             }
-            for t, g, dt, sd in zip(z["imu_t"], z["gyro"], z["dt"], z["aided_sd"])
+            for t, g, dt, sd, ep in zip(
+                z["imu_t"],
+                z["gyro"],
+                z["dt"],
+                z["aided_sd"],
+                z["gyro_epoch"] if "gyro_epoch" in z.files else np.zeros(len(z["imu_t"]), int),
+            )
         ]
         est = [
             {
@@ -294,7 +303,7 @@ def replay_series(
     rng = np.random.default_rng(0)
     cal = GyroCalibrator(GyroCalParams())
     cues = sorted(((s["t_ns"] + lat_ns, s) for s in sky + gnd), key=lambda x: x[0])
-    ci, last, out = 0, None, []
+    ci, last, out, epoch = 0, None, [], 0
     # A hand-over took the in-loop fused attitude at the last fitted frame (/vision/line)
     # as the new reference, for the frames from then on; the replay takes its own, and
     # those frames' skyline cues, which are the reference plus the change the skyline
@@ -311,14 +320,15 @@ def replay_series(
         aided = e.get("source") == "imu+vel"
         if m.get("fusion_input"):  # the loop's own call (FusionTap)
             g, dt, sd = np.asarray(m["gyro_rad_s"]), m["dt_s"], m["aided_sd"]
+            epoch = m.get("gyro_epoch", 0)
         else:
             if not cal.done and not cal.failed:
-                cal.add(t, m["gyro_rad_s"], m["accel_m_s2"])
+                epoch += cal.add(t, m["gyro_rad_s"], m["accel_m_s2"])
             g = np.asarray(m["gyro_rad_s"]) - cal.bias
             dt = 0.01 if last is None else (t - last) * 1e-9
             sd = 0.0
         last = t
-        f.on_imu(t, g, dt, e["roll_rad"], e["pitch_rad"], e["yaw_rad"], rng, aided, sd)
+        f.on_imu(t, g, dt, e["roll_rad"], e["pitch_rad"], e["yaw_rad"], rng, aided, sd, epoch)
         while refs and refs[0][0] <= t:
             t_ref, why, ref_r, ref_p, *rest = refs.pop(0)
             entry = rest[0] if rest else -1

@@ -22,6 +22,7 @@ from firmware_app.estimation.geometry import euler_zyx_to_rotmat, rotmat_to_eule
 from firmware_app.estimation.gyro_history import GyroHistory, carry_to_now, euler_rates
 from firmware_app.estimation.particle_filter import ParticleFilter, PfParams
 from firmware_app.estimation.ref_offset import ReferenceOffset, combine
+from firmware_app.estimation.refine import FineLevel
 from firmware_app.records import AttitudeEstimate, SkyObservation
 
 __all__ = ["PARAMS", "Fusion", "FusionParams"]
@@ -33,6 +34,9 @@ class Fusion:
     ) -> None:
         self.params = params or FusionParams()
         self.pf = ParticleFilter(pf_params)
+        self.fine = FineLevel()  # the output's precise stage (refine.py)
+        self._gyro_epoch = 0
+        self._fine_steady = False
         self.hist = GyroHistory(self.params.hist_s)
         self._last_imu: tuple[float, float] | None = None
         self._last_gyro: np.ndarray | None = None
@@ -69,13 +73,19 @@ class Fusion:
         rng: np.random.Generator,
         aided: bool = False,
         aided_sd: float = 0.0,
+        gyro_epoch: int = 0,
     ) -> None:
         """`aided`: the IMU level is velocity-aided (vel_aid.py), so it is absolute in
         turns as well and may correct the skyline reference (FUS_REF_TAU); `aided_sd`
         (m/s) is how far the aiding velocity may be off (a cruise airspeed's, not an
-        autopilot's): the anchor is weakened by the bank that much speed makes."""
+        autopilot's): the anchor is weakened by the bank that much speed makes.
+        `gyro_epoch` (ImuUpdate.gyro_epoch) changes when the gyro's removed offset
+        changes: the fine stage's estimate of its residual starts again."""
         self.t_ns = t_ns
         self.yaw = imu_yaw
+        if gyro_epoch != self._gyro_epoch:
+            self._gyro_epoch = gyro_epoch
+            self.fine.forget_offsets(self.params.fine_b0**2)
         self.aided = aided
         self.aided_sd = aided_sd
         if not aided:
@@ -91,10 +101,24 @@ class Fusion:
         self.hist.add(t_ns, w_mid, dt_s)
         if not self.pf.initialised:
             self.pf.reset(imu_roll, imu_pitch, rng)
+            if self.params.fine:
+                self._seed_fine()
         else:
             r, p, _ = self.pf.estimate()
             d_r, d_p = euler_rates(r, p, w_mid)
             self.pf.predict(d_r * dt_s, d_p * dt_s, dt_s, rng)
+            if self.params.fine and self.fine.ready:
+                pp, fp = self.pf.params, self.params
+                d_r, d_p = euler_rates(self.fine.roll, self.fine.pitch, w_mid)
+                self.fine.predict(
+                    (d_r + pp.bias_r) * dt_s,
+                    (d_p + pp.bias_p) * dt_s,
+                    dt_s,
+                    fp.fine_q**2 * dt_s,
+                    fp.fine_qb**2 * dt_s,
+                )
+            elif not self.params.fine:
+                self.fine.clear()  # switched off: seeded afresh if switched on again
         self._last_imu = (imu_roll, imu_pitch)
 
     def on_cues(
@@ -144,8 +168,42 @@ class Fusion:
         kept = [c[1:] for c in cues]
         if kept:
             self.pf.update(kept, rng, imu)
+            if self.params.fine:
+                # the gyro's offsets are learnt from cues whose error is steady: the
+                # absolute horizon, a skyline on the level start's reference
+                steady = [c[0] in trusted or not self.ref.chained for c in cues]
+                self._update_fine(kept, steady, restarted=self.restarts != restarts)
             self.last_cue_ns = self.t_ns
         return kept
+
+    def _seed_fine(self) -> None:
+        r, p, cov = self.pf.estimate()
+        self.fine.seed(r, p, float(np.trace(cov) / 2), self.params.fine_b0**2)
+
+    def _update_fine(self, kept: list, steady: list, restarted: bool) -> None:
+        """The fine stage (refine.py) takes the cues the particles took; it starts again
+        from the particles after a restart or when the two disagree by more than FUS_FINE_K
+        joint standard deviations. It takes no IMU anchor: the particles have it, and
+        where it matters (a chain of references) the two drift apart and the fine stage
+        is seeded again."""
+        if restarted or not self.fine.ready:
+            self._seed_fine()
+            return
+        for (r, p, var), st in zip(kept, steady):
+            self.fine.update(r, p, var, offsets=st)
+        self._fine_steady = any(steady)
+        r, p, cov = self.pf.estimate()
+        if not self.fine.agrees(r, p, float(np.trace(cov) / 2), self.params.fine_k):
+            self._seed_fine()
+
+    def level(self) -> tuple[float, float, float]:
+        """The fused (roll, pitch, variance rad²): the fine stage's where it gives the
+        output (FUS_FINE 1: after an update on a cue whose error is steady; 2: always),
+        else the particles' mean and spread."""
+        if self.params.fine and self.fine.ready and (self._fine_steady or self.params.fine == 2):
+            return self.fine.roll, self.fine.pitch, self.fine.var
+        r, p, cov = self.pf.estimate()
+        return r, p, float(np.trace(cov) / 2)
 
     def _absolute_trust(self, obs: list[SkyObservation]) -> tuple[set[str], bool]:
         """The absolute cues of this frame that have been valid on every frame for
@@ -255,8 +313,8 @@ class Fusion:
             return
         var = 0.0
         if why in ("heading", "absolute", "panorama") and self.pf.initialised:
-            _, _, cov = self.pf.estimate()
-            var = float(np.trace(cov) / 2) if np.all(np.isfinite(cov)) else 0.0
+            var = self.level()[2]
+            var = var if math.isfinite(var) else 0.0
         elif why == "imu":
             var = self.params.imu_sigma**2
         self.ref.restart(var, chained=why in ("heading", "imu", "panorama"))
@@ -363,7 +421,7 @@ class Fusion:
         IMU's). None when t_ns is older than the gyro history or there is no estimate."""
         if now is None and not self.pf.initialised:
             return None
-        roll, pitch = now if now is not None else self.pf.estimate()[:2]
+        roll, pitch = now if now is not None else self.level()[:2]
         dR = self.hist.delta(t_ns, self.t_ns)
         if dR is None or not (math.isfinite(roll) and math.isfinite(pitch)):
             return None
@@ -371,12 +429,10 @@ class Fusion:
         return r, p, yaw
 
     def estimate(self) -> AttitudeEstimate:
-        roll, pitch, cov = self.pf.estimate()
+        roll, pitch, var = self.level()
         fresh = (
             self.last_cue_ns is not None
             and (self.t_ns - self.last_cue_ns) <= self.params.stale_s * 1e9
         )
         valid = fresh and math.isfinite(roll) and math.isfinite(pitch)
-        return AttitudeEstimate(
-            self.t_ns, "fusion", roll, pitch, 0.0, float(np.trace(cov) / 2), valid
-        )
+        return AttitudeEstimate(self.t_ns, "fusion", roll, pitch, 0.0, var, valid)

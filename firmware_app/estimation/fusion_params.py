@@ -167,6 +167,51 @@ PARAMS = ParamGroup(
             "per cent of the speed, lasts a whole turn and so does the level error it makes, "
             "so the skyline holds the level through turns and follows that level slowly",
         ),
+        Param(
+            "FINE",
+            int,
+            0,
+            range=(0, 2),
+            units="",
+            doc="the output: 0 the particles' mean; 1 the Gaussian fine stage over the cues "
+            "the particles accepted (refine.py) while those cues' errors are steady (the "
+            "ground horizon, the level start's skyline reference), else the particles' "
+            "mean; 2 the fine stage throughout (an ablation: docs/results/fusion_contract.md)",
+        ),
+        Param(
+            "FINE_Q",
+            float,
+            0.0033,
+            range=(0.0, 1.0),
+            units="rad/sqrt(s)",
+            doc="the fine stage's process noise: the gyro prediction's whole error (its "
+            "random walk, and its scale and timing errors as noise)",
+        ),
+        Param(
+            "FINE_QB",
+            float,
+            0.0002,
+            range=(0.0, 0.1),
+            units="rad/s/sqrt(s)",
+            doc="the fine stage's gyro-offset random walk",
+        ),
+        Param(
+            "FINE_B0",
+            float,
+            0.005,
+            range=(0.0, 0.2),
+            units="rad/s",
+            doc="the fine stage's gyro offset is unknown to this much at first",
+        ),
+        Param(
+            "FINE_K",
+            float,
+            3.0,
+            range=(1.0, 100.0),
+            units="sigma",
+            doc="the fine stage is seeded again from the particles when the two disagree "
+            "by more than this many joint standard deviations",
+        ),
     ],
     name="FusionParams",
 )
