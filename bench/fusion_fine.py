@@ -56,7 +56,7 @@ def main() -> int:
         for m in (1, 2)
     ]
     head = " | ".join(names[1:])
-    print(f"| run | axis | best cue | cue (mrad) | particles | {head} | fine/particles |")
+    print(f"| run | axis | best cue | cue (mrad) | particles | {head} | each / particles |")
     print("|---|---|---|---|---|" + "---|" * (len(settings) - 1) + "---|")
     misses = [0] * len(settings)
     spent = [0.0] * len(settings)
@@ -81,10 +81,7 @@ def main() -> int:
     print()
     print(
         "axis checks over the limit (1.1x thesis, 1.5x turning): "
-        + ", ".join(
-            f"particles {misses[0]}" if i == 0 else f"fine q={a.fine_q[i - 1]:g} {m}"
-            for i, m in enumerate(misses)
-        )
+        + ", ".join(f"{n} {m}" for n, m in zip(names, misses))
     )
     print(
         "replay time per IMU sample (the whole fusion and the scoring): "
