@@ -170,7 +170,7 @@ PARAMS = ParamGroup(
         Param(
             "FINE",
             int,
-            0,
+            1,
             range=(0, 2),
             units="",
             doc="the output: 0 the particles' mean; 1 the Gaussian fine stage over the cues "

@@ -24,18 +24,13 @@ DATA = Path(__file__).resolve().parents[1] / "data" / "fusion_contract"
 THESIS = [f"{k}_test0{i}_hold" for k in ("roll", "pitch", "mixed") for i in (1, 2, 3)]
 TURNING = ["turning_yaw", "turning_nofc", "turning_plain"]
 # Misses measured and stated in docs/results/fusion_contract.md: strict, so a fix must update this.
-_PITCHING = (
-    "fusion pitch 1.17-1.26x the skyline's while the camera pitches at 3-9 deg/s (not the "
-    "latency, the particle count, the gate or the IMU anchor: docs/results/fusion_contract.md)"
-)
+# Both are runs whose view yaws and hands the skyline over, where the output is the
+# particles' mean (FUS_FINE 1: the fine stage only on cues with a steady error).
 KNOWN_MISSES: dict[str, str] = {
-    "pitch_test01_hold": _PITCHING,
-    "pitch_test02_hold": _PITCHING + "; roll 1.13x",
-    "pitch_test03_hold": _PITCHING,
-    "mixed_test02_hold": "fusion roll 1.11x the skyline's (3.77 against 3.39 mrad): the "
-    "panorama made the cue 8 % better and the fusion 5 %",
-    "mixed_test03_hold": "fusion pitch 1.36x the skyline's (2.6 against 1.9 mrad)",
-    "turning_plain": "fusion roll 1.56x the ground horizon's 0.22 mrad (limit 1.5x)",
+    "mixed_test02_hold": "fusion roll 1.11x the skyline's (3.75 against 3.39 mrad) on a "
+    "chain of hand-overs, where the output is the particles' mean",
+    "mixed_test03_hold": "fusion pitch 1.35x the skyline's (2.6 against 1.9 mrad) on a chain "
+    "of hand-overs, where the output is the particles' mean",
 }
 
 
