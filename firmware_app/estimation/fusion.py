@@ -7,6 +7,9 @@ R(now) = R(t_f) · ΔR(t_f → now), before it weights the particles. A cue far 
 the gyro-carried estimate allows is dropped (innovation gate, FUS_GATE); if cues keep
 disagreeing the filter restarts around them. The IMU's own level weighs in as a weak
 anchor (FUS_IMU_SIGMA), so a chain of re-referenced skylines cannot drift without bound.
+The particles decide which cues to believe; where those cues' errors are steady, a
+Gaussian fine stage over the same cues gives the output (FUS_FINE, refine.py), since the
+particles' mean is coarser than a sharp cue.
 The IMU-only, per-cue and fused estimates are all kept so the log can compare them, as
 the thesis's tables do.
 """
