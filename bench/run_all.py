@@ -12,6 +12,7 @@ BENCHES = [
     "hil_realtime.py",
     "segmenter_latency.py",
     "vision_speed.py",
+    "fusion_fine.py",
     "skyline_bias.py",
     "broad_inclination.py",
     "mavlink_flood.py",
