@@ -47,10 +47,10 @@ class FineLevel:
     def __init__(self) -> None:
         self.roll = math.nan
         self.pitch = math.nan
-        self.b_roll = 0.0  # rad/s, added to the gyro's Euler rates' error
+        self.b_roll = 0.0  # rad/s: the gyro's residual offset in the roll rate, subtracted
         self.b_pitch = 0.0
         self.p = [[math.nan, 0.0], [0.0, 0.0]]  # covariance of (angle, offset), each axis
-        self.seeds = 0  # times seeded from the particle filter (the log shows it)
+        self.seeds = 0  # times seeded from the particle filter (counted, not yet logged)
 
     @property
     def var(self) -> float:
