@@ -103,7 +103,10 @@ def load(path: str, tap: FusionTap | None = None):
     return data
 
 
-_FIXTURE_VERSION = 1
+# 2: with the gyro's calibration epoch per IMU sample (ImuUpdate.gyro_epoch), which the
+# fusion's fine stage needs; a version-1 fixture lacks it and is refused, not replayed as
+# if the gyro's offset never changed
+_FIXTURE_VERSION = 2
 
 
 def _entry(key) -> int:
@@ -136,7 +139,7 @@ def save_fixture(data, path) -> None:
         gyro=np.array([m["gyro_rad_s"] for m in imu], np.float32),
         dt=np.array([m["dt_s"] for m in imu], np.float32),
         aided_sd=np.array([m["aided_sd"] for m in imu], np.float32),
-        gyro_epoch=np.array([m.get("gyro_epoch", 0) for m in imu], np.int32),
+        gyro_epoch=np.array([m["gyro_epoch"] for m in imu], np.int32),
         est=np.array([(e["roll_rad"], e["pitch_rad"], e["yaw_rad"]) for e in est], np.float32),
         aided=np.array([e.get("source") == "imu+vel" for e in est], bool),
         sky_t=s["t"],
@@ -168,7 +171,10 @@ def load_fixture(path):
         raise ValueError(f"{path}: not a fusion-replay fixture (a single array)")
     with z:
         if "version" not in z or int(z["version"]) != _FIXTURE_VERSION:
-            raise ValueError(f"{path}: not a fusion-replay fixture of version {_FIXTURE_VERSION}")
+            raise ValueError(
+                f"{path}: not a fusion-replay fixture of version {_FIXTURE_VERSION} (record "
+                "it again: bench/fusion_contract_record.py)"
+            )
         imu = [
             {
                 "t_ns": int(t),
@@ -179,11 +185,7 @@ def load_fixture(path):
                 "gyro_epoch": int(ep),
             }
             for t, g, dt, sd, ep in zip(
-                z["imu_t"],
-                z["gyro"],
-                z["dt"],
-                z["aided_sd"],
-                z["gyro_epoch"] if "gyro_epoch" in z.files else np.zeros(len(z["imu_t"]), int),
+                z["imu_t"], z["gyro"], z["dt"], z["aided_sd"], z["gyro_epoch"]
             )
         ]
         est = [
@@ -320,7 +322,7 @@ def replay_series(
         aided = e.get("source") == "imu+vel"
         if m.get("fusion_input"):  # the loop's own call (FusionTap)
             g, dt, sd = np.asarray(m["gyro_rad_s"]), m["dt_s"], m["aided_sd"]
-            epoch = m.get("gyro_epoch", 0)
+            epoch = m["gyro_epoch"]
         else:
             if not cal.done and not cal.failed:
                 epoch += cal.add(t, m["gyro_rad_s"], m["accel_m_s2"])

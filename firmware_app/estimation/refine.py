@@ -32,6 +32,8 @@ from __future__ import annotations
 
 import math
 
+from firmware_app.estimation.geometry import wrap_pi
+
 
 class FineLevel:
     """A Kalman filter per axis on (angle, rate offset): roll and pitch, each with the
@@ -110,7 +112,7 @@ class FineLevel:
         s = paa + var
         ka, kb = paa / s, (pab / s if offsets else 0.0)
         # roll is an angle: the innovation is taken the short way round
-        nu_r = (roll - self.roll + math.pi) % (2 * math.pi) - math.pi
+        nu_r = wrap_pi(roll - self.roll)
         nu_p = pitch - self.pitch
         self.roll += ka * nu_r
         self.pitch += ka * nu_p
@@ -127,5 +129,5 @@ class FineLevel:
         deviations of this filter's estimate."""
         if not self.ready:
             return False
-        d = math.hypot((roll - self.roll + math.pi) % (2 * math.pi) - math.pi, pitch - self.pitch)
+        d = math.hypot(wrap_pi(roll - self.roll), pitch - self.pitch)
         return d <= k_sigma * math.sqrt(self.var + max(var, 0.0))
