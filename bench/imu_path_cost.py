@@ -10,6 +10,13 @@ passes each in fresh processes, and prints the medians and the ratio this/peer:
 
     git worktree add /tmp/peer HEAD~3 && python bench/imu_path_cost.py /tmp/peer
 
+`--flow PEER` times S-turns at 25 m/s aided by an optical-flow velocity every 0.5 s (no
+autopilot: the turn-rate model on the flow's velocity, and from this session on the flow's
+speed scale, vel_aid.FlowScale), this checkout against a peer checkout, alternating,
+three passes each:
+
+    git worktree add /tmp/peer HEAD~3 && python bench/imu_path_cost.py --flow /tmp/peer
+
 `--aided` times a steady turn at 25 m/s with the autopilot's velocity at 50 Hz instead (the
 level velocity-aided), with the matched vertical (AHRS_VEL_MATCH 1, the default) and the
 turn-rate model (0), three passes each, and prints the ratio of the two:
@@ -31,9 +38,10 @@ HERE = Path(__file__).resolve().parents[1]
 PARTS = ("ImuPath.on_sample", "Fusion.on_imu", "Fusion.estimate")
 
 
-def measure(root: Path, match: int | None = None) -> dict[str, float]:
+def measure(root: Path, match: int | None = None, flow: bool = False) -> dict[str, float]:
     """Per-sample means (µs) with `root`'s code; run in a process of its own. With
-    `match` (0 or 1, AHRS_VEL_MATCH) the samples are those of an autopilot-aided turn."""
+    `match` (0 or 1, AHRS_VEL_MATCH) the samples are those of an autopilot-aided turn; with
+    `flow`, S-turns aided by an optical-flow velocity."""
     sys.path.insert(0, str(root))
     import numpy as np
 
@@ -59,8 +67,24 @@ def measure(root: Path, match: int | None = None) -> dict[str, float]:
     fusion = fusion_mod.Fusion()
     tot = dict.fromkeys(PARTS, 0.0)
     bank = math.atan(0.1 * 25.0 / 9.81)
+    if flow:
+        from firmware_app.estimation import ground_flow
+        from firmware_app.estimation.ground_flow import FlowResult
+
+        fp = ground_flow.PARAMS.snapshot_class()
+        heading = 0.0
     for k in range(6000):
-        if motion is None:
+        if flow:  # S-turns: yaw rate 0.14 sin(2πt/20) at 25 m/s, the camera held level
+            t = k * 0.01
+            w = 0.14 * math.sin(2 * math.pi * t / 20.0)
+            heading += w * 0.01
+            gyro = (0.0, 0.0, w)
+            accel = (0.0, w * 25.0, 9.81)
+            if k % 50 == 0:
+                v = (25.0 * math.cos(heading), 25.0 * math.sin(heading), 0.0)
+                fr = FlowResult(int(t * 1e9), 0, 0, v, 0.3, 60, 0.1, True, "", heading)
+                path.set_flow(fr, int(t * 1e9), fp)
+        elif motion is None:
             wobble = 0.3 * math.sin(k) if k < 1200 else 0.0  # moving at boot
             gyro = (0.01 * math.sin(k * 0.1) + wobble, 0.0, 0.0)
             accel = (0.0, 0.0, 9.81)
@@ -81,16 +105,20 @@ def measure(root: Path, match: int | None = None) -> dict[str, float]:
         if k >= 3000:
             for name, dt in zip(PARTS, (t1 - t0, t2 - t1, t3 - t2)):
                 tot[name] += dt
-    if motion is None and not path.gyro_cal.failed:
+    if flow and path.vel_source != "flow":
+        raise SystemExit("the S-turns were not flow-aided: not the case timed")
+    if not flow and motion is None and not path.gyro_cal.failed:
         raise SystemExit("the boot in motion did not fail the gyro calibration: not the case timed")
     if motion is not None and not path.vel_aided:
         raise SystemExit("the turn was not velocity-aided: not the case timed")
     return {k: v / 3000 * 1e6 for k, v in tot.items()}
 
 
-def run_child(root: Path, match: int | None = None) -> dict[str, float]:
+def run_child(root: Path, match: int | None = None, flow: bool = False) -> dict[str, float]:
     cmd = [sys.executable, __file__, "--child", str(root)]
-    if match is not None:
+    if flow:
+        cmd.append("flow")
+    elif match is not None:
         cmd.append(str(match))
     out = subprocess.run(cmd, capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -98,10 +126,17 @@ def run_child(root: Path, match: int | None = None) -> dict[str, float]:
 
 def main(argv: list[str]) -> int:
     if argv[:1] == ["--child"]:
-        match = int(argv[2]) if len(argv) > 2 else None
-        print(json.dumps(measure(Path(argv[1]), match)))
+        flow = argv[2:3] == ["flow"]
+        match = int(argv[2]) if len(argv) > 2 and not flow else None
+        print(json.dumps(measure(Path(argv[1]), match, flow)))
         return 0
-    if argv[:1] == ["--aided"]:
+    flow = argv[:1] == ["--flow"]
+    if flow:
+        if len(argv) < 2:
+            raise SystemExit("--flow needs a peer checkout")
+        cases = {"this": (HERE, None), "peer": (Path(argv[1]).resolve(), None)}
+        print("flow-aided S-turns")
+    elif argv[:1] == ["--aided"]:
         cases = {"this": (HERE, 1), "peer": (HERE, 0)}
         print("aided turn: this = AHRS_VEL_MATCH 1 (matched vertical), peer = 0 (turn-rate model)")
     else:
@@ -112,7 +147,7 @@ def main(argv: list[str]) -> int:
     got: dict[str, list[dict[str, float]]] = {k: [] for k in roots}
     for _ in range(3 if len(cases) > 1 else 1):
         for name, (root, match) in cases.items():
-            got[name].append(run_child(root, match))
+            got[name].append(run_child(root, match, flow))
     med = {n: {p: statistics.median(r[p] for r in runs) for p in PARTS} for n, runs in got.items()}
     for n, root in roots.items():
         parts = ", ".join(f"{p} {med[n][p]:.1f} us" for p in PARTS)

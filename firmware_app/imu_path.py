@@ -38,6 +38,7 @@ from firmware_app.estimation.geometry import (
 from firmware_app.estimation.level_cal import LevelCalibration, LevelResult, trim_rotation
 from firmware_app.estimation.madgwick import Madgwick
 from firmware_app.estimation.vel_aid import (
+    FlowScale,
     MatchedVertical,
     PathAcceleration,
     enu_in_body,
@@ -45,7 +46,7 @@ from firmware_app.estimation.vel_aid import (
     turn_rate_up,
 )
 from firmware_app.events import Emit, Severity
-from firmware_app.records import AttitudeEstimate
+from firmware_app.records import AttitudeEstimate, FlowScaleEstimate
 
 # The filters' first level: the mean of this many samples (0.25 s), not the first one.
 LEVEL_INIT_N = 25
@@ -53,6 +54,10 @@ LEVEL_INIT_N = 25
 # The optical-flow velocity's uncertainty is at least this fraction of the speed: its
 # median error against the simulator's truth (docs/results/flow.md) is 3-4 %.
 FLOW_SD_REL = 0.05
+# The flow's speed scale is said once its standard deviation is under this, and again when
+# it has moved by FLOW_SCALE_SAY.
+FLOW_SCALE_SAY_SD = 0.05
+FLOW_SCALE_SAY = 0.05
 
 # (now_ns, max_age_ns) -> (velocity ENU m/s, heading ENU rad, yaw rate ENU rad/s or None,
 # the time the velocity describes ns), or None when there is no fresh one
@@ -108,6 +113,12 @@ class ImuPath:
         self._acc_scl = np.ones(3)  # INS_ACCSCAL
         self._level_n = 0  # samples into the initial level (_initial_level)
         self._level_v = np.zeros(3)
+        # the flow's speed scale (vel_aid.FlowScale), from the first flow velocity on
+        self.flow_scale: FlowScale | None = None
+        self._fscale_on = False  # FLOW_SCALE: the scale is applied
+        self._fscale_said: float | None = None  # the scale last reported
+        self._fscale_epoch = 0  # the gyro epoch the scale's frame has seen
+        self._flow_model: np.ndarray | None = None  # this sample's unscaled flow model
 
     def set_params(self, ahrs) -> None:
         self.madgwick.params = ahrs
@@ -150,6 +161,8 @@ class ImuPath:
         self._level_n = 0
         self.gyro_cal.restart()
         self.gyro_epoch += 1
+        if self.flow_scale is not None:
+            self.flow_scale.lose_frame()
 
     def set_accel_cal(self, ins) -> None:
         """The INS_ parameters (accel_cal.py): offset and scale, identity by default."""
@@ -176,6 +189,8 @@ class ImuPath:
         self._last_t = s.t_ns
         if dt <= 0.0 or dt > 0.5:
             dt = 0.01
+            if self.flow_scale is not None:
+                self.flow_scale.lose_frame()  # the gyro did not integrate the gap
             a0 = accel if self._R_trim is None else self._R_trim @ accel
             self.madgwick.init_from_accel(a0)
             if self.madgwick_raw is not None:
@@ -204,7 +219,13 @@ class ImuPath:
         gyro = gyro - self.vert_offset
         if self._level_n < LEVEL_INIT_N:
             self._initial_level(gyro, accel, dt)
-        aided = self._aided_accel(s.t_ns, dt, gyro - self.madgwick.state.gyro_bias, accel, motion)
+        g_in = gyro - self.madgwick.state.gyro_bias
+        self._flow_model = None
+        aided = self._aided_accel(s.t_ns, dt, g_in, accel, motion)
+        if self.flow_scale is not None:
+            # the gyro as calibrated, without Madgwick's in-flight bias: that estimate
+            # wanders by mrad/s within seconds, the chip's residual offset does not
+            self._measure_flow_scale(s.t_ns, gyro, dt, accel, log)
         if aided is not None and self.madgwick_raw is None:
             # From the first velocity on, the plain filter runs beside the aided one, for
             # the log's IMU-only column (the thesis's Madgwick); until then they are one.
@@ -300,6 +321,12 @@ class ImuPath:
         heading's frame: a vehicle in a steady turn keeps its velocity there while the
         heading turns, so it is turned to the current heading when used, for FLOW_TO."""
         self._learn_vertical_offset(fr, fp)
+        self._fscale_on = bool(fp.scale)
+        if self.flow_scale is None:
+            self.flow_scale = FlowScale(fp.scale_q, fp.scale_sd, fp.scale_qg)
+        else:  # the parameters may have been set since
+            fs = self.flow_scale
+            fs.q_k, fs.sd_acc, fs.q_g = fp.scale_q, fp.scale_sd, fp.scale_qg
         speed = math.hypot(fr.v_enu[0], fr.v_enu[1])
         if speed < fp.min_v or speed < fp.min_snr * float(fr.sd_m_s):
             self._flow = None  # no motion to correct, or none that the flow is sure of
@@ -318,6 +345,33 @@ class ImuPath:
         v_h = rot_z(-fr.heading_rad) @ np.asarray(fr.v_enu, float)
         sd = max(float(fr.sd_m_s), FLOW_SD_REL * speed)
         self._flow = (v_h, sd, now_ns + int(fp.to * 1e9))
+
+    def _measure_flow_scale(self, t_ns: int, gyro, dt: float, accel, log) -> None:
+        """One sample into the flow's scale (vel_aid.FlowScale), with this sample's flow
+        model when the flow aids the level. Each block's scale is logged
+        (/estimate/flow_scale); it is said once it is sure to FLOW_SCALE_SAY_SD and again
+        whenever it has moved by FLOW_SCALE_SAY."""
+        fs = self.flow_scale
+        if self.gyro_epoch != self._fscale_epoch:
+            self._fscale_epoch = self.gyro_epoch
+            fs.new_gyro_offset()  # the offset removed from the gyro changed
+        if not fs.sample(t_ns, gyro, dt, accel, self._flow_model):
+            return
+        k, sd = fs.k, fs.k_sd
+        if log is not None:
+            log.write(
+                "/estimate/flow_scale",
+                FlowScaleEstimate(t_ns, k, sd, self._fscale_on, *fs.c[:2].tolist()),
+            )
+        said = self._fscale_said
+        if sd < FLOW_SCALE_SAY_SD and (said is None or abs(k - said) > FLOW_SCALE_SAY):
+            self._fscale_said = k
+            self._emit(
+                "imu",
+                Severity.INFO,
+                f"optical-flow speed scale {k:.3f} ± {sd:.3f} (from the accelerometer in turns)"
+                + ("" if self._fscale_on else "; not applied (FLOW_SCALE 0)"),
+            )
 
     def _learn_vertical_offset(self, fr, fp) -> None:
         """b += (Δt/FLOW_BIAS_TAU)·e·up: e the interval's residual vertical rate (the
@@ -412,7 +466,12 @@ class ImuPath:
             v_h = np.array([a.cruise_v, 0.0, 0.0]) if source == "cruise" else self._flow[0]
             v = rot_z(heading) @ v_h
             a_model = turn_acceleration(v, turn_rate_up(roll, pitch, gyro))
-            return accel - enu_in_body(a_model, heading, roll, pitch)
+            a_body = enu_in_body(a_model, heading, roll, pitch)
+            if source == "flow":
+                self._flow_model = a_body
+                if self._fscale_on and self.flow_scale is not None:
+                    return accel - self.flow_scale.k * a_body
+            return accel - a_body
         v, heading, yaw_rate, t_v = mot
         wz = turn_rate_up(roll, pitch, gyro) if yaw_rate is None else float(yaw_rate)
         if a.vel_match:

@@ -74,6 +74,21 @@ class AttitudeEstimate:
 
 
 @dataclass(frozen=True, slots=True)
+class FlowScaleEstimate:
+    """The optical flow's speed scale (true ground speed / the flow's) that the
+    accelerometer measures in turns (estimation/vel_aid.py FlowScale)."""
+
+    t_ns: int
+    k: float
+    k_sd: float
+    applied: bool  # FLOW_SCALE: the IMU's velocity aiding uses it
+    # the body-fixed horizontal acceleration estimated beside it (the accelerometer's
+    # offset, the gyro's vertical offset times the speed), m/s² in the body's x and y
+    c_x_m_s2: float = 0.0
+    c_y_m_s2: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
 class ServoCommand:
     t_ns: int
     roll_rad: float  # joint angles
@@ -204,6 +219,7 @@ RECORD_TYPES: dict[str, type] = {
         BaroSample,
         SkyObservation,
         AttitudeEstimate,
+        FlowScaleEstimate,
         ServoCommand,
         ServoState,
         TruthSample,

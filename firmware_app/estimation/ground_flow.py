@@ -174,6 +174,41 @@ PARAMS = ParamGroup(
             doc="and only once such velocities have come without a break (FLOW_TO) for "
             "this long (0: the first one): one stray result does not aid the level",
         ),
+        Param(
+            "SCALE",
+            int,
+            1,
+            range=(0, 1),
+            units="",
+            doc="the flow's speed scale (its flat-ground height is off over relief) is "
+            "measured by the accelerometer in turns and applied to the aiding velocity "
+            "(estimation/vel_aid.py FlowScale; 0: the flow's speed as it is)",
+        ),
+        Param(
+            "SCALE_Q",
+            float,
+            0.01,
+            range=(0.0, 1.0),
+            units="1/sqrt(s)",
+            doc="how fast the scale may wander (the terrain under the corners changes)",
+        ),
+        Param(
+            "SCALE_SD",
+            float,
+            0.3,
+            range=(0.001, 10.0),
+            units="m/s^2",
+            doc="the accelerometer's unmodelled acceleration over a 0.5 s block (gusts)",
+        ),
+        Param(
+            "SCALE_QG",
+            float,
+            0.03,
+            range=(0.0, 1.0),
+            units="m/s^2/sqrt(s)",
+            doc="how fast gravity moves in the gyro's own frame (its residual offset: "
+            "3 mrad/s is 0.03 m/s^2 per s)",
+        ),
     ],
 )
 

@@ -153,6 +153,39 @@ class PathAcceleration:
         return np.asarray(a_model, float) + corr
 
 
+class GyroFrame:
+    """A frame that the gyro alone integrates, R ← R·exp([ω]× dt): `R` maps the body's
+    axes into it. Nothing else turns it, so vectors kept in it are free of every attitude
+    estimate's corrections; it drifts only by the gyro's residual offset."""
+
+    def __init__(self) -> None:
+        self.R = np.eye(3)
+        self._n = 0  # steps since R was last re-orthonormalised
+
+    def step(self, gyro, dt_s: float) -> None:
+        """One gyro sample (body rad/s, bias removed) over dt_s."""
+        wx, wy, wz = (float(x) for x in gyro)
+        n = math.sqrt(wx * wx + wy * wy + wz * wz)
+        a = n * dt_s
+        # Rodrigues in scalars, R ← R·exp([ω]× dt): geometry.axis_angle_to_rotmat's
+        # formula without its numpy calls, which cost most of this step in the imu task
+        if a > 1e-12:
+            x, y, z = wx / n, wy / n, wz / n
+            s, c = math.sin(a), 1.0 - math.cos(a)
+            dR = np.array(
+                [
+                    [1 - c * (y * y + z * z), -s * z + c * x * y, s * y + c * x * z],
+                    [s * z + c * x * y, 1 - c * (x * x + z * z), -s * x + c * y * z],
+                    [-s * y + c * x * z, s * x + c * y * z, 1 - c * (x * x + y * y)],
+                ]
+            )
+            self.R = self.R @ dR
+            self._n += 1
+            if self._n >= 1000:  # rounding: keep R a rotation
+                u, _, vt = np.linalg.svd(self.R)
+                self.R, self._n = u @ vt, 0
+
+
 class MatchedVertical:
     """The measured vertical as ArduPilot's DCM takes it from GPS: the accelerometer's
     specific force averaged over the velocity's window with exactly the weights that the
@@ -182,8 +215,7 @@ class MatchedVertical:
 
     def __init__(self, window_s: float = 0.5) -> None:
         self.window_ns = int(window_s * 1e9)
-        self.R = np.eye(3)  # body → the gyro's frame
-        self._n_int = 0  # samples since R was last re-orthonormalised
+        self.frame = GyroFrame()  # body → the gyro's frame
         cap = int((window_s + 0.6) * self.RATE_MAX_HZ) + 8
         self._t = np.zeros(cap, np.int64)  # a ring: sample times (ns)
         self._f = np.zeros((cap, 3))  # and specific forces in the gyro's frame
@@ -199,29 +231,10 @@ class MatchedVertical:
     def sample(self, t_ns: int, gyro, dt_s: float, f_body) -> None:
         """One IMU sample: the gyro (body rad/s, bias removed) over dt_s, and the
         accelerometer's specific force (body m/s²)."""
-        wx, wy, wz = (float(x) for x in gyro)
-        n = math.sqrt(wx * wx + wy * wy + wz * wz)
-        a = n * dt_s
-        # Rodrigues in scalars, R ← R·exp([ω]× dt): geometry.axis_angle_to_rotmat's
-        # formula without its numpy calls, which cost most of this step in the imu task
-        if a > 1e-12:
-            x, y, z = wx / n, wy / n, wz / n
-            s, c = math.sin(a), 1.0 - math.cos(a)
-            dR = np.array(
-                [
-                    [1 - c * (y * y + z * z), -s * z + c * x * y, s * y + c * x * z],
-                    [s * z + c * x * y, 1 - c * (x * x + z * z), -s * x + c * y * z],
-                    [-s * y + c * x * z, s * x + c * y * z, 1 - c * (x * x + y * y)],
-                ]
-            )
-            self.R = self.R @ dR
-            self._n_int += 1
-            if self._n_int >= 1000:  # rounding: keep R a rotation
-                u, _, vt = np.linalg.svd(self.R)
-                self.R, self._n_int = u @ vt, 0
+        self.frame.step(gyro, dt_s)
         cap = len(self._t)
         self._t[self._head] = t_ns
-        self._f[self._head] = self.R @ np.asarray(f_body, float)
+        self._f[self._head] = self.frame.R @ np.asarray(f_body, float)
         self._head = (self._head + 1) % cap
         self._count = min(self._count + 1, cap)
 
@@ -267,5 +280,169 @@ class MatchedVertical:
         been seen."""
         if self.force is None or self.slope is None:
             return None
-        f_now = self.R.T @ self.force
+        f_now = self.frame.R.T @ self.force
         return f_now - enu_in_body(self.slope, heading_enu, roll, pitch)
+
+
+class FlowScale:
+    """The optical flow's speed scale k, the true ground speed over the flow's, measured by
+    the accelerometer. The flow's speed is its image motion times the height over a flat
+    ground (FLOW_GROUND_ALT); over relief the corners lie higher or lower than that, and
+    the speed is off by a factor that changes with the terrain in view (3-15 % over the
+    mountains of `turning_nofc`). The turn-rate model ω_z ẑ × v then carries that factor
+    into the aided level: k − 1 of the bank, 20-50 mrad in a 20° bank.
+
+    The accelerometer sees the true path acceleration. In a frame that the gyro alone
+    integrates (`GyroFrame`, R: body → that frame), gravity's specific force G is constant
+    but for the gyro's drift, so over blocks of BLOCK_S
+
+        mean(R f) = G + k · mean(R a_model) + mean(R) · c + gusts
+
+    with a_model the flow's turn-rate model in the body and c an acceleration fixed in the
+    body's horizontal axes: the accelerometer's offset, and the gyro's vertical offset
+    times the speed (a 1 °/s offset is 0.44 m/s² of turn at 25 m/s, until FLOW_BIAS_TAU
+    has learnt it). In the gyro's frame a turn's acceleration turns with the track and
+    reverses with the turn, c turns with the heading, and G stays: S-turns tell all three
+    apart; a steady circle tells k from c only by their priors; level flight says nothing
+    of either. A linear Kalman filter on (G, k, c) holds them: G a random walk at the
+    gyro's residual offset (FLOW_SCALE_QG), k one for the terrain's change under the
+    flow's corners (FLOW_SCALE_Q), c one at C_Q, the blocks' noise the gusts'
+    (FLOW_SCALE_SD). Nothing here feeds back: the filter sees the plain accelerometer and
+    the flow's plain model, never the aided level. Blocks in which the flow does not aid
+    are skipped; the variances grow over them.
+    """
+
+    BLOCK_S = 0.5
+    K_MIN, K_MAX = 0.5, 2.0  # a scale outside is a failed flow, not relief: k is held there
+    G_LOST_VAR = 100.0  # (m/s²)²: G after the frame was lost, as good as unknown
+    K_SD0 = 0.1  # the prior on k
+    C_SD0 = 0.3  # m/s²: the prior on c (accelerometer offset, gyro offset × speed)
+    C_Q = 0.03  # m/s² per √s: c's random walk (the vertical offset being learnt)
+    E_SD0 = 0.02  # rad/s: the prior on the gyro's residual offset (1 °/s: no boot calibration)
+    E_Q = 1e-4  # rad/s per √s: its random walk (the offset's drift with temperature)
+    N = 9  # the state: G (3, the gyro's frame), e (3, body), k, c (body x, y)
+    IK, IC = 6, 7  # where k and c sit in it
+
+    def __init__(self, q_k: float, sd_acc: float, q_g: float) -> None:
+        self.q_k, self.sd_acc, self.q_g = q_k, sd_acc, q_g
+        self.frame = GyroFrame()
+        self.x: np.ndarray | None = None
+        self.P: np.ndarray | None = None
+        self.updates = 0
+        self._t_update: int | None = None
+        self._clear_block()
+
+    def _clear_block(self) -> None:
+        self._t0: int | None = None
+        self._sf = np.zeros(3)
+        self._sa = np.zeros(3)
+        self._sR = np.zeros((3, 3))
+        self._n = 0
+
+    @property
+    def k(self) -> float:
+        return 1.0 if self.x is None else float(self.x[self.IK])
+
+    @property
+    def k_sd(self) -> float:
+        if self.P is None:
+            return self.K_SD0
+        return math.sqrt(max(float(self.P[self.IK, self.IK]), 0.0))
+
+    @property
+    def c(self) -> np.ndarray:
+        """The body-fixed horizontal acceleration (m/s², body x, y, 0)."""
+        if self.x is None:
+            return np.zeros(3)
+        return np.array([self.x[self.IC], self.x[self.IC + 1], 0.0])
+
+    def sample(self, t_ns: int, gyro, dt_s: float, f_body, a_model_body) -> bool:
+        """One IMU sample: the gyro (body rad/s, bias removed), the accelerometer (body
+        m/s²) and the flow's modelled path acceleration in the body (m/s², unscaled), or
+        None while the flow does not aid the level. True when it updated k."""
+        self.frame.step(gyro, dt_s)
+        if a_model_body is None:
+            self._clear_block()
+            return False
+        if not all(math.isfinite(float(v)) for v in (*f_body, *a_model_body)):
+            self._clear_block()  # a bad sample spoils its block, not the filter
+            return False
+        R = self.frame.R
+        if self._t0 is None:
+            self._t0 = t_ns
+        self._sf += R @ np.asarray(f_body, float)
+        self._sa += R @ np.asarray(a_model_body, float)
+        self._sR += R
+        self._n += 1
+        if t_ns - self._t0 < self.BLOCK_S * 1e9:
+            return False
+        n = self._n
+        z, h, Rm = self._sf / n, self._sa / n, self._sR / n
+        self._clear_block()
+        self._update(t_ns, z, h, Rm)
+        return True
+
+    def _update(self, t_ns: int, z: np.ndarray, h: np.ndarray, Rm: np.ndarray) -> None:
+        r2 = self.sd_acc**2
+        N, IK, IC = self.N, self.IK, self.IC
+        H = np.zeros((3, N))
+        H[:, :3] = np.eye(3)
+        H[:, IK] = h
+        H[:, IC : IC + 2] = Rm[:, :2]
+        if self.x is None:
+            # G from this block, given the priors of e (0), k (1) and c (0)
+            self.x = np.zeros(N)
+            self.x[:3] = z - h
+            self.x[IK] = 1.0
+            P = np.zeros((N, N))
+            P[3:6, 3:6] = np.eye(3) * self.E_SD0**2
+            P[IK, IK] = self.K_SD0**2
+            P[IC : IC + 2, IC : IC + 2] = np.eye(2) * self.C_SD0**2
+            B = -H[:, IK:]  # G = z − k·h − Rm·c
+            Pkc = P[IK:, IK:]
+            P[:3, :3] = np.eye(3) * r2 + B @ Pkc @ B.T
+            P[:3, IK:] = B @ Pkc
+            P[IK:, :3] = P[:3, IK:].T
+            self.P = P
+            self._t_update = t_ns
+            return
+        T = max((t_ns - self._t_update) * 1e-9, 0.0)
+        self._t_update = t_ns
+        # the frame drifts by the gyro's residual offset e: dG/dt = (R e) × G = −[G]× R e
+        gx, gy, gz = self.x[:3]
+        Gx = np.array([[0.0, -gz, gy], [gz, 0.0, -gx], [-gy, gx, 0.0]])
+        F = np.eye(N)
+        F[:3, 3:6] = -T * Gx @ Rm
+        self.x[:3] = self.x[:3] + F[:3, 3:6] @ self.x[3:6]
+        q = [self.q_g**2] * 3 + [self.E_Q**2] * 3 + [self.q_k**2] + [self.C_Q**2] * 2
+        P = F @ self.P @ F.T + np.diag(q) * T
+        S = H @ P @ H.T + np.eye(3) * r2
+        K = P @ H.T @ np.linalg.inv(S)
+        self.x = self.x + K @ (z - H @ self.x)
+        A = np.eye(N) - K @ H
+        self.P = A @ P @ A.T + K @ K.T * r2  # Joseph form
+        self.x[IK] = min(max(self.x[IK], self.K_MIN), self.K_MAX)
+        self.updates += 1
+
+    def new_gyro_offset(self) -> None:
+        """The offset removed from the gyro changed (its calibration completed, a
+        restart): the residual e is unknown again; G, k and c are kept."""
+        if self.x is None:
+            return
+        self.x[3:6] = 0.0
+        self.P[3:6, :] = 0.0
+        self.P[:, 3:6] = 0.0
+        self.P[3:6, 3:6] = np.eye(3) * self.E_SD0**2
+
+    def lose_frame(self) -> None:
+        """The gyro's frame is broken (a gap in the samples, a restart): G is unknown again;
+        k, c and their variances are kept (the terrain and the offsets have not changed)."""
+        self.frame = GyroFrame()
+        self._clear_block()
+        if self.P is not None:
+            P = np.zeros((self.N, self.N))
+            P[:3, :3] = np.eye(3) * self.G_LOST_VAR
+            P[3:, 3:] = self.P[3:, 3:]
+            P[3:6, 3:6] = np.eye(3) * self.E_SD0**2  # a restart recalibrates the gyro
+            P[3:6, 6:] = P[6:, 3:6] = 0.0
+            self.P = P

@@ -477,3 +477,118 @@ def test_the_boost_threshold_is_tighter_on_the_matched_vertical():
     for source, boosted in (("autopilot", True), ("flow", False), ("cruise", False)):
         path.vel_source, path._disagree = source, None
         assert path._disagrees(off, 0.01) is boosted, source
+
+
+def _flow_scale_run(k_true, w0=0.14, gust=0.3, seed=0, duration_s=80.0, bz=0.01):
+    """The FlowScale filter over S-turns at 25 m/s whose flow reads 1/k_true of the speed,
+    with gusts (random sinusoids of 0.15-1.2 Hz, `gust` m/s² RMS per axis), an
+    accelerometer offset (0.05 m/s²) and a gyro vertical offset of `bz` rad/s in the turn
+    model (not yet learnt): (t, k, k_sd) every 10 s and the filter."""
+    from firmware_app.estimation.vel_aid import FlowScale
+
+    rng = np.random.default_rng(seed)
+    f = rng.uniform(0.15, 1.2, (3, 4))
+    ph = rng.uniform(0.0, 2 * math.pi, (3, 4))
+    fs = FlowScale(0.01, 0.3, 0.03)
+    dt, heading, v, out = 0.005, 0.0, 25.0, []
+    for n in range(int(duration_s / dt)):
+        t = n * dt
+        w = w0 * math.sin(2 * math.pi * t / 40.0)
+        heading += w * dt
+        v_enu = v * np.array([math.cos(heading), math.sin(heading), 0.0])
+        a = w * np.array([-v_enu[1], v_enu[0], 0.0])
+        a = a + gust * np.sum(np.sin(2 * math.pi * f * t + ph), axis=1) / math.sqrt(2.0)
+        accel = euler_zyx_to_rotmat(heading, 0.0, 0.0).T @ (a + [0.0, 0.0, G]) + [0.05, -0.05, 0]
+        a_model = enu_in_body(turn_acceleration(v_enu / k_true, w + bz), heading, 0.0, 0.0)
+        fs.sample(int(t * 1e9), (0.0, 0.0, w), dt, accel, a_model)
+        if n % 2000 == 1999:
+            out.append((t, fs.k, fs.k_sd))
+    return out, fs
+
+
+@pytest.mark.parametrize("k_true", [0.9, 1.12])
+def test_the_flows_speed_scale_is_measured_in_s_turns(k_true):
+    """Over relief the flow's flat-ground height is off, and so is its speed: the
+    accelerometer, in the gyro's own frame, measures the true turn's acceleration and
+    gives the scale to 2 % within 40 s, through gusts, an accelerometer offset and an
+    unlearnt gyro vertical offset."""
+    out, fs = _flow_scale_run(k_true)
+    assert all(abs(k - k_true) < 0.02 for t, k, _ in out if t > 40.0), out
+    assert all(sd < 0.05 for t, _, sd in out if t > 40.0)
+    assert fs.updates > 100
+
+
+def test_level_flight_says_nothing_of_the_flows_scale():
+    """No turn, no turn acceleration to compare: k stays at its prior, exactly, and its
+    uncertainty grows (the terrain may change); it is not pulled to a plausible value."""
+    from firmware_app.estimation.vel_aid import FlowScale
+
+    out, fs = _flow_scale_run(0.9, w0=0.0, bz=0.0)
+    assert all(k == 1.0 for _, k, _ in out)
+    assert out[-1][2] > out[0][2] >= FlowScale.K_SD0
+
+
+def test_a_bad_sample_or_a_lost_frame_keeps_the_scale():
+    """A non-finite sample spoils its block only; a broken gyro frame (a gap, a restart)
+    makes G unknown but keeps k; a scale beyond K_MIN/K_MAX is held at the bound."""
+    from firmware_app.estimation.vel_aid import FlowScale
+
+    _, fs = _flow_scale_run(0.9, duration_s=60.0)
+    k, sd, n = fs.k, fs.k_sd, fs.updates
+    assert not fs.sample(0, (0.0, 0.0, 0.0), 0.005, (math.nan, 0.0, G), (1.0, 0.0, 0.0))
+    assert (fs.k, fs.updates) == (k, n)
+    fs.lose_frame()
+    assert (fs.k, fs.k_sd) == (k, sd) and fs.P[0, 0] == FlowScale.G_LOST_VAR
+    big, _ = _flow_scale_run(5.0, duration_s=40.0)
+    assert big[-1][1] == FlowScale.K_MAX
+
+
+@pytest.mark.parametrize("flow_error", [0.08, -0.08])
+def test_the_measured_scale_corrects_a_flow_aided_level(flow_error):
+    """The S-turns of `_s_turns` with a flow that reads 8 % fast or slow (relief): with
+    FLOW_SCALE the level is aided by the measured scale, and is several times better than
+    with the flow's speed as it is (k − 1 of the 20° bank); the scale is said and logged."""
+    from dataclasses import replace
+
+    from firmware_app.estimation import ground_flow, gyro_cal
+    from firmware_app.estimation.ground_flow import FlowResult
+    from firmware_app.imu_path import ImuPath
+
+    class Log:
+        def __init__(self):
+            self.scales = []
+
+        def write(self, topic, rec, t=None):
+            if topic == "/estimate/flow_scale":
+                self.scales.append(rec)
+
+    def run(scale):
+        fp = replace(ground_flow.PARAMS.snapshot_class(), scale=scale)
+        events, log = [], Log()
+        path = ImuPath(gyro_cal.PARAMS.snapshot_class(), lambda *a: events.append(a))
+        errs = []
+        for n, (t, heading, v_enu, sample) in enumerate(_s_turns(25.0, 0.01, 80.0)):
+            if n % 50 == 0:
+                vm = (1.0 + flow_error) * v_enu
+                fr = FlowResult(
+                    int(t * 1e9), 0, 0, (vm[0], vm[1], 0.0), 0.3, 60, 0.1, True, "", heading
+                )
+                path.set_flow(fr, int(t * 1e9), fp)
+            u = path.on_sample(sample, None, log)
+            if t > 40.0:
+                errs.append(math.hypot(u.estimate.roll_rad, u.estimate.pitch_rad))
+        return float(np.sqrt(np.mean(np.square(errs)))), path, events, log
+
+    off, p0, _, log0 = run(0)
+    on, p1, events, log1 = run(1)
+    assert p1.flow_scale.k == pytest.approx(1.0 / (1.0 + flow_error), abs=0.02)
+    # measured unapplied too, less well: the model is turned into the body by a level that
+    # is off by (k − 1) of the bank, and its vertical part biases k
+    assert p0.flow_scale.k == pytest.approx(1.0 / (1.0 + flow_error), abs=0.04)
+    assert off > 0.6 * abs(flow_error) * 0.3  # about (k − 1) of the bank
+    assert on < off / 4
+    assert log1.scales and all(r.applied for r in log1.scales)
+    assert log0.scales and not any(r.applied for r in log0.scales)
+    said = [e for e in events if "speed scale" in str(e)]
+    assert said and f"{p1.flow_scale.k:.2f}"[:3] in str(said[-1])
+    print(f"flow {flow_error:+.0%}: level {off:.4f} rad as it is, {on:.4f} scaled")
