@@ -27,9 +27,9 @@ TURNING = ["turning_yaw", "turning_nofc", "turning_plain"]
 # Both are runs whose view yaws and hands the skyline over, where the output is the
 # particles' mean (FUS_FINE 1: the fine stage only on cues with a steady error).
 KNOWN_MISSES: dict[str, str] = {
-    "mixed_test02_hold": "fusion roll 1.11x the skyline's (3.75 against 3.39 mrad) on a "
+    "mixed_test02_hold": "fusion roll 1.10x the skyline's (3.76 against 3.42 mrad) on a "
     "chain of hand-overs, where the output is the particles' mean",
-    "mixed_test03_hold": "fusion pitch 1.35x the skyline's (2.6 against 1.9 mrad) on a chain "
+    "mixed_test03_hold": "fusion pitch 1.35x the skyline's (2.60 against 1.93 mrad) on a chain "
     "of hand-overs, where the output is the particles' mean",
 }
 
