@@ -149,7 +149,7 @@ def main(argv: list[str]) -> int:
         print(f"{path}: {len(imu)} IMU samples, {len(flows)} valid flow results")
         print("   window   truth k   filter k (σ)   aided level RMSE, roll/pitch: as is | scaled")
         errs = []
-        for (w0, kt), _ in zip(ks, range(10**6)):
+        for w0, kt in ks:
             m0 = (off[:, 0] >= w0) & (off[:, 0] < w0 + a.window) & (off[:, 1] > 0)
             m1 = (on[:, 0] >= w0) & (on[:, 0] < w0 + a.window) & (on[:, 1] > 0)
             if not m1.any():

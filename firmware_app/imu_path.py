@@ -113,8 +113,10 @@ class ImuPath:
         self._acc_scl = np.ones(3)  # INS_ACCSCAL
         self._level_n = 0  # samples into the initial level (_initial_level)
         self._level_v = np.zeros(3)
-        # the flow's speed scale (vel_aid.FlowScale), from the first flow velocity on
+        # the flow's speed scale (vel_aid.FlowScale), from the first flow-aided sample on:
+        # an autopilot's or a hover's run never pays for its gyro frame
         self.flow_scale: FlowScale | None = None
+        self._fscale_params: tuple[float, float, float] | None = None  # FLOW_SCALE_Q/SD/QG
         self._fscale_on = False  # FLOW_SCALE: the scale is applied
         self._fscale_said: float | None = None  # the scale last reported
         self._fscale_epoch = 0  # the gyro epoch the scale's frame has seen
@@ -222,7 +224,7 @@ class ImuPath:
         g_in = gyro - self.madgwick.state.gyro_bias
         self._flow_model = None
         aided = self._aided_accel(s.t_ns, dt, g_in, accel, motion)
-        if self.flow_scale is not None:
+        if self.flow_scale is not None or self._flow_model is not None:
             # the gyro as calibrated, without Madgwick's in-flight bias: that estimate
             # wanders by mrad/s within seconds, the chip's residual offset does not
             self._measure_flow_scale(s.t_ns, gyro, dt, accel, log)
@@ -322,11 +324,10 @@ class ImuPath:
         heading turns, so it is turned to the current heading when used, for FLOW_TO."""
         self._learn_vertical_offset(fr, fp)
         self._fscale_on = bool(fp.scale)
-        if self.flow_scale is None:
-            self.flow_scale = FlowScale(fp.scale_q, fp.scale_sd, fp.scale_qg)
-        else:  # the parameters may have been set since
+        self._fscale_params = (fp.scale_q, fp.scale_sd, fp.scale_qg)
+        if self.flow_scale is not None:  # the parameters may have been set since
             fs = self.flow_scale
-            fs.q_k, fs.sd_acc, fs.q_g = fp.scale_q, fp.scale_sd, fp.scale_qg
+            fs.q_k, fs.sd_acc, fs.q_g = self._fscale_params
         speed = math.hypot(fr.v_enu[0], fr.v_enu[1])
         if speed < fp.min_v or speed < fp.min_snr * float(fr.sd_m_s):
             self._flow = None  # no motion to correct, or none that the flow is sure of
@@ -352,6 +353,9 @@ class ImuPath:
         (/estimate/flow_scale); it is said once it is sure to FLOW_SCALE_SAY_SD and again
         whenever it has moved by FLOW_SCALE_SAY."""
         fs = self.flow_scale
+        if fs is None:
+            fs = self.flow_scale = FlowScale(*self._fscale_params)
+            self._fscale_epoch = self.gyro_epoch
         if self.gyro_epoch != self._fscale_epoch:
             self._fscale_epoch = self.gyro_epoch
             fs.new_gyro_offset()  # the offset removed from the gyro changed

@@ -41,7 +41,7 @@ from collections import deque
 
 import numpy as np
 
-from firmware_app.estimation.geometry import euler_zyx_to_rotmat
+from firmware_app.estimation.geometry import euler_zyx_to_rotmat, skew
 
 MIN_TRACK_SPEED = 1.0  # m/s: below this the correction is kept in ENU, not along a track
 
@@ -304,8 +304,10 @@ class FlowScale:
     has learnt it). In the gyro's frame a turn's acceleration turns with the track and
     reverses with the turn, c turns with the heading, and G stays: S-turns tell all three
     apart; a steady circle tells k from c only by their priors; level flight says nothing
-    of either. A linear Kalman filter on (G, k, c) holds them: G a random walk at the
-    gyro's residual offset (FLOW_SCALE_QG), k one for the terrain's change under the
+    of either. A Kalman filter on (G, e, k, c) holds them. e is the gyro's residual offset
+    (body), which turns the frame and so G: dG/dt = −[G]× R e (a boot in flight leaves up
+    to 1 °/s in the gyro), linearised at the current G; a random walk on G alone
+    (FLOW_SCALE_QG) takes the rest. k is a random walk for the terrain's change under the
     flow's corners (FLOW_SCALE_Q), c one at C_Q, the blocks' noise the gusts'
     (FLOW_SCALE_SD). Nothing here feeds back: the filter sees the plain accelerometer and
     the flow's plain model, never the aided level. Blocks in which the flow does not aid
@@ -409,10 +411,8 @@ class FlowScale:
         T = max((t_ns - self._t_update) * 1e-9, 0.0)
         self._t_update = t_ns
         # the frame drifts by the gyro's residual offset e: dG/dt = (R e) × G = −[G]× R e
-        gx, gy, gz = self.x[:3]
-        Gx = np.array([[0.0, -gz, gy], [gz, 0.0, -gx], [-gy, gx, 0.0]])
         F = np.eye(N)
-        F[:3, 3:6] = -T * Gx @ Rm
+        F[:3, 3:6] = -T * skew(self.x[:3]) @ Rm
         self.x[:3] = self.x[:3] + F[:3, 3:6] @ self.x[3:6]
         q = [self.q_g**2] * 3 + [self.E_Q**2] * 3 + [self.q_k**2] + [self.C_Q**2] * 2
         P = F @ self.P @ F.T + np.diag(q) * T
@@ -436,13 +436,12 @@ class FlowScale:
 
     def lose_frame(self) -> None:
         """The gyro's frame is broken (a gap in the samples, a restart): G is unknown again;
-        k, c and their variances are kept (the terrain and the offsets have not changed)."""
+        e, k, c and their variances are kept (the gyro, the terrain and the offsets have
+        not changed; a restart's new gyro offset is `new_gyro_offset`'s)."""
         self.frame = GyroFrame()
         self._clear_block()
         if self.P is not None:
             P = np.zeros((self.N, self.N))
             P[:3, :3] = np.eye(3) * self.G_LOST_VAR
             P[3:, 3:] = self.P[3:, 3:]
-            P[3:6, 3:6] = np.eye(3) * self.E_SD0**2  # a restart recalibrates the gyro
-            P[3:6, 6:] = P[6:, 3:6] = 0.0
             self.P = P
