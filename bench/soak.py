@@ -2,6 +2,7 @@
 clock on emulated devices behind real ptys; skyline_sim/hwsim.py) for N minutes.
 
     python bench/soak.py --minutes 10            # vision on (the 10-minute target run)
+    python bench/soak.py --minutes 10 --scenario turning_nofc  # flow-aided S-turns
     python bench/soak.py --minutes 0.5 --variants  # attribution: what costs the jitter
     python bench/soak.py --minutes 2 --foxglove    # a flight log, then the same with the
                                                    # live view and a client on every channel
@@ -72,6 +73,7 @@ def soak(
     canary: bool = True,
     log_path: str | None = None,
     foxglove: bool = False,
+    scenario: str = "soak",
 ) -> dict:
     from canary import Canary
 
@@ -87,9 +89,10 @@ def soak(
     if rt_io is not None:
         over["SYS_RT_IO"] = rt_io
     table.apply_mapping(over, "soak", "soak")
+    scenario_path = scenario_lasting(scenario_file(scenario), minutes * 60.0)
     cfg = SimBoardConfig(
         seed=0,
-        scenario_path=scenario_file("soak"),
+        scenario_path=scenario_path,
         camera=camera,
         sim_rt_priority=sim_rt,
         sim_cpus=sim_cpus,
@@ -127,6 +130,8 @@ def soak(
         if live is not None:
             live.close()  # the server closes the viewer's connection: it reports and exits
         viewer = client.stop() if client is not None else None
+        if scenario_path != scenario_file(scenario):
+            os.unlink(scenario_path)
     steal = cpu_steal_s() - steal0
     can_res = can.stop() if can is not None else None
     st = res["stats"]
@@ -135,6 +140,7 @@ def soak(
     ref = next((r for t, r in samples if t >= 30 * 200), samples[0][1] if samples else 0.0)
     end = samples[-1][1] if samples else float("nan")
     return {
+        "scenario": scenario,
         "minutes": minutes,
         "camera": camera,
         "vision": vision,
@@ -218,12 +224,13 @@ def log_figures(path: str) -> dict:
     """From a soak's flight log: how old each vision result was when the loop took it
     (its `/vision/line` log time against its frame's capture time), and the gaps in the
     fused estimate (`/estimate/fusion` is logged only while it is valid: a gap over 0.5 s
-    is time the control spent on the IMU)."""
+    is time the control spent on the IMU), and the flight time the optical flow aided the
+    level (`/estimate/flow_scale`: one record per 0.5 s block of flow-aided samples)."""
     import numpy as np
 
     from firmware_app.logread import read_log
 
-    res = read_log(path, topics=("/vision/line", "/estimate/fusion"))
+    res = read_log(path, topics=("/vision/line", "/estimate/fusion", "/estimate/flow_scale"))
     lines = [m for m in res.messages if m.topic == "/vision/line"]
     # a frame stamped 0 (a torn stamp: skyline_sim/hwsim.py's FrameRing) is counted apart
     age = np.array([m.log_time_ns - m.data["t_ns"] for m in lines if m.data["t_ns"]], float)
@@ -241,7 +248,30 @@ def log_figures(path: str) -> dict:
         },
         "frames_stamped_0": stamped_0,
         "fusion_gaps_s": [round(float(g), 2) for g in big],
+        "flow_aided_s": 0.5 * sum(1 for m in res.messages if m.topic == "/estimate/flow_scale"),
     }
+
+
+def scenario_lasting(path: str, seconds: float) -> str:
+    """The scenario's file, or a copy of it (beside it is a temporary file) whose
+    `duration_s` covers the soak: the physics precomputes the vehicle's motion for
+    `duration_s` and holds it still after, so a 90 s turning scenario soaked for ten
+    minutes would hover for the last 8.5 of them."""
+    import tempfile
+
+    import tomli_w
+
+    from skyline_sim.scenario import tomllib
+
+    data = tomllib.loads(Path(path).read_text())
+    sc = data.setdefault("scenario", {})
+    if float(sc.get("duration_s", 0.0)) >= seconds:
+        return path
+    sc["duration_s"] = float(seconds) + 10.0
+    fd, out = tempfile.mkstemp(suffix=".toml", prefix="soak_")
+    with os.fdopen(fd, "wb") as f:
+        tomli_w.dump(data, f)
+    return out
 
 
 def _log_path(a, k: int, tmp: str) -> str | None:
@@ -260,7 +290,7 @@ def report(r: dict) -> None:
         f"camera={r['camera']} vision={r['vision']} seg_threads={r['seg_threads']} "
         f"sim_rt={r['sim_rt']} rt={r['rt']} cpu={r['cpu']} sim_cpus={r['sim_cpus']} "
         f"spin_us={r['spin_us']} rt_io={r.get('rt_io')} "
-        f"{r['minutes']} min, {r['ticks']} ticks"
+        f"{r['minutes']} min, {r['ticks']} ticks, scenario {r.get('scenario', 'soak')}"
     )
     print(
         f"  tick jitter p50 {j['p50']:.1f} us, p99 {j['p99']:.1f} us, max {j['max']:.1f} us; "
@@ -300,6 +330,7 @@ def report(r: dict) -> None:
             f"{a['p50']:.3f} s, p99 {a['p99']:.3f} s, max {a['max']:.3f} s; stamped 0: "
             f"{lf['frames_stamped_0']}; fused estimate gaps over 0.5 s: {lf['fusion_gaps_s']}"
         )
+        print(f"  level aided by the optical flow for {lf.get('flow_aided_s', 0.0):.1f} s")
     print(f"  hypervisor steal during the run: {r['steal_s']:.2f} s (both CPUs)")
     if r.get("canary"):
         print(canary_report(r["canary"]))
@@ -349,6 +380,13 @@ def main() -> int:
         action="store_true",
         help="a soak with a flight log, then one with the log, the live view and a client",
     )
+    ap.add_argument(
+        "--scenario",
+        default="soak",
+        help="the scenario flown (a name in skyline_sim/scenarios/ or a path): `soak` "
+        "hovers, so the optical flow never aids; `turning_nofc` flies flow-aided S-turns "
+        "(the imu task's costliest samples: the flow's scale filter and the aided level)",
+    )
     ap.add_argument("--json", help="write the results here")
     ap.add_argument(
         "--log",
@@ -386,6 +424,7 @@ def main() -> int:
             not a.no_canary,
             log_path=_log_path(a, k, tmp.name),
             foxglove=fx,
+            scenario=a.scenario,
         )
         report(r)
         runs.append(r)
