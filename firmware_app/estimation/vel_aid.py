@@ -312,6 +312,17 @@ class FlowScale:
     (FLOW_SCALE_SD). Nothing here feeds back: the filter sees the plain accelerometer and
     the flow's plain model, never the aided level. Blocks in which the flow does not aid
     are skipped; the variances grow over them.
+
+    k is updated only while the model's acceleration in the body has varied over the last
+    EXCITE_S: its blocks' spread (RMS about their mean) above the blocks' noise
+    (FLOW_SCALE_SD) and above EXCITE_REL of their RMS. In a steady circle it is fixed in
+    the body, as c is, and k·a_model + c is all the accelerometer can say (the simulator's
+    orbit: spread 0.1-0.5 m/s² of 4; S-turns: 0.7-2.7 of 2.5-3.3). A Kalman filter
+    should then leave k at its prior, yet in the simulator's steady orbit this one ran k to
+    K_MIN within 15 s (why is not found; docs/results/turns.md, "A steady orbit").
+    Outside that test k is a Schmidt "consider" state: its gain
+    is zero, its variance grows with FLOW_SCALE_Q and its covariance with the rest is kept
+    (the Joseph update holds for any gain), so the other states still take the blocks.
     """
 
     BLOCK_S = 0.5
@@ -322,6 +333,8 @@ class FlowScale:
     C_Q = 0.03  # m/s² per √s: c's random walk (the vertical offset being learnt)
     E_SD0 = 0.02  # rad/s: the prior on the gyro's residual offset (1 °/s: no boot calibration)
     E_Q = 1e-4  # rad/s per √s: its random walk (the offset's drift with temperature)
+    EXCITE_S = 20.0  # the window over which the model's variation is judged
+    EXCITE_REL = 0.15  # the spread, relative to the model's RMS, that tells k from c
     N = 9  # the state: G (3, the gyro's frame), e (3, body), k, c (body x, y)
     IK, IC = 6, 7  # where k and c sit in it
 
@@ -332,14 +345,26 @@ class FlowScale:
         self.P: np.ndarray | None = None
         self.updates = 0
         self._t_update: int | None = None
+        self._body = deque()  # (t_ns, the block's mean model acceleration in the body)
         self._clear_block()
 
     def _clear_block(self) -> None:
         self._t0: int | None = None
         self._sf = np.zeros(3)
         self._sa = np.zeros(3)
+        self._sb = np.zeros(2)
         self._sR = np.zeros((3, 3))
         self._n = 0
+
+    def excited(self) -> bool:
+        """The model's acceleration in the body has varied enough over the last EXCITE_S
+        to tell k from c (S-turns), not a steady circle or level flight."""
+        if len(self._body) < 2:
+            return False
+        b = np.array([v for _, v in self._body])
+        spread = math.sqrt(float(np.mean(np.sum((b - b.mean(axis=0)) ** 2, axis=1))))
+        rms = math.sqrt(float(np.mean(np.sum(b**2, axis=1))))
+        return spread > max(self.sd_acc, self.EXCITE_REL * rms)
 
     @property
     def k(self) -> float:
@@ -374,12 +399,16 @@ class FlowScale:
             self._t0 = t_ns
         self._sf += R @ np.asarray(f_body, float)
         self._sa += R @ np.asarray(a_model_body, float)
+        self._sb += (float(a_model_body[0]), float(a_model_body[1]))
         self._sR += R
         self._n += 1
         if t_ns - self._t0 < self.BLOCK_S * 1e9:
             return False
         n = self._n
         z, h, Rm = self._sf / n, self._sa / n, self._sR / n
+        self._body.append((t_ns, self._sb / n))
+        while self._body and t_ns - self._body[0][0] > self.EXCITE_S * 1e9:
+            self._body.popleft()
         self._clear_block()
         self._update(t_ns, z, h, Rm)
         return True
@@ -418,6 +447,8 @@ class FlowScale:
         P = F @ self.P @ F.T + np.diag(q) * T
         S = H @ P @ H.T + np.eye(3) * r2
         K = P @ H.T @ np.linalg.inv(S)
+        if not self.excited():
+            K[IK, :] = 0.0  # k is not observable in these blocks: considered, not updated
         self.x = self.x + K @ (z - H @ self.x)
         A = np.eye(N) - K @ H
         self.P = A @ P @ A.T + K @ K.T * r2  # Joseph form

@@ -479,8 +479,9 @@ def test_the_boost_threshold_is_tighter_on_the_matched_vertical():
         assert path._disagrees(off, 0.01) is boosted, source
 
 
-def _flow_scale_run(k_true, w0=0.14, gust=0.3, seed=0, duration_s=80.0, bz=0.01):
-    """The FlowScale filter over S-turns at 25 m/s whose flow reads 1/k_true of the speed,
+def _flow_scale_run(k_true, w0=0.14, gust=0.3, seed=0, duration_s=80.0, bz=0.01, steady=False):
+    """The FlowScale filter over S-turns (`steady`: a circle) at 25 m/s whose flow reads
+    1/k_true of the speed,
     with gusts (random sinusoids of 0.15-1.2 Hz, `gust` m/s² RMS per axis), an
     accelerometer offset (0.05 m/s²) and a gyro vertical offset of `bz` rad/s in the turn
     model (not yet learnt): (t, k, k_sd) every 10 s and the filter."""
@@ -493,7 +494,7 @@ def _flow_scale_run(k_true, w0=0.14, gust=0.3, seed=0, duration_s=80.0, bz=0.01)
     dt, heading, v, out = 0.005, 0.0, 25.0, []
     for n in range(int(duration_s / dt)):
         t = n * dt
-        w = w0 * math.sin(2 * math.pi * t / 40.0)
+        w = w0 if steady else w0 * math.sin(2 * math.pi * t / 40.0)
         heading += w * dt
         v_enu = v * np.array([math.cos(heading), math.sin(heading), 0.0])
         a = w * np.array([-v_enu[1], v_enu[0], 0.0])
@@ -539,7 +540,7 @@ def test_a_bad_sample_or_a_lost_frame_keeps_the_scale():
     assert (fs.k, fs.updates) == (k, n)
     fs.lose_frame()
     assert (fs.k, fs.k_sd) == (k, sd) and fs.P[0, 0] == FlowScale.G_LOST_VAR
-    big, _ = _flow_scale_run(5.0, duration_s=40.0)
+    big, _ = _flow_scale_run(5.0, duration_s=80.0)
     assert big[-1][1] == FlowScale.K_MAX
 
 
@@ -592,3 +593,16 @@ def test_the_measured_scale_corrects_a_flow_aided_level(flow_error):
     said = [e for e in events if "speed scale" in str(e)]
     assert said and f"{p1.flow_scale.k:.2f}"[:3] in str(said[-1])
     print(f"flow {flow_error:+.0%}: level {off:.4f} rad as it is, {on:.4f} scaled")
+
+
+def test_a_steady_circle_leaves_the_scale_where_it_was():
+    """In a steady circle the turn's acceleration is fixed in the body, as the body-fixed
+    offset c is: k·a_model + c is all the blocks say, so k is not updated (a flow 14 %
+    fast, a gyro offset, gusts): it stays at its prior exactly and its uncertainty grows.
+    S-turns after the circle still measure it."""
+    from firmware_app.estimation.vel_aid import FlowScale
+
+    out, fs = _flow_scale_run(0.86, w0=0.14, duration_s=120.0, steady=True)
+    assert all(k == 1.0 for _, k, _ in out), out
+    assert out[-1][2] > out[0][2] >= FlowScale.K_SD0
+    assert not fs.excited() and fs.updates > 100
