@@ -315,11 +315,19 @@ class Fusion:
             self.ref.resume(resume)
             return
         var = 0.0
+        kalman = self.params.ref_corr_s > 0
         if why in ("heading", "absolute", "panorama") and self.pf.initialised:
             var = self.level()[2]
             var = var if math.isfinite(var) else 0.0
+            if kalman and why != "absolute":
+                # taken at the fused attitude, which still holds what is left of the old
+                # reference's offset: the new one inherits that uncertainty too
+                var = max(var, self.ref.var)
         elif why == "imu":
             var = self.params.imu_sigma**2
+            lvl = self._imu_level() if kalman else None
+            if lvl is not None:
+                var = max(var, lvl[2])  # in a turn, unaided: the bank's term (IMU_VMAX)
         self.ref.restart(var, chained=why in ("heading", "imu", "panorama"))
 
     def _track_ref_offset(self, r: float, p: float, absolute: list, imu) -> None:
@@ -357,7 +365,10 @@ class Fusion:
             return  # unsure (a turn, unaided, no ground cue): the offset is frozen
         ref_var = max(fp.imu_sigma**2, 1e-12)
         tau = base * (abs_level[2] / ref_var) ** 0.25
-        self.ref.track(self.t_ns, (r, p), abs_level, tau)
+        # the Kalman gain (REF_CORR_S) from a ground cue, or from the aided IMU once its
+        # level has had FUS_AID_RUN_S to leave the bank it held before the aiding began
+        corr_s = fp.ref_corr_s if (absolute or settled) else 0.0
+        self.ref.track(self.t_ns, (r, p), abs_level, tau, corr_s)
 
     def _gate(self, cues: list, rng: np.random.Generator, trusted: set[str]) -> list:
         """Innovation gate: a cue far outside what the gyro-carried estimate allows is an

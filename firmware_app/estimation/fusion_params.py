@@ -157,6 +157,19 @@ PARAMS = ParamGroup(
             "at first, then known well; 0: BIAS_TAU_ABS throughout)",
         ),
         Param(
+            "REF_CORR_S",
+            float,
+            0.0,
+            range=(0.0, 60.0),
+            units="s",
+            doc="the skyline reference's offset as a Kalman state: a reference taken at an "
+            "unsure level keeps that variance (the IMU's in a turn: IMU_VMAX's bank term; "
+            "a hand-over: the larger of the fused estimate's and the old reference's), and "
+            "its tracking gain is at least var / (var + R * REF_CORR_S / dt), R the "
+            "absolute level's variance, whose errors last about REF_CORR_S (0: off, the "
+            "loop's fixed time constant alone)",
+        ),
+        Param(
             "REF_TAU_V",
             float,
             20.0,

@@ -75,9 +75,21 @@ class ReferenceOffset:
         self.last_ns = None
 
     def track(
-        self, t_ns: int, sky: tuple[float, float], absolute: tuple[float, float, float], tau: float
+        self,
+        t_ns: int,
+        sky: tuple[float, float],
+        absolute: tuple[float, float, float],
+        tau: float,
+        corr_s: float = 0.0,
     ) -> None:
-        """One step of the loop towards d = sky − absolute, time constant `tau` (s)."""
+        """One step of the loop towards d = sky − absolute, time constant `tau` (s).
+
+        `corr_s` > 0: the gain is at least the Kalman gain of a constant offset of variance
+        `var` measured with the absolute level's variance R, whose errors last about
+        `corr_s` (so one frame of them counts as R·corr_s/dt): a reference known to be
+        unsure (taken at the IMU's level in a turn) is corrected in a few seconds, not the
+        loop's tens; once its variance is down to what the loop's gain gives, the loop
+        takes over."""
         if tau <= 0:
             return
         if self.last_ns is not None:
@@ -91,6 +103,14 @@ class ReferenceOffset:
             # over it, but the step toward this measurement stays a frame's.
             dt_k = min(dt, STEP_MAX_S)
             k = min(2.0 * wn * dt_k, 1.0)
+            r_eff = absolute[2] * corr_s / dt_k if corr_s > 0 else 0.0
+            k_kf = self.var / (self.var + r_eff) if r_eff > 0 and self.var > 0 else 0.0
+            if k_kf > k:
+                self.offset = self.offset + k_kf * e
+                self.drift = self.drift + wn * wn * dt_k * e
+                self.var = (1.0 - k_kf) * self.var
+                self.last_ns = t_ns
+                return
             self.offset = self.offset + k * e
             self.drift = self.drift + wn * wn * dt_k * e
             self.var = (1.0 - k) ** 2 * self.var + k * k * absolute[2]
