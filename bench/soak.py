@@ -253,8 +253,8 @@ def log_figures(path: str) -> dict:
 
 
 def scenario_lasting(path: str, seconds: float) -> str:
-    """The scenario's file, or a copy of it (beside it is a temporary file) whose
-    `duration_s` covers the soak: the physics precomputes the vehicle's motion for
+    """The scenario's file, or a temporary copy of it whose `duration_s` covers the soak
+    (the caller removes it): the physics precomputes the vehicle's motion for
     `duration_s` and holds it still after, so a 90 s turning scenario soaked for ten
     minutes would hover for the last 8.5 of them."""
     import tempfile
