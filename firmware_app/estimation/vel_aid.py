@@ -309,8 +309,10 @@ class FlowScale:
     to 1 °/s in the gyro), linearised at the current G; a random walk on G alone
     (FLOW_SCALE_QG) takes the rest. k is a random walk for the terrain's change under the
     flow's corners (FLOW_SCALE_Q), c one at C_Q, the blocks' noise the gusts'
-    (FLOW_SCALE_SD). Nothing here feeds back: the filter sees the plain accelerometer and
-    the flow's plain model, never the aided level. Blocks in which the flow does not aid
+    (FLOW_SCALE_SD). The filter sees the plain accelerometer and the flow's unscaled
+    model, but that model is turned into the body (and its turn rate taken about the
+    vertical) at Madgwick's level, which the scale aids: one path by which k feeds back,
+    by the level's error (a few mrad in S-turns). Blocks in which the flow does not aid
     are skipped; the variances grow over them.
 
     k is updated only while the model's acceleration in the body has varied over the last
