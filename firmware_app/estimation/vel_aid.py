@@ -312,7 +312,7 @@ class FlowScale:
     (FLOW_SCALE_SD). The filter sees the plain accelerometer and the flow's unscaled
     model, but that model is turned into the body (and its turn rate taken about the
     vertical) at Madgwick's level, which the scale aids: one path by which k feeds back,
-    by the level's error (a few mrad in S-turns). Blocks in which the flow does not aid
+    by the level's error (13-20 mrad in turning_nofc). Blocks in which the flow does not aid
     are skipped; the variances grow over them.
 
     k is updated only while the model's acceleration in the body has varied over the last
