@@ -105,15 +105,12 @@ class ReferenceOffset:
             k = min(2.0 * wn * dt_k, 1.0)
             r_eff = absolute[2] * corr_s / dt_k if corr_s > 0 else 0.0
             k_kf = self.var / (self.var + r_eff) if r_eff > 0 and self.var > 0 else 0.0
-            if k_kf > k:
-                self.offset = self.offset + k_kf * e
-                self.drift = self.drift + wn * wn * dt_k * e
-                self.var = (1.0 - k_kf) * self.var
-                self.last_ns = t_ns
-                return
+            if k_kf > k:  # the Kalman gain's variance update, (1 − K)·P
+                k, self.var = k_kf, (1.0 - k_kf) * self.var
+            else:
+                self.var = (1.0 - k) ** 2 * self.var + k * k * absolute[2]
             self.offset = self.offset + k * e
             self.drift = self.drift + wn * wn * dt_k * e
-            self.var = (1.0 - k) ** 2 * self.var + k * k * absolute[2]
         self.last_ns = t_ns
 
     def remove(self, r: float, p: float) -> tuple[float, float]:
